@@ -1,0 +1,24 @@
+"""The `egoavatar` command line."""
+
+from __future__ import annotations
+
+import typer
+
+from egoavatar.cli import character
+
+app = typer.Typer(
+    name="egoavatar",
+    help="Egocentric fisheye video -> free-viewpoint full-body Gaussian avatar (EgoAvatar).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(character.app, name="character")
+
+
+@app.callback()
+def _root() -> None:
+    """egoavatar: studio, training, pipeline and serving tools."""
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()
