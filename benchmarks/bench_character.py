@@ -34,10 +34,10 @@ def main() -> None:
             with torch.no_grad():
                 for B in (1, 64):
                     th = torch.zeros(B, S.NUM_DOF)
-                    row[f"pose_ms_B{B}"] = 1e3 * timeit(lambda th=th: char.pose(th))
+                    row[f"pose_ms_B{B}"] = 1e3 * timeit(lambda th=th, c=char: c.pose(th))
                     R = torch.eye(3).expand(B, char.num_nodes, 3, 3).contiguous()
                     t = torch.zeros(B, char.num_nodes, 3)
-                    row[f"pose_with_graph_ms_B{B}"] = 1e3 * timeit(lambda th=th, R=R, t=t: char.pose(th, R, t))
+                    row[f"pose_with_graph_ms_B{B}"] = 1e3 * timeit(lambda th=th, R=R, t=t, c=char: c.pose(th, R, t))
         rows[subject] = row
     json.dump({"torch_threads": torch.get_num_threads(), "character": rows}, sys.stdout, indent=1)
     sys.stdout.write("\n")
