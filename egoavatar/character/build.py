@@ -27,6 +27,8 @@ ANNY_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 TEMPLATE_FACES = 9700
 GRAPH_FACES = 974  # a closed mesh of ~489 vertices has ~2 × 489 faces
 GRAPH_K = 4
+DETAIL_JOINTS = ("neck", "head", "left_wrist", "right_wrist", "left_ankle", "left_toes", "right_ankle", "right_toes")
+DENSITY_NOISE_M = 0.02
 SKIN_K = 8
 
 Progress = Callable[[str], None]
@@ -98,16 +100,45 @@ def _largest_component(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.flatnonzero(labels == np.bincount(labels).argmax())
 
 
-def _transfer_weights(src_v, src_f, src_dense, points):
-    """Barycentric interpolation of per-vertex weights at the closest points of the source surface."""
+def _decimate_uniform(v: np.ndarray, f: np.ndarray, dense: np.ndarray):
+    """Quadric decimation to TEMPLATE_FACES with a roughly uniform density over the body.
+
+    Quadric error keeps curved detail (face, fingers, toes) and drops flat skin first, which
+    would leave the clothed torso with a few hundred vertices. So the collapse order is computed
+    on a copy whose non-detail regions carry seeded normal noise (high curvature everywhere), and
+    the collapses are replayed on the true positions: template vertices are a subset of the body
+    vertices. -> (vertices [V, 3], faces [F, 3], body vertex index [V])."""
+    import fast_simplification
     import trimesh
 
-    src = trimesh.Trimesh(src_v, src_f, process=False)
-    closest, _, tri = trimesh.proximity.closest_point(src, points)
-    bary = trimesh.triangles.points_to_barycentric(src.triangles[tri], closest)
-    bary = np.clip(bary, 0.0, 1.0)
-    bary /= bary.sum(1, keepdims=True)
-    return np.einsum("pc,pcj->pj", bary, src_dense[src_f[tri]])
+    detail = [S.JOINT_NAMES.index(n) for n in DETAIL_JOINTS]
+    normals = trimesh.Trimesh(v, f, process=False).vertex_normals
+    noise = np.random.default_rng(0).normal(size=len(v))
+    probe = v + (DENSITY_NOISE_M * (1.0 - dense[:, detail].sum(1)) * noise)[:, None] * normals
+    _, _, collapses = fast_simplification.simplify(
+        probe.astype(np.float32), f.astype(np.int32), target_count=TEMPLATE_FACES, return_collapses=True
+    )
+    # replay: vertex i1 merges into i0, which keeps its original position
+    parent = np.arange(len(v))
+    for i0, i1 in collapses:
+        parent[i1] = i0
+
+    def root(i: np.ndarray) -> np.ndarray:
+        while True:
+            nxt = parent[i]
+            if np.array_equal(nxt, i):
+                return i
+            i = nxt
+
+    final = root(np.arange(len(v)))
+    cf = final[f]
+    cf = cf[(cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 2] != cf[:, 0])]
+    cf = cf[np.unique(np.sort(cf, axis=1), axis=0, return_index=True)[1]]
+    cf = cf[_largest_component(v, cf)]
+    body_index = np.unique(cf)
+    rt = -np.ones(len(v), dtype=np.int64)
+    rt[body_index] = np.arange(len(body_index))
+    return v[body_index], rt[cf], body_index.astype(np.int64)
 
 
 def _embedded_graph(v: np.ndarray, f: np.ndarray):
@@ -194,7 +225,6 @@ def _solve_tpose(char: Character) -> torch.Tensor:
 
 def build_character(subject: Subject, command: str, progress: Progress = lambda _m: None) -> Character:
     """The whole build; deterministic for a subject (no randomness besides seeded sampling)."""
-    import fast_simplification
 
     progress("anny: loading the body model (first use builds a ~1 GB cache, ~1 min)")
     model = load_anny()
@@ -243,16 +273,11 @@ def build_character(subject: Subject, command: str, progress: Progress = lambda 
     remap = -np.ones(len(verts), dtype=np.int64)
     remap[used] = np.arange(len(used))
     mv, mf = verts[used], remap[faces_full[: len(main_faces)]]
-    tv, tf = fast_simplification.simplify(mv.astype(np.float64), mf.astype(np.int32), target_count=TEMPLATE_FACES)
-    keep = _largest_component(tv, tf)
-    tf = tf[keep]
-    used_t = np.unique(tf)
-    rt = -np.ones(len(tv), dtype=np.int64)
-    rt[used_t] = np.arange(len(used_t))
-    tv, tf = tv[used_t].astype(np.float64), rt[tf].astype(np.int64)
+    tv, tf, body_index = _decimate_uniform(mv, mf, dense_full[used])
+    body_index = used[body_index]
 
-    progress("template: skinning-weight transfer")
-    dense_t = _transfer_weights(mv, mf, dense_full[used], tv)
+    progress("template: skinning weights (template vertices are body vertices)")
+    dense_t = dense_full[body_index]
     t_idx, t_w = _top_k_weights(dense_t, SKIN_K)
     parts_t, garment_t = _parts_and_garments(dense_t, subject)
 
@@ -295,7 +320,7 @@ def build_character(subject: Subject, command: str, progress: Progress = lambda 
         theta_min=f32(lo), theta_max=f32(hi), keypoint_rest=f32(kp_rest), keypoint_joint=torch.tensor(kp_joint),
         graph_nodes=f32(nodes), graph_node_vertex=torch.tensor(node_vertex), graph_edges=torch.tensor(edges),
         vertex_nodes=torch.tensor(vnodes), vertex_node_weights=f32(vweights),
-        bone_rest_heads=f32(heads), bone_joint=torch.tensor(bj),
+        bone_rest_heads=f32(heads), bone_joint=torch.tensor(bj), template_body_vertex=torch.tensor(body_index),
     )
     progress("calibration poses")
     char.poses = {"apose": torch.zeros(S.NUM_DOF), "tpose": _solve_tpose(_as_double(char))}

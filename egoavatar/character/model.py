@@ -62,6 +62,7 @@ class Character:
     vertex_node_weights: Tensor  # [V, K] float32, rows sum to 1
     bone_rest_heads: Tensor  # [B, 3] rest heads of the anny bones (meta["bones"] names them)
     bone_joint: Tensor  # [B] int64 the joint each anny bone follows
+    template_body_vertex: Tensor  # [V] int64 the body vertex each template vertex is (same rest position)
     poses: dict[str, Tensor] = field(default_factory=dict)  # named calibration poses, [54] each
     _dense: Tensor | None = field(default=None, repr=False)
     _body_dense: Tensor | None = field(default=None, repr=False)
@@ -249,6 +250,7 @@ class Character:
             (self.template.uv.shape == (*self.template.faces.shape, 2), "uv must be [F, 3, 2]"),
             (int(self.template.faces.max()) < V, "template faces index past the vertices"),
             (int(self.vertex_nodes.max()) < self.num_nodes, "vertex_nodes index past the nodes"),
+            (self.template_body_vertex.shape == (V,), "template_body_vertex must be [V]"),
             (self.meta.get("dof_names") in (None, list(S.DOF_NAMES)), "DoF table differs from this egoavatar"),
         ]
         for ok, msg in checks:

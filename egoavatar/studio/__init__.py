@@ -1,0 +1,1 @@
+"""The virtual studio: motion capture import, retargeting to the character, and the clip library."""
