@@ -36,7 +36,7 @@ def build(
     subject: SubjectOpt = "s1",
     out: Annotated[Path | None, typer.Option(help="Bundle directory (default assets/avatars/SUBJECT).")] = None,
 ) -> None:
-    """Build the character from the anny body model (needs the [studio] extra) into a bundle."""
+    """Build the character from the anny body model (needs the 'studio' extra) into a bundle."""
     from egoavatar.character.build import build_character
 
     subj = get_subject(subject)

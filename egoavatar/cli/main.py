@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from egoavatar.cli import character
+from egoavatar.cli import character, studio
 
 app = typer.Typer(
     name="egoavatar",
@@ -13,6 +13,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(character.app, name="character")
+app.add_typer(studio.app, name="studio")
 
 
 @app.callback()

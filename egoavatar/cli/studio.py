@@ -1,0 +1,114 @@
+"""`egoavatar studio ...`: the virtual capture studio."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from egoavatar.cli.common import console, handle_errors
+from egoavatar.paths import assets_dir
+
+app = typer.Typer(help="The virtual capture studio: motion, clothing, cameras, ray-cast datasets.", no_args_is_help=True)
+
+
+def _bar() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+
+
+@app.command()
+@handle_errors
+def capture(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory to write.")],
+    subject: Annotated[str, typer.Option(help="s1, s2 or s3.")] = "s1",
+    sequence: Annotated[str, typer.Option(help="train_nohmd, train_hmd, test_hmd or generic.")] = "test_hmd",
+    motion: Annotated[list[str] | None, typer.Option(help="Clip name (e.g. 02_01) or BVH path; repeatable. Default: the sequence's clips.")] = None,
+    frames: Annotated[int | None, typer.Option(help="Only the first N frames at 25 fps.")] = None,
+    views: Annotated[str, typer.Option(help="Studio views besides ego: 0, N (training views), holdout, train, all, or names.")] = "holdout",
+    size: Annotated[int, typer.Option(help="Studio view resolution (square, up to 4096).")] = 512,
+    ego_scale: Annotated[float, typer.Option(help="Ego image scale of the native 1280×1024.")] = 0.25,
+    outdoor: Annotated[bool, typer.Option(help="Outdoor lighting and background (robustness test).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the stochastic cloth movement.")] = 0,
+    workers: Annotated[int, typer.Option(help="Rendering processes.")] = 2,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing dataset directory.")] = False,
+) -> None:
+    """Render a studio dataset (ego fisheye video + dome views + ground truth)."""
+    from egoavatar.errors import InvalidInputError
+    from egoavatar.studio.capture import CaptureConfig
+    from egoavatar.studio.capture import capture as run_capture
+
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise InvalidInputError(f"{out} exists and is not empty; pass --force to overwrite")
+        shutil.rmtree(out)
+    command = "egoavatar studio capture " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
+    cfg = CaptureConfig(subject=subject, sequence=sequence, motion=list(motion or []), frames=frames, views=views,
+                        size=size, ego_scale=ego_scale, outdoor=outdoor, seed=seed, workers=max(1, workers),
+                        command=command)
+    import time
+
+    with _bar() as bar:
+        task = bar.add_task(f"rendering {subject}/{sequence}", total=None, rate="")
+        t0 = [time.perf_counter()]
+
+        def progress(done: int, total: int) -> None:
+            rate = done / max(time.perf_counter() - t0[0], 1e-9)
+            bar.update(task, completed=done, total=total, rate=f"{rate:.1f} frames/s")
+
+        meta = run_capture(cfg, out, progress)
+    console.print(f"wrote {meta['frames']} frames × {len(meta['views']) + 1} cameras to {out} "
+                  f"in {meta['seconds']['total']:.1f} s (cloth − LBS on loose regions: mean "
+                  f"{meta['cloth_minus_lbs_cm']['loose_mean']:.2f} cm, max {meta['cloth_minus_lbs_cm']['loose_max']:.2f} cm)")
+
+
+@app.command("import-mocap")
+@handle_errors
+def import_mocap(
+    sources: Annotated[list[Path], typer.Argument(help="BVH files or folders (e.g. ../shared/mocap/cmu_mb).")],
+    out: Annotated[Path, typer.Option(help="Where the compact clips go.")] = assets_dir() / "mocap",
+) -> None:
+    """Copy BVH clips into the project as compact .npz files (with the CMU acknowledgment)."""
+    from egoavatar.studio.mocap import import_clips
+
+    written = import_clips([str(s) for s in sources], out)
+    console.print(f"wrote {len(written)} clips to {out}")
+
+
+@app.command()
+@handle_errors
+def textures() -> None:
+    """Rebuild assets/studio/skin_detail.png from anny's MakeHuman skin maps (needs the 'studio' extra)."""
+    from egoavatar.studio.appearance import make_skin_detail
+
+    console.print(f"wrote {make_skin_detail()}")
+
+
+@app.command()
+@handle_errors
+def sample(
+    out: Annotated[Path, typer.Option(help="Where the sample goes.")] = assets_dir() / "samples" / "s1_test_hmd",
+    seconds: Annotated[float, typer.Option(help="Length of the clip.")] = 12.0,
+) -> None:
+    """The committed demo sample: S1's test_hmd egocentric video (+ head_pose.csv), ego camera only."""
+    import tempfile
+
+    from egoavatar.studio.capture import FPS, CaptureConfig
+    from egoavatar.studio.capture import capture as run_capture
+
+    frames = int(round(seconds * FPS))
+    cfg = CaptureConfig(subject="s1", sequence="test_hmd", frames=frames, views="0", command="egoavatar studio sample")
+    with tempfile.TemporaryDirectory() as tmp, _bar() as bar:
+        task = bar.add_task("rendering the sample", total=frames, rate="")
+        meta = run_capture(cfg, Path(tmp) / "ds", lambda d, t: bar.update(task, completed=d, total=t))
+        out.mkdir(parents=True, exist_ok=True)
+        for name in ("ego.mp4", "head_pose.csv", "cameras.json"):
+            shutil.copy(Path(tmp) / "ds" / name, out / name)
+        (out / "sample.json").write_text(json.dumps({k: meta[k] for k in ("subject", "sequence", "frames", "fps", "clips")}, indent=1))
+    console.print(f"wrote {out}")
