@@ -1,0 +1,456 @@
+"""IKSolver (paper §4.2): 54-DoF θ from noisy, incomplete world-space joints.
+
+Per frame τ, minimise  E_Data + E_Temporal + E_DoFLimit + E_Reg  with the norms as the paper
+writes them (not squared):
+  E_Data     = w_d Σ_j c_j ‖J_j(θ) − Ĵ_j‖₂          (c_j: detection confidence, 0 = missing)
+  E_Temporal = w_t Σ_j ‖J_j(θ) − J_j(θ^{τ−1})‖₂
+  E_DoFLimit = w_l Σ_d |max(θ_d − θmax_d, θmin_d − θ_d, 0)|
+  E_Reg      = w_r Σ_d |θ_d − θ̄_d|                  (θ̄: mean pose of the training motions; the six
+                                                     global DoFs are not regularised)
+Solver: Levenberg–Marquardt on iteratively reweighted least squares (a norm ‖r‖ is r²/‖r‖ with the
+weight frozen per iteration), analytic Jacobians of the keypoints (revolute DoFs: ω × (p − c); the
+root's rotation vector through the SO(3) left Jacobian), numpy float64, batched over frames.
+Coarse-to-fine: first the global rotation and translation, then all 54 DoFs.
+Streaming (``IKSession``, warm-started from the previous frame) and batch (``solve_batch``, all
+frames at once, the temporal term coupling each frame to its neighbour's current estimate) share
+``lm_solve``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numba
+import numpy as np
+
+from egoavatar.character import skeleton as S
+from egoavatar.character.model import Character
+from egoavatar.errors import InvalidInputError
+
+FLAG_OK = 0
+FLAG_HELD = 1  # too few valid joints: previous pose held (or extrapolated)
+FLAG_JUMP = 2  # the detections jumped implausibly far: treated as outliers, previous pose held
+FLAG_RELOCALISED = 4  # a jump persisted: accepted, temporal term reset
+FLAG_NAMES = {FLAG_HELD: "held", FLAG_JUMP: "jump_rejected", FLAG_RELOCALISED: "relocalised"}
+
+
+@dataclass
+class IKConfig:
+    w_data: float = 1.0
+    w_temporal: float = 0.25
+    w_limit: float = 20.0
+    w_reg: float = 0.01
+    coarse_iterations: int = 3
+    fine_iterations: int = 6
+    cold_iterations: int = 30  # first frame of a session / batch initialisation (no warm start)
+    damping: float = 1e-3
+    irls_eps: float = 5e-3  # metres / radians: below this a norm is treated as quadratic
+    min_valid_joints: int = 4
+    jump_threshold_m: float = 0.5  # median joint displacement in one frame that counts as a jump
+    jump_patience: int = 5  # consecutive jump frames after which the new position is accepted
+    extrapolate: bool = False  # when holding, continue the last velocity (damped) instead of freezing
+
+    @classmethod
+    def from_dict(cls, d: dict) -> IKConfig:
+        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(**known)
+
+
+# ----------------------------------------------------------------------------- kinematics (numpy)
+@dataclass
+class _Rig:
+    parents: np.ndarray  # [J]
+    centers: np.ndarray  # [J, 3]
+    axes: np.ndarray  # [J, 3, 3] world axis (rest) of each DoF slot
+    slots: np.ndarray  # [J, 3] θ index or -1
+    kp_rest: np.ndarray  # [K, 3]
+    kp_joint: np.ndarray  # [K]
+    dof_affects: np.ndarray  # [54, K] bool: DoF d moves keypoint k
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def from_character(cls, char: Character) -> _Rig:
+        frames = char.joint_frames.double().numpy()
+        slots = S.joint_dof_slots()
+        ax = S.joint_dof_axes()
+        J = S.NUM_JOINTS
+        axes = np.stack([frames[j][:, ax[j]].T for j in range(J)])  # [J, 3 slots, 3]
+        parents = char.joint_parents.numpy()
+        anc = np.zeros((J, J), dtype=bool)
+        for j in range(J):
+            a = j
+            while a >= 0:
+                anc[a, j] = True
+                a = parents[a]
+        dof_joint = np.zeros(S.NUM_DOF, dtype=np.int64)
+        for j in range(J):
+            for s in range(3):
+                if slots[j, s] >= 0:
+                    dof_joint[slots[j, s]] = j
+        kp_joint = char.keypoint_joint.numpy().astype(np.int64)
+        affects = anc[dof_joint][:, kp_joint]
+        affects[:6] = True
+        return cls(parents.astype(np.int64), char.joint_centers.double().numpy().copy(), np.ascontiguousarray(axes),
+                   slots.astype(np.int64), char.keypoint_rest.double().numpy().copy(), kp_joint,
+                   np.ascontiguousarray(affects), char.theta_min.double().numpy(), char.theta_max.double().numpy())
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+@numba.njit(cache=True, fastmath=False)
+def _rot(a0, a1, a2, angle, out):
+    """Rodrigues: unit axis (a0, a1, a2), angle -> out [3, 3]."""
+    s, c = math.sin(angle), math.cos(angle)
+    t = 1.0 - c
+    out[0, 0] = c + t * a0 * a0
+    out[0, 1] = t * a0 * a1 - s * a2
+    out[0, 2] = t * a0 * a2 + s * a1
+    out[1, 0] = t * a0 * a1 + s * a2
+    out[1, 1] = c + t * a1 * a1
+    out[1, 2] = t * a1 * a2 - s * a0
+    out[2, 0] = t * a0 * a2 - s * a1
+    out[2, 1] = t * a1 * a2 + s * a0
+    out[2, 2] = c + t * a2 * a2
+
+
+@numba.njit(cache=True)
+def _fk_jac(theta, parents, centers, axes, slots, kp_rest, kp_joint, dof_affects, need_jac):
+    B = theta.shape[0]
+    J = parents.shape[0]
+    K = kp_rest.shape[0]
+    D = theta.shape[1]
+    kp = np.zeros((B, K, 3))
+    jac = np.zeros((B, K, 3, D))
+    Rw = np.zeros((J, 3, 3))
+    tw = np.zeros((J, 3))
+    dax = np.zeros((D, 3))
+    dcen = np.zeros((D, 3))
+    Rs = np.zeros((3, 3))
+    Rl = np.zeros((3, 3))
+    tmp = np.zeros((3, 3))
+    for b in range(B):
+        # root: rotation vector about the root centre, then translation
+        r0, r1, r2 = theta[b, 3], theta[b, 4], theta[b, 5]
+        th = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        if th < 1e-12:
+            _rot(1.0, 0.0, 0.0, 0.0, Rs)
+        else:
+            _rot(r0 / th, r1 / th, r2 / th, th, Rs)
+        Rw[0] = Rs
+        for i in range(3):
+            tw[0, i] = centers[0, i] + theta[b, i]
+            for k in range(3):
+                tw[0, i] -= Rs[i, k] * centers[0, k]
+        for j in range(1, J):
+            p = parents[j]
+            # posed centre of joint j and the chain of its slot rotations
+            pc = np.zeros(3)
+            for i in range(3):
+                pc[i] = tw[p, i]
+                for k in range(3):
+                    pc[i] += Rw[p, i, k] * centers[j, k]
+            for i in range(3):
+                for k in range(3):
+                    Rl[i, k] = Rw[p, i, k]
+            for s in range(3):
+                d = slots[j, s]
+                if d < 0:
+                    continue
+                a0, a1, a2 = axes[j, s, 0], axes[j, s, 1], axes[j, s, 2]
+                for i in range(3):
+                    dax[d, i] = Rl[i, 0] * a0 + Rl[i, 1] * a1 + Rl[i, 2] * a2
+                    dcen[d, i] = pc[i]
+                _rot(a0, a1, a2, theta[b, d], Rs)
+                for i in range(3):
+                    for k in range(3):
+                        acc = 0.0
+                        for m in range(3):
+                            acc += Rl[i, m] * Rs[m, k]
+                        tmp[i, k] = acc
+                for i in range(3):
+                    for k in range(3):
+                        Rl[i, k] = tmp[i, k]
+            Rw[j] = Rl
+            for i in range(3):
+                tw[j, i] = pc[i]
+                for k in range(3):
+                    tw[j, i] -= Rl[i, k] * centers[j, k]
+        croot = np.zeros(3)
+        for i in range(3):
+            croot[i] = centers[0, i] + theta[b, i]
+        # left Jacobian of SO(3) at the root rotation vector
+        Jl = np.eye(3)
+        if th > 1e-8:
+            a = (1.0 - math.cos(th)) / (th * th)
+            c = (th - math.sin(th)) / (th * th * th)
+        else:
+            a, c = 0.5, 1.0 / 6.0
+        Kx = np.array([[0.0, -r2, r1], [r2, 0.0, -r0], [-r1, r0, 0.0]])
+        Jl = Jl + a * Kx + c * (Kx @ Kx)
+        for q in range(K):
+            j = kp_joint[q]
+            for i in range(3):
+                v = tw[j, i]
+                for k in range(3):
+                    v += Rw[j, i, k] * kp_rest[q, k]
+                kp[b, q, i] = v
+            if not need_jac:
+                continue
+            for i in range(3):
+                jac[b, q, i, i] = 1.0
+            ax_, ay_, az_ = kp[b, q, 0] - croot[0], kp[b, q, 1] - croot[1], kp[b, q, 2] - croot[2]
+            for col in range(3):
+                w0, w1, w2 = Jl[0, col], Jl[1, col], Jl[2, col]
+                jac[b, q, 0, 3 + col] = w1 * az_ - w2 * ay_
+                jac[b, q, 1, 3 + col] = w2 * ax_ - w0 * az_
+                jac[b, q, 2, 3 + col] = w0 * ay_ - w1 * ax_
+            for d in range(6, D):
+                if not dof_affects[d, q]:
+                    continue
+                rx = kp[b, q, 0] - dcen[d, 0]
+                ry = kp[b, q, 1] - dcen[d, 1]
+                rz = kp[b, q, 2] - dcen[d, 2]
+                jac[b, q, 0, d] = dax[d, 1] * rz - dax[d, 2] * ry
+                jac[b, q, 1, d] = dax[d, 2] * rx - dax[d, 0] * rz
+                jac[b, q, 2, d] = dax[d, 0] * ry - dax[d, 1] * rx
+    return kp, jac
+
+
+def keypoints_and_jacobian(rig: _Rig, theta: np.ndarray, need_jacobian: bool = True):
+    """θ [B, 54] -> (keypoints [B, K, 3], ∂keypoints/∂θ [B, K, 3, 54] or None)."""
+    kp, jac = _fk_jac(np.ascontiguousarray(theta, dtype=np.float64), rig.parents, rig.centers, rig.axes, rig.slots,
+                      rig.kp_rest, rig.kp_joint, rig.dof_affects, need_jacobian)
+    return kp, (jac if need_jacobian else None)
+
+
+# ----------------------------------------------------------------------------- the solver
+def _irls_weight(r_norm: np.ndarray, eps: float) -> np.ndarray:
+    return 1.0 / np.maximum(r_norm, eps)
+
+
+def energies(rig: _Rig, cfg: IKConfig, theta, targets, conf, prev_kp, mean_theta) -> dict[str, np.ndarray]:
+    """The four energies per frame [B] (for reporting and tests)."""
+    kp, _ = keypoints_and_jacobian(rig, theta, need_jacobian=False)
+    t = np.nan_to_num(targets)
+    e = {"data": cfg.w_data * (conf * np.linalg.norm(kp - t, axis=-1)).sum(-1)}
+    e["temporal"] = (cfg.w_temporal * np.linalg.norm(kp - prev_kp, axis=-1).sum(-1)) if prev_kp is not None else np.zeros(len(theta))
+    viol = np.maximum(np.maximum(theta - rig.hi, rig.lo - theta), 0)
+    e["limit"] = cfg.w_limit * np.abs(viol).sum(-1)
+    e["reg"] = cfg.w_reg * np.abs(theta - mean_theta)[:, 6:].sum(-1)
+    return e
+
+
+def _objective(rig, cfg, theta, t, conf, prev_kp, mean_theta, reg_mask) -> tuple[np.ndarray, np.ndarray]:
+    """The energy as written (non-squared norms) per frame [B], and the keypoints."""
+    kp, _ = keypoints_and_jacobian(rig, theta, need_jacobian=False)
+    e = cfg.w_data * (conf * np.linalg.norm(kp - t, axis=-1)).sum(-1)
+    if prev_kp is not None:
+        e = e + cfg.w_temporal * np.linalg.norm(kp - prev_kp, axis=-1).sum(-1)
+    viol = np.maximum(np.maximum(theta - rig.hi, rig.lo - theta), 0)
+    e = e + cfg.w_limit * viol.sum(-1) + cfg.w_reg * (np.abs(theta - mean_theta) * reg_mask).sum(-1)
+    return e, kp
+
+
+def lm_solve(
+    rig: _Rig,
+    cfg: IKConfig,
+    theta0: np.ndarray,  # [B, 54] warm start
+    targets: np.ndarray,  # [B, K, 3] world joints (NaN allowed where conf = 0)
+    conf: np.ndarray,  # [B, K] in [0, 1]
+    prev_kp: np.ndarray | None,  # [B, K, 3] keypoints of θ^{τ−1} (None: no temporal term)
+    mean_theta: np.ndarray,  # [54]
+    free: np.ndarray,  # [54] bool, DoFs being optimised
+    iterations: int,
+) -> np.ndarray:  # [B, 54]
+    """Levenberg–Marquardt on the IRLS form of the energy; a step is kept only if the energy drops."""
+    theta = theta0.copy()
+    t = np.nan_to_num(targets)
+    B = theta.shape[0]
+    idx = np.flatnonzero(free)
+    n = len(idx)
+    reg_mask = np.ones(S.NUM_DOF)
+    reg_mask[:6] = 0.0
+    lam = np.full(B, cfg.damping)
+    energy, _ = _objective(rig, cfg, theta, t, conf, prev_kp, mean_theta, reg_mask)
+    diag_idx = np.arange(n)
+    for _ in range(iterations):
+        kp, Jac = keypoints_and_jacobian(rig, theta)
+        Jf = Jac[..., idx]  # [B, K, 3, n]
+        r = kp - t
+        wd = cfg.w_data * conf * _irls_weight(np.linalg.norm(r, axis=-1), cfg.irls_eps)  # [B, K]
+        H = np.einsum("bk,bkin,bkim->bnm", wd, Jf, Jf)
+        g = np.einsum("bk,bkin,bki->bn", wd, Jf, r)
+        if prev_kp is not None:
+            rt = kp - prev_kp
+            wt = cfg.w_temporal * _irls_weight(np.linalg.norm(rt, axis=-1), cfg.irls_eps)
+            H += np.einsum("bk,bkin,bkim->bnm", wt, Jf, Jf)
+            g += np.einsum("bk,bkin,bki->bn", wt, Jf, rt)
+        th = theta[:, idx]
+        viol = np.maximum(th - rig.hi[idx], 0) - np.maximum(rig.lo[idx] - th, 0)
+        wl = cfg.w_limit * _irls_weight(np.abs(viol), cfg.irls_eps) * (viol != 0)
+        # the limit hinge is zero inside the range: a small curvature there lets LM see the wall coming
+        wl = wl + cfg.w_limit * 1e-3
+        rr = (th - mean_theta[idx]) * reg_mask[idx]
+        wr = cfg.w_reg * _irls_weight(np.abs(rr), cfg.irls_eps) * reg_mask[idx]
+        H[:, diag_idx, diag_idx] += wl + wr
+        g += wl * viol + wr * rr
+        Hd = H.copy()
+        Hd[:, diag_idx, diag_idx] += lam[:, None] * (1.0 + np.diagonal(H, axis1=1, axis2=2))
+        step = -np.linalg.solve(Hd, g[..., None])[..., 0]
+        cand = theta.copy()
+        cand[:, idx] = th + step
+        e_new, _ = _objective(rig, cfg, cand, t, conf, prev_kp, mean_theta, reg_mask)
+        better = e_new <= energy
+        theta[better] = cand[better]
+        energy = np.where(better, e_new, energy)
+        lam = np.clip(np.where(better, lam / 3.0, lam * 5.0), 1e-7, 1e4)
+    return theta
+
+
+@dataclass
+class IKResult:
+    theta: np.ndarray  # [B, 54]
+    keypoints: np.ndarray  # [B, 25, 3]
+    flags: np.ndarray  # [B] bit flags FLAG_*
+    data_error_m: np.ndarray  # [B] mean distance of valid joints to the fit (NaN when none)
+
+
+def _sanitise(joints: np.ndarray, conf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    joints = np.asarray(joints, dtype=np.float64)
+    if joints.ndim != 3 or joints.shape[1:] != (S.NUM_KEYPOINTS, 3):
+        raise InvalidInputError(f"joints must be [T, 25, 3], got {tuple(joints.shape)}")
+    c = np.ones(joints.shape[:2]) if conf is None else np.asarray(conf, dtype=np.float64)
+    if c.shape != joints.shape[:2]:
+        raise InvalidInputError(f"confidences must be [T, 25], got {tuple(c.shape)}")
+    finite = np.isfinite(joints).all(-1) & np.isfinite(c)
+    c = np.where(finite, np.clip(c, 0.0, 1.0), 0.0)
+    return np.where(finite[..., None], joints, np.nan), c
+
+
+class IKSolver:
+    """The solver for one avatar: its rig, mean pose and configuration (stateless)."""
+
+    def __init__(self, char: Character, mean_theta: np.ndarray | None = None, config: IKConfig | None = None):
+        self.rig = _Rig.from_character(char)
+        self.config = config or IKConfig()
+        mt = np.zeros(S.NUM_DOF) if mean_theta is None else np.asarray(mean_theta, dtype=np.float64)
+        if mt.shape != (S.NUM_DOF,) or not np.isfinite(mt).all():
+            raise InvalidInputError("mean pose must be 54 finite values")
+        self.mean_theta = mt
+
+    def keypoints(self, theta: np.ndarray) -> np.ndarray:
+        return keypoints_and_jacobian(self.rig, np.atleast_2d(theta), need_jacobian=False)[0]
+
+    def _solve(self, theta0, targets, conf, prev_kp, cold: bool = False) -> np.ndarray:
+        """Coarse (global rotation and translation) then fine (all 54 DoFs)."""
+        cfg = self.config
+        coarse = np.zeros(S.NUM_DOF, dtype=bool)
+        coarse[:6] = True
+        k = 3 if cold else 1
+        theta = lm_solve(self.rig, cfg, theta0, targets, conf, prev_kp, self.mean_theta, coarse, k * cfg.coarse_iterations)
+        return lm_solve(self.rig, cfg, theta, targets, conf, prev_kp, self.mean_theta, np.ones(S.NUM_DOF, bool),
+                        cfg.cold_iterations if cold else cfg.fine_iterations)
+
+    def session(self) -> IKSession:
+        return IKSession(self)
+
+    def solve_batch(self, joints: np.ndarray, conf: np.ndarray | None = None, sweeps: int = 3) -> IKResult:
+        """A whole clip at once [T, 25, 3]: frames solved in parallel, temporal coupling by sweeps."""
+        targets, c = _sanitise(joints, conf)
+        T = len(targets)
+        cfg = self.config
+        valid = (c > 0).sum(1) >= cfg.min_valid_joints
+        flags = np.where(valid, FLAG_OK, FLAG_HELD)
+        # initial guess: root translation at the valid joints' centroid, mean pose elsewhere
+        theta = np.tile(self.mean_theta, (T, 1))
+        theta[:, :6] = 0.0
+        rest_kp = self.keypoints(np.zeros((1, S.NUM_DOF)))[0]
+        w = c / np.maximum(c.sum(1, keepdims=True), 1e-9)
+        centroid = (np.nan_to_num(targets) * w[..., None]).sum(1)
+        rest_centroid = (rest_kp[None] * w[..., None]).sum(1)
+        theta[:, :3] = np.where(valid[:, None], centroid - rest_centroid, 0.0)
+        theta = self._solve(theta, targets, c, None, cold=True)
+        for _ in range(sweeps):
+            kp = self.keypoints(theta)
+            prev = np.concatenate([kp[:1], kp[:-1]])
+            theta = lm_solve(self.rig, cfg, theta, targets, c, prev, self.mean_theta, np.ones(S.NUM_DOF, bool),
+                             cfg.fine_iterations)
+        # frames without enough joints: hold the last good pose (or the next one at the start)
+        good = np.flatnonzero(valid)
+        if len(good) == 0:
+            theta[:] = 0.0
+        else:
+            for i in np.flatnonzero(~valid):
+                prev = good[good < i]
+                theta[i] = theta[prev[-1] if len(prev) else good[good > i][0]]
+        kp = self.keypoints(theta)
+        err = np.where(c > 0, np.linalg.norm(kp - np.nan_to_num(targets), axis=-1), np.nan)
+        with np.errstate(invalid="ignore"):
+            data_err = np.array([np.nan if not v or not np.isfinite(e).any() else np.nanmean(e) for v, e in zip(valid, err, strict=True)])
+        return IKResult(theta, kp, flags, data_err)
+
+
+@dataclass
+class IKSession:
+    """Streaming IK for one session: one frame at a time, warm-started from the last frame."""
+
+    solver: IKSolver
+    theta: np.ndarray | None = None
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
+    keypoints: np.ndarray | None = None
+    jump_count: int = 0
+
+    def step(self, joints: np.ndarray, conf: np.ndarray | None = None) -> IKResult:
+        """joints [25, 3] world, conf [25] -> IKResult with B = 1."""
+        targets, c = _sanitise(np.asarray(joints)[None], None if conf is None else np.asarray(conf)[None])
+        cfg = self.solver.config
+        valid = (c[0] > 0).sum() >= cfg.min_valid_joints
+        flags = FLAG_OK
+        if self.theta is None:
+            if not valid:
+                th = np.zeros((1, S.NUM_DOF))
+                return self._finish(th, FLAG_HELD, targets, c, update=False)
+            return self._finish(self.solver.solve_batch(targets, c, sweeps=0).theta, FLAG_OK, targets, c)
+        if valid:
+            disp = np.linalg.norm(targets[0] - self.keypoints, axis=-1)[c[0] > 0]
+            if np.median(disp) > cfg.jump_threshold_m:
+                self.jump_count += 1
+                if self.jump_count < cfg.jump_patience:
+                    return self._hold(FLAG_JUMP, targets, c)
+                flags |= FLAG_RELOCALISED
+                start = self.solver.solve_batch(targets, c, sweeps=0).theta
+                self.jump_count = 0
+                return self._finish(start, flags, targets, c)
+            self.jump_count = 0
+        if not valid:
+            return self._hold(FLAG_HELD, targets, c)
+        theta0 = self.theta[None] + (self.velocity[None] if cfg.extrapolate else 0.0)
+        th = self.solver._solve(theta0, targets, c, self.keypoints[None])
+        return self._finish(th, flags, targets, c)
+
+    def _hold(self, flag: int, targets, c) -> IKResult:
+        th = self.theta[None].copy()
+        if self.solver.config.extrapolate:
+            th = th + self.velocity[None]
+            self.velocity = self.velocity * 0.5
+        return self._finish(th, flag, targets, c, update=self.solver.config.extrapolate)
+
+    def _finish(self, theta: np.ndarray, flag: int, targets, c, update: bool = True) -> IKResult:
+        kp = self.solver.keypoints(theta)
+        if update:
+            if self.theta is not None:
+                self.velocity = theta[0] - self.theta
+            self.theta, self.keypoints = theta[0].copy(), kp[0].copy()
+        err = np.linalg.norm(kp[0] - np.nan_to_num(targets[0]), axis=-1)
+        data_err = np.array([err[c[0] > 0].mean() if (c[0] > 0).any() else np.nan])
+        return IKResult(theta, kp, np.array([flag]), data_err)
+
+
+def config_dict(cfg: IKConfig) -> dict:
+    return asdict(cfg)
