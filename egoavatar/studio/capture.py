@@ -194,6 +194,7 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
     if not 0.05 <= cfg.ego_scale <= 1.0:
         raise InvalidInputError("--ego-scale must be in [0.05, 1]")
     t0 = time.perf_counter()
+    views = select_views(cfg.views, cfg.size)
     char = AvatarBundle.open(cfg.subject).character()
     from egoavatar.studio.mocap import sequence_clips
 
@@ -202,7 +203,8 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
     if cfg.frames is not None:
         if cfg.frames < 1:
             raise InvalidInputError("--frames must be ≥ 1")
-        theta = theta[: cfg.frames]
+        theta = theta[: cfg.frames].copy()
+        theta[:, [0, 2]] -= theta[:, [0, 2]].mean(0, keepdims=True)  # the excerpt stays in the dome's centre
     T = len(theta)
     hmd = cfg.sequence.endswith("_hmd")
     warm = warmup_motion(char, theta[0])
@@ -227,7 +229,6 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
     vis = np.stack([_keypoint_visibility(char, body[i], T_head_all[i], egos[i], joints[i], kp2d[i], hmd)
                     for i in range(T)])
 
-    views = select_views(cfg.views, cfg.size)
     out.mkdir(parents=True, exist_ok=True)
     for cam in [*views, ego0]:
         for sub in ("images", "masks", "labels"):
