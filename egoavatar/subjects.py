@@ -56,6 +56,15 @@ SUBJECTS: dict[str, Subject] = {
 }
 
 
+def random_subject(rng, name: str) -> tuple[Subject, str]:
+    """A random phenotype wearing one of the three subjects' clothing layouts -> (subject, style of)."""
+    style = str(rng.choice(list(SUBJECTS)))
+    pheno = {"gender": float(rng.uniform(0, 1)), "age": float(rng.uniform(0.6, 0.95)), "muscle": float(rng.uniform(0.2, 0.8)),
+             "weight": float(rng.uniform(0.2, 0.8)), "height": float(rng.uniform(0.15, 0.7)),
+             "proportions": float(rng.uniform(0.2, 0.8))}
+    return Subject(name, f"random phenotype dressed like {style}", pheno, SUBJECTS[style].clothing), style
+
+
 def get_subject(name: str) -> Subject:
     try:
         return SUBJECTS[name.lower()]

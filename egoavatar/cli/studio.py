@@ -68,6 +68,27 @@ def capture(
                   f"{meta['cloth_minus_lbs_cm']['loose_mean']:.2f} cm, max {meta['cloth_minus_lbs_cm']['loose_max']:.2f} cm)")
 
 
+@app.command()
+@handle_errors
+def generic(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory of per-person datasets.")],
+    people: Annotated[int, typer.Option(help="Random people (anny phenotypes).")] = 16,
+    frames: Annotated[int, typer.Option(help="Frames per person.")] = 300,
+    seed: Annotated[int, typer.Option()] = 0,
+    ego_scale: Annotated[float, typer.Option(help="Ego image scale of the native 1280×1024.")] = 0.25,
+    workers: Annotated[int, typer.Option(help="Rendering processes.")] = 2,
+) -> None:
+    """Ego-only datasets of random people for detector pretraining (resumable; needs the 'studio' extra)."""
+    from egoavatar.studio.generic import capture_generic
+
+    command = "egoavatar studio generic " + " ".join(shlex.quote(a) for a in sys.argv[3:])
+    with _bar() as bar:
+        task = bar.add_task("random people", total=people, rate="")
+        capture_generic(out, people, frames, seed, ego_scale, workers,
+                        lambda d, t: bar.update(task, completed=d, total=t), command)
+    console.print(f"wrote {people} people to {out}")
+
+
 @app.command("import-mocap")
 @handle_errors
 def import_mocap(
@@ -102,7 +123,7 @@ def sample(
     from egoavatar.studio.capture import FPS, CaptureConfig
     from egoavatar.studio.capture import capture as run_capture
 
-    frames = int(round(seconds * FPS))
+    frames = round(seconds * FPS)
     cfg = CaptureConfig(subject="s1", sequence="test_hmd", frames=frames, views="0", command="egoavatar studio sample")
     with tempfile.TemporaryDirectory() as tmp, _bar() as bar:
         task = bar.add_task("rendering the sample", total=frames, rate="")

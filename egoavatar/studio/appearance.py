@@ -23,10 +23,12 @@ SKIN_DETAIL = "studio/skin_detail.png"
 class Look:
     skin: tuple[float, float, float]
     hair: tuple[float, float, float]
-    upper: str  # pattern name
+    upper: str  # pattern name: checker_orange, white, blouse_stripes, checker, stripes, plain
     trousers: tuple[float, float, float]
     skirt: tuple[float, float, float] = (0.45, 0.08, 0.12)
     shoes: tuple[float, float, float] = (0.07, 0.07, 0.08)
+    colours: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.5, 0.5, 0.5), (0.9, 0.9, 0.9))
+    cell: float = 0.045  # pattern scale (m)
 
 
 LOOKS: dict[str, Look] = {
@@ -82,8 +84,18 @@ def _hash_noise(p: np.ndarray, scale: float, seed: int = 0) -> np.ndarray:
     return out
 
 
-def upper_albedo(pattern: str, rest: np.ndarray) -> np.ndarray:
+def upper_albedo(pattern: str, rest: np.ndarray, look: Look | None = None) -> np.ndarray:
     """Garment pattern at rest-pose positions [N, 3] -> RGB [N, 3]."""
+    if pattern in ("checker", "stripes", "plain") and look is not None:
+        a, b = np.array(look.colours[0]), np.array(look.colours[1])
+        if pattern == "plain":
+            return np.tile(a, (len(rest), 1)) * (0.9 + 0.1 * _hash_noise(rest, 0.02))[:, None]
+        if pattern == "stripes":
+            t = (np.sin(2 * np.pi * rest[:, 1] / look.cell) > 0.3)[:, None]
+            return np.where(t, a, b)
+        c = look.cell
+        parity = (np.floor(rest[:, 0] / c) + np.floor(rest[:, 1] / c) + np.floor(rest[:, 2] / c)).astype(int) % 2
+        return np.where(parity[:, None] == 1, a, b)
     if pattern == "checker_orange":
         c = 0.045
         parity = (np.floor(rest[:, 0] / c) + np.floor(rest[:, 1] / c) + np.floor(rest[:, 2] / c)).astype(int) % 2
@@ -103,12 +115,12 @@ def upper_albedo(pattern: str, rest: np.ndarray) -> np.ndarray:
 class Appearance:
     """Albedo lookup for one subject's scene."""
 
-    subject: str
+    look: Look
     hair_vertices: np.ndarray  # [Vb] bool, scalp vertices painted as hair
     skin_detail: np.ndarray | None = field(default=None, repr=False)  # [H, W, 3] float in [0, 1]
 
     @classmethod
-    def for_character(cls, char) -> Appearance:
+    def for_character(cls, char, look: Look | None = None) -> Appearance:
         from egoavatar.character import skeleton as S
 
         rest = char.body.vertices.numpy()
@@ -118,11 +130,11 @@ class Appearance:
         front = rest[head, 2].max()
         hair = head & ((rest[:, 1] > top - 0.045) | ((rest[:, 1] > eye[1] + 0.035) & (rest[:, 2] < front - 0.075))
                        | ((rest[:, 1] > eye[1] - 0.06) & (rest[:, 2] < eye[2] - 0.13)))
-        return cls(char.subject, hair, load_skin_detail())
+        return cls(look or LOOKS[char.subject], hair, load_skin_detail())
 
     def albedo(self, material: np.ndarray, rest: np.ndarray, uv: np.ndarray, vertex_hair: np.ndarray) -> np.ndarray:
         """Per-hit material id [N], rest position [N, 3], UV [N, 2], hair weight [N] -> RGB [N, 3]."""
-        look = LOOKS[self.subject]
+        look = self.look
         out = np.zeros((len(material), 3))
         skin = material == _G["skin"]
         if skin.any():
@@ -141,12 +153,34 @@ class Appearance:
             out[skin] = col * (1 - hair) + np.array(look.hair) * (0.8 + 0.4 * _hash_noise(rest[skin], 0.004))[:, None] * hair
         m = material == _G["upper"]
         if m.any():
-            out[m] = upper_albedo(look.upper, rest[m])
+            out[m] = upper_albedo(look.upper, rest[m], look)
         for g, colour, grain in (("trousers", look.trousers, 0.006), ("skirt", look.skirt, 0.02), ("shoes", look.shoes, 0.01)):
             m = material == _G[g]
             if m.any():
                 out[m] = np.array(colour) * (0.85 + 0.3 * _hash_noise(rest[m], grain))[:, None]
         return out
+
+
+def random_look(rng: np.random.Generator) -> Look:
+    """A random person's look for the generic (detector pretraining) studio."""
+    tone = np.array([0.9, 0.72, 0.6]) * rng.uniform(0.45, 1.05)
+    col = lambda: tuple(float(x) for x in rng.uniform(0.05, 0.95, 3))  # noqa: E731
+    return Look(skin=tuple(float(x) for x in np.clip(tone, 0, 1)), hair=tuple(float(x) for x in rng.uniform(0.02, 0.5, 3) * [1, 0.8, 0.6]),
+                upper=str(rng.choice(["checker", "stripes", "plain"])), trousers=col(), skirt=col(), shoes=col(),
+                colours=(col(), col()), cell=float(rng.uniform(0.02, 0.08)))
+
+
+def random_lighting(rng: np.random.Generator) -> Lighting:
+    """Random studio-like or outdoor-like lighting, for the generic studio."""
+    d = rng.normal(size=3)
+    d[1] = abs(d[1]) + 0.3
+    warm = rng.uniform(0.7, 1.2, 3)
+    base = OUTDOOR if rng.random() < 0.35 else STUDIO
+    return Lighting(
+        lights=(Light(tuple(float(x) for x in d / np.linalg.norm(d)), tuple(float(x) for x in warm * rng.uniform(0.6, 1.1)), True),
+                Light(tuple(float(x) for x in rng.normal(size=3)), tuple(float(x) for x in rng.uniform(0.1, 0.35, 3)))),
+        ambient=tuple(float(x) for x in rng.uniform(0.08, 0.22, 3)), sky=tuple(float(x) for x in rng.uniform(0.05, 0.3, 3)),
+        background=base.background, floor=str(rng.choice(["studio", "grass"])), name="random")
 
 
 def floor_albedo(kind: str, p: np.ndarray) -> np.ndarray:

@@ -56,6 +56,7 @@ class CaptureConfig:
     seed: int = 0
     workers: int = 2
     jpeg_quality: int = 92
+    hmd: bool | None = None  # headset on (default: the sequence's *_hmd suffix)
     command: str = ""
 
 
@@ -144,7 +145,7 @@ def _render_frame(i: int) -> dict:
     hmd = _W["hmd"]
     body = _W["body"][i]
     T_head = _W["T_head"][i] if hmd else None
-    lighting = OUTDOOR if _W["outdoor"] else STUDIO
+    lighting = _W["lighting"]
     stats = {}
     # studio views: body (+ headset) only, against the backdrop; the ego view also sees the room
     for cams, room in ((_W["views"], None), ([_W["ego"][i]], _W["room"])):
@@ -186,7 +187,9 @@ def _keypoint_visibility(char, body: np.ndarray, T_head, ego: Camera, joints: np
 
 
 # ----------------------------------------------------------------------------- the capture
-def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> dict:
+def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, char: Character | None = None,
+            look=None, lighting=None, style: str | None = None) -> dict:
+    """Write one dataset. ``char``/``look``/``lighting``/``style`` override the subject's (generic studio)."""
     if cfg.sequence not in SEQUENCES:
         raise InvalidInputError(f"unknown sequence {cfg.sequence!r}; known: {', '.join(SEQUENCES)}")
     if cfg.size < 16 or cfg.size > 4096:
@@ -195,7 +198,7 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
         raise InvalidInputError("--ego-scale must be in [0.05, 1]")
     t0 = time.perf_counter()
     views = select_views(cfg.views, cfg.size)
-    char = AvatarBundle.open(cfg.subject).character()
+    char = char or AvatarBundle.open(cfg.subject).character()
     from egoavatar.studio.mocap import sequence_clips
 
     clips = cfg.motion or sequence_clips(cfg.sequence)
@@ -206,9 +209,9 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
         theta = theta[: cfg.frames].copy()
         theta[:, [0, 2]] -= theta[:, [0, 2]].mean(0, keepdims=True)  # the excerpt stays in the dome's centre
     T = len(theta)
-    hmd = cfg.sequence.endswith("_hmd")
+    hmd = cfg.sequence.endswith("_hmd") if cfg.hmd is None else cfg.hmd
     warm = warmup_motion(char, theta[0])
-    sim = ClothSimulator(char, cfg.subject, fps=FPS, seed=cfg.seed)
+    sim = ClothSimulator(char, style or cfg.subject, fps=FPS, seed=cfg.seed)
     for th in warm:
         sim.step(th)
     body = np.empty((T, char.body.vertices.shape[0], 3), dtype=np.float32)
@@ -235,7 +238,8 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
             (out / sub / cam.name).mkdir(parents=True, exist_ok=True)
     (out / "depth" / "ego").mkdir(parents=True, exist_ok=True)
     state = dict(char=char, out=out, hmd=hmd, body=body, T_head=T_head_all, views=views, ego=egos,
-                 room=room_mesh(outdoor=cfg.outdoor), outdoor=cfg.outdoor, appearance=Appearance.for_character(char),
+                 room=room_mesh(outdoor=cfg.outdoor), lighting=lighting or (OUTDOOR if cfg.outdoor else STUDIO),
+                 appearance=Appearance.for_character(char, look),
                  jpeg_quality=cfg.jpeg_quality)
     ego_frames = [None] * T
     t_render = time.perf_counter()
@@ -275,7 +279,8 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None) -> 
     meta = {
         "format": DATASET_FORMAT, "version": DATASET_VERSION, "subject": cfg.subject, "sequence": cfg.sequence,
         "hmd": hmd, "frames": T, "fps": FPS, "clips": spans, "views": [c.name for c in views],
-        "lighting": "outdoor" if cfg.outdoor else "studio", "config": asdict(cfg),
+        "lighting": lighting.name if lighting else ("outdoor" if cfg.outdoor else "studio"), "config": asdict(cfg),
+        "phenotype": char.meta.get("phenotype"),
         "cloth_minus_lbs_cm": {"loose_mean": float(diff[:, loose].mean() * 100), "loose_max": float(diff[:, loose].max() * 100),
                                "all_mean": float(diff.mean() * 100)},
         "seconds": {"total": time.perf_counter() - t0, "render": render_s},
