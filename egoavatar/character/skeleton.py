@@ -62,8 +62,9 @@ def _arm(side: str, s: str) -> tuple[JointSpec, ...]:
             _d(f"{side}_forearm_y", "y", -90, 90, "forearm pronation/supination"),
         )),
         JointSpec(f"{side}_wrist", (f"wrist.{s}",), (
-            _d(f"{side}_wrist_x", "x", -75, 75, "wrist flexion/extension"),
-            _d(f"{side}_wrist_z", "z", -35, 35, "wrist radial/ulnar deviation"),
+            # the anny hand bone's x axis lies along the palm normal: x deviates, z flexes
+            _d(f"{side}_wrist_x", "x", -35, 35, "wrist radial/ulnar deviation"),
+            _d(f"{side}_wrist_z", "z", -75, 75, "wrist flexion/extension"),
         )),
     )
 
