@@ -29,7 +29,7 @@ def capture(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory to write.")],
     subject: Annotated[str, typer.Option(help="s1, s2 or s3.")] = "s1",
     sequence: Annotated[str, typer.Option(help="train_nohmd, train_hmd, test_hmd or generic.")] = "test_hmd",
-    motion: Annotated[list[str] | None, typer.Option(help="Clip name (e.g. 02_01) or BVH path; repeatable. Default: the sequence's clips.")] = None,
+    motion: Annotated[list[str] | None, typer.Option(help="Clip name (e.g. 02_01), BVH path, or a calibration pose (tpose, apose); repeatable. Default: the sequence's clips.")] = None,
     frames: Annotated[int | None, typer.Option(help="Only the first N frames at 25 fps.")] = None,
     views: Annotated[str, typer.Option(help="Studio views besides ego: 0, N (training views), holdout, train, all, or names.")] = "holdout",
     size: Annotated[int, typer.Option(help="Studio view resolution (square, up to 4096).")] = 512,

@@ -37,6 +37,7 @@ FPS = 25.0
 WARMUP_S = 1.0  # cloth simulated from rest into the first frame, not recorded
 CLIP_BLEND_S = 0.6  # transition between consecutive clips of a sequence
 OCCLUSION_MARGIN_M = 0.12  # a keypoint is visible if the first surface on its ray is this close to it
+CALIBRATION_POSES = ("tpose", "apose")
 DATASET_FORMAT = "egoavatar.studio-dataset"
 DATASET_VERSION = 1
 
@@ -81,7 +82,10 @@ def sequence_motion(char: Character, clips: list[str]) -> tuple[np.ndarray, list
 
     thetas, spans, t = [], [], 0
     for name in clips:
-        th = retarget(load_clip(name), char, fps=FPS).numpy().astype(np.float32)
+        if name in CALIBRATION_POSES:  # a calibration pose on its own, held for two seconds
+            th = np.repeat(char.named_pose(name).numpy()[None], int(2 * FPS), 0).astype(np.float32)
+        else:
+            th = retarget(load_clip(name), char, fps=FPS).numpy().astype(np.float32)
         if not np.isfinite(th).all():
             raise InvalidInputError(f"motion {name}: retargeting produced non-finite values")
         th[:, [0, 2]] -= th[:, [0, 2]].mean(0, keepdims=True)  # keep each clip around the studio centre

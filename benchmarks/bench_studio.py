@@ -1,0 +1,35 @@
+"""Studio throughput: frames/s for ego-only and for all 37 dome views at 512² (both cores).
+
+Run: make bench  (or .venv/bin/python benchmarks/bench_studio.py)"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from egoavatar.studio.capture import CaptureConfig, capture
+
+
+def run(views: str, size: int, frames: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "ds"
+        t = time.perf_counter()
+        meta = capture(CaptureConfig(subject="s1", sequence="test_hmd", motion=["02_01"], frames=frames, views=views,
+                                     size=size, workers=2), out)
+        total = time.perf_counter() - t
+        size_mb = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 1e6
+    return {"views": len(meta["views"]) + 1, "size": size, "frames": frames, "render_fps": frames / meta["seconds"]["render"],
+            "end_to_end_fps": frames / total, "mb_per_frame": size_mb / frames}
+
+
+def main() -> None:
+    res = {"ego_only": run("0", 512, 40), "dome37_512": run("all", 512, 6)}
+    json.dump(res, sys.stdout, indent=1)
+    sys.stdout.write("\n")
+
+
+if __name__ == "__main__":
+    main()
