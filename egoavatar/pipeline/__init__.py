@@ -1,0 +1,1 @@
+"""The distributed pipeline: stage objects, Redis Streams transport, workers and gRPC services."""

@@ -1,0 +1,190 @@
+"""One stage as a service: the Redis worker loop, a gRPC server (unary + streaming RPCs for direct
+calls, standard health and reflection), Prometheus metrics and JSON logs; configured from the
+environment (``EGOAVATAR_*``). ``services/<stage>/server.py`` is a two-line wrapper around ``main``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from concurrent import futures
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+from prometheus_client import start_http_server
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.pipeline.messages import STAGE_TYPES, add_span
+from egoavatar.pipeline.stage import PassThrough, Stage
+from egoavatar.pipeline.transport import STATEFUL, RedisBus
+from egoavatar.pipeline.worker import StageWorker, WorkerConfig
+from egoavatar.v1 import egoavatar_pb2_grpc as pbg
+
+SERVICE_NAMES = {"pose": "egoavatar.v1.PoseDetection", "ik": "egoavatar.v1.IKSolving",
+                 "geometry": "egoavatar.v1.Geometry", "render": "egoavatar.v1.Rendering"}
+DEFAULT_GRPC_PORTS = {"pose": 50061, "ik": 50062, "geometry": 50063, "render": 50064}
+
+
+class ServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="EGOAVATAR_", extra="ignore")
+
+    stage: str = "pose"
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    grpc_port: int = -1  # -1: the stage's default port, 0: no gRPC server
+    grpc_host: str = "127.0.0.1"
+    metrics_port: int = 0  # 0: no metrics endpoint
+    partitions: int = 8
+    batch: int = 8
+    block_ms: int = 200
+    claim_idle_ms: int = 5000
+    max_deliveries: int = 3
+    lease_ms: int = 3000
+    live_max_age_s: float = 1.0
+    gap_timeout_s: float = 30.0
+    max_avatars: int = 4  # avatars kept loaded per process (LRU)
+    ort_threads: int = 1  # onnxruntime intra-op threads
+    torch_threads: int = 1
+    passthrough: bool = False  # forward frames unchanged (transport overhead runs)
+    passthrough_work_s: float = 0.0
+    log_level: str = "INFO"
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out = {"ts": round(record.created, 3), "level": record.levelname, "logger": record.name, "msg": record.getMessage()}
+        for key in ("stage", "session", "seq"):
+            if hasattr(record, key):
+                out[key] = getattr(record, key)
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def setup_logging(level: str) -> None:
+    h = logging.StreamHandler(sys.stdout)
+    h.setFormatter(JsonFormatter())
+    logging.basicConfig(level=level.upper(), handlers=[h], force=True)
+
+
+def build_stage(settings: ServiceSettings) -> Stage:
+    name = settings.stage
+    if name not in STAGE_TYPES:
+        raise InvalidInputError(f"unknown stage {name!r}; known: {', '.join(STAGE_TYPES)}")
+    if settings.passthrough:
+        return PassThrough(name, *STAGE_TYPES[name], stateful=name in STATEFUL, work_s=settings.passthrough_work_s)
+    from egoavatar.pipeline.stages import make_stage
+
+    return make_stage(name, max_avatars=settings.max_avatars, ort_threads=settings.ort_threads)
+
+
+class StageServicer:
+    """The stage's gRPC face: direct calls run the same stage object (session state kept in-process)."""
+
+    def __init__(self, stage: Stage):
+        self.stage = stage
+        self.states: dict[str, object] = {}
+        self.lock = threading.Lock()
+
+    def _one(self, msg, context):
+        t0 = time.time()
+        try:
+            with self.lock:
+                state = self.states.get(msg.header.session_id) if self.stage.stateful else None
+                out, new_state = self.stage.process(msg, state)
+                if self.stage.stateful:
+                    self.states[msg.header.session_id] = new_state
+        except NotFoundError as exc:
+            context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+        except InvalidInputError as exc:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+        except Exception as exc:
+            logging.getLogger("egoavatar.service").exception("direct call failed")
+            context.abort(grpc.StatusCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+        add_span(out.header, self.stage.name, t0)
+        return out
+
+    def _many(self, requests, context):
+        for msg in requests:
+            yield self._one(msg, context)
+
+
+def add_servicer(server: grpc.Server, stage: Stage) -> None:
+    s = StageServicer(stage)
+    adders = {
+        "pose": (pbg.add_PoseDetectionServicer_to_server, pbg.PoseDetectionServicer, "Detect", "DetectStream"),
+        "ik": (pbg.add_IKSolvingServicer_to_server, pbg.IKSolvingServicer, "Solve", "SolveStream"),
+        "geometry": (pbg.add_GeometryServicer_to_server, pbg.GeometryServicer, "Deform", "DeformStream"),
+        "render": (pbg.add_RenderingServicer_to_server, pbg.RenderingServicer, "Render", "RenderStream"),
+    }
+    add, base, unary, streaming = adders[stage.name]
+    servicer = type(f"{stage.name.title()}Servicer", (base,), {unary: lambda self, r, c: s._one(r, c),
+                                                               streaming: lambda self, r, c: s._many(r, c)})()
+    add(servicer, server)
+
+
+def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> None:
+    import torch
+
+    setup_logging(settings.log_level)
+    torch.set_num_threads(max(1, settings.torch_threads))
+    log = logging.getLogger("egoavatar.service")
+    stage = build_stage(settings)
+    bus = RedisBus.from_url(settings.redis_url, partitions=settings.partitions)
+    cfg = WorkerConfig(batch=settings.batch, block_ms=settings.block_ms, claim_idle_ms=settings.claim_idle_ms,
+                       max_deliveries=settings.max_deliveries, lease_ms=settings.lease_ms,
+                       live_max_age_s=settings.live_max_age_s, gap_timeout_s=settings.gap_timeout_s)
+    worker = StageWorker(stage, bus, cfg)
+    if stop is not None:
+        worker.stop = stop
+    server = None
+    health_servicer = health.HealthServicer()
+    port = DEFAULT_GRPC_PORTS[settings.stage] if settings.grpc_port < 0 else settings.grpc_port
+    if port:
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+        add_servicer(server, stage)
+        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+        names = (SERVICE_NAMES[settings.stage], health.SERVICE_NAME, reflection.SERVICE_NAME)
+        reflection.enable_server_reflection(names, server)
+        server.add_insecure_port(f"{settings.grpc_host}:{port}")
+        server.start()
+    if settings.metrics_port:
+        start_http_server(settings.metrics_port, addr=settings.grpc_host)
+
+    def on_signal(signum, _frame):
+        log.info("signal %d: finishing in-flight work and stopping", signum)
+        worker.stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+
+    def readiness():
+        while not worker.stop.wait(0.5):
+            ok = worker.connected and stage.ready()
+            status = health_pb2.HealthCheckResponse.SERVING if ok else health_pb2.HealthCheckResponse.NOT_SERVING
+            for name in ("", SERVICE_NAMES[settings.stage]):
+                health_servicer.set(name, status)
+
+    threading.Thread(target=readiness, daemon=True).start()
+    log.info("stage %s serving (gRPC %s, redis %s)", settings.stage, port or "off", settings.redis_url.split("@")[-1])
+    worker.run()
+    for name in ("", SERVICE_NAMES[settings.stage]):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    if server is not None:
+        server.stop(grace=2).wait()
+    log.info("stage %s stopped", settings.stage)
+
+
+def main(stage: str | None = None) -> None:
+    settings = ServiceSettings(**({"stage": stage} if stage else {}))
+    serve(settings)
+
+
+if __name__ == "__main__":
+    main()

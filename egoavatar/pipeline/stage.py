@@ -1,0 +1,64 @@
+"""The stage contract: one object per paper stage, one method from input message to output message.
+
+The same objects run in-process (``egoavatar run``) and inside the services (``worker.py``). A
+stage is stateless, or stateful per session: then ``process`` takes and returns the session's
+state, an opaque picklable object the transport keeps in Redis so that any replica can continue a
+session after a crash.
+"""
+
+from __future__ import annotations
+
+import pickle
+from typing import Any, ClassVar
+
+from egoavatar.v1 import egoavatar_pb2 as pb
+
+
+class Stage:
+    """Base class of the four pipeline stages (and of the pass-through used to measure transport)."""
+
+    name: ClassVar[str] = "stage"
+    stateful: ClassVar[bool] = False
+    input_type: ClassVar[type] = pb.EgoFrame
+    output_type: ClassVar[type] = pb.PoseDetections
+
+    def process(self, msg: Any, state: Any | None) -> tuple[Any, Any | None]:
+        """(input message, session state or None) -> (output message, new state)."""
+        raise NotImplementedError
+
+    def ready(self) -> bool:
+        """Models loaded and usable (readiness probe)."""
+        return True
+
+    # state (de)serialisation; stages with big states may override
+    def dump_state(self, state: Any) -> bytes:
+        return pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def load_state(self, blob: bytes | None) -> Any | None:
+        return None if not blob else pickle.loads(blob)
+
+
+class PassThrough(Stage):
+    """Forwards a frame unchanged as the next stage's message type (transport overhead runs, tests).
+
+    For a stateful pass-through, the state is the last sequence number it saw: the transport's
+    in-order guarantee is then checkable (``process`` raises if a session's frames arrive out of order;
+    gaps are fine: frames that failed upstream reach it as errors, not through ``process``).
+    """
+
+    def __init__(self, name: str, input_type: type, output_type: type, stateful: bool = False, work_s: float = 0.0):
+        self.name, self.input_type, self.output_type, self.stateful = name, input_type, output_type, stateful
+        self.work_s = work_s
+
+    def process(self, msg, state):
+        import time
+
+        if self.work_s:
+            time.sleep(self.work_s)
+        if self.stateful and state is not None and msg.header.seq <= state:
+            raise RuntimeError(f"out of order: got seq {msg.header.seq} after {state}")
+        out = self.output_type()
+        out.header.CopyFrom(msg.header)
+        if isinstance(msg, pb.DeformedMesh) or self.output_type is pb.RenderedFrame:
+            out.views.add(name="passthrough", image=b"", encoding="none")
+        return out, (msg.header.seq if self.stateful else None)

@@ -1,0 +1,207 @@
+"""Redis Streams transport between stages.
+
+Layout (prefix ``ea``):
+- ``ea:in:<stage>`` one stream per stateless stage (pose, render), one consumer group per stage;
+- ``ea:in:<stage>:<p>`` P partition streams per stateful stage (ik, geometry): a session always
+  hashes to the same partition, and a partition is consumed by one worker at a time, which holds
+  its lease ``ea:lease:<stage>:<p>`` (renewed; expires when the worker dies);
+- ``ea:state:<stage>:<session>`` and ``ea:next:<stage>:<session>``: a stateful stage's session
+  state and next expected sequence number, written atomically with the output;
+- ``ea:out:<session>``: the session's results (FrameResult), exactly one per input frame;
+- ``ea:dlq``: entries delivered more than ``max_deliveries`` times, or undecodable;
+- ``ea:done:<stage>:<session>:<seq>``: dedupe marks, so that a redelivered entry never produces a
+  second output (at-least-once transport, exactly-once output).
+Entries carry ``k`` (message kind), ``s`` (session), ``q`` (seq) and ``p`` (serialised protobuf).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import redis
+
+PREFIX = "ea"
+STATEFUL = {"ik", "geometry"}
+
+_COMMIT = """
+local fresh = redis.call('SET', KEYS[1], '1', 'NX', 'EX', ARGV[1])
+if fresh then
+  redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[2], '*', 'k', ARGV[6], 's', ARGV[7], 'q', ARGV[8], 'p', ARGV[5])
+  if ARGV[12] == '1' then redis.call('EXPIRE', KEYS[2], ARGV[1]) end
+end
+if ARGV[10] == '1' then
+  redis.call('SET', KEYS[4], ARGV[9], 'EX', ARGV[1])
+  redis.call('SET', KEYS[5], ARGV[11], 'EX', ARGV[1])
+end
+if ARGV[4] ~= '' then redis.call('XACK', KEYS[3], ARGV[3], ARGV[4]) end
+if fresh then return 1 else return 0 end
+"""
+
+_RENEW = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[1], ARGV[2]) else return 0 end
+"""
+_RELEASE = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) else return 0 end
+"""
+
+
+@dataclass
+class Entry:
+    stream: str
+    id: str
+    kind: str
+    session: str
+    seq: int
+    payload: bytes
+
+    @classmethod
+    def parse(cls, stream: str | bytes, entry_id: str | bytes, fields: dict) -> Entry:
+        f = {(k.decode() if isinstance(k, bytes) else k): v for k, v in fields.items()}
+        dec = lambda v: v.decode() if isinstance(v, bytes) else (v or "")  # noqa: E731
+        try:
+            seq = int(dec(f.get("q", b"-1")))
+        except ValueError:
+            seq = -1
+        return cls(dec(stream), dec(entry_id), dec(f.get("k")), dec(f.get("s")), seq, f.get("p") or b"")
+
+
+class RedisBus:
+    """Typed access to the pipeline's streams, leases and state keys."""
+
+    def __init__(self, client: redis.Redis, partitions: int = 8, maxlen: int = 100_000, ttl_s: int = 3600,
+                 prefix: str = PREFIX):
+        self.r, self.partitions, self.maxlen, self.ttl, self.prefix = client, partitions, maxlen, ttl_s, prefix
+        self._commit = client.register_script(_COMMIT)
+        self._renew = client.register_script(_RENEW)
+        self._release = client.register_script(_RELEASE)
+
+    @classmethod
+    def from_url(cls, url: str, **kw) -> RedisBus:
+        return cls(redis.Redis.from_url(url, socket_timeout=10, socket_connect_timeout=5, health_check_interval=10), **kw)
+
+    # ------------------------------------------------------------------ names
+    def partition(self, session: str) -> int:
+        return zlib.crc32(session.encode()) % self.partitions
+
+    def in_stream(self, stage: str, session: str) -> str:
+        if stage in STATEFUL:
+            return f"{self.prefix}:in:{stage}:{self.partition(session)}"
+        return f"{self.prefix}:in:{stage}"
+
+    def stage_streams(self, stage: str) -> list[str]:
+        if stage in STATEFUL:
+            return [f"{self.prefix}:in:{stage}:{p}" for p in range(self.partitions)]
+        return [f"{self.prefix}:in:{stage}"]
+
+    def out_stream(self, session: str) -> str:
+        return f"{self.prefix}:out:{session}"
+
+    @property
+    def dlq(self) -> str:
+        return f"{self.prefix}:dlq"
+
+    def lease_key(self, stage: str, p: int) -> str:
+        return f"{self.prefix}:lease:{stage}:{p}"
+
+    # ------------------------------------------------------------------ groups and publishing
+    def ensure_groups(self, stage: str) -> None:
+        """XGROUP CREATE … MKSTREAM for every stream of a stage, tolerating "already exists"."""
+        for s in self.stage_streams(stage):
+            try:
+                self.r.xgroup_create(s, stage, id="0", mkstream=True)
+            except redis.ResponseError as exc:
+                if "BUSYGROUP" not in str(exc):
+                    raise
+
+    def publish(self, stage: str, kind: str, session: str, seq: int, payload: bytes) -> str:
+        """Enqueue a message for ``stage`` (the gateway's entry point)."""
+        return self.r.xadd(self.in_stream(stage, session), {"k": kind, "s": session, "q": str(seq), "p": payload},
+                           maxlen=self.maxlen, approximate=True)
+
+    def commit(self, stage: str, entry: Entry | None, dest: str, kind: str, session: str, seq: int, payload: bytes,
+               state: bytes | None = None, next_seq: int | None = None, is_out: bool = False) -> bool:
+        """Atomically: output (once per stage/session/seq), session state, and the input's ack."""
+        keys = [f"{self.prefix}:done:{stage}:{session}:{seq}", dest, entry.stream if entry else dest,
+                f"{self.prefix}:state:{stage}:{session}", f"{self.prefix}:next:{stage}:{session}"]
+        args = [self.ttl, self.maxlen, stage, entry.id if entry else "", payload, kind, session, seq,
+                state or b"", "1" if state is not None else "0", next_seq if next_seq is not None else 0,
+                "1" if is_out else "0"]
+        return bool(self._commit(keys=keys, args=args))
+
+    def ack(self, entry: Entry, stage: str) -> None:
+        self.r.xack(entry.stream, stage, entry.id)
+
+    def dead_letter(self, stage: str, entry: Entry, reason: str, ack: bool = True) -> None:
+        self.r.xadd(self.dlq, {"stage": stage, "stream": entry.stream, "id": entry.id, "k": entry.kind, "s": entry.session,
+                               "q": str(entry.seq), "reason": reason[:500], "p": entry.payload},
+                    maxlen=self.maxlen, approximate=True)
+        if entry.session:
+            self.r.hset(f"{self.prefix}:session:{entry.session}", mapping={"state": "failed", "error": reason[:500]})
+        if ack:
+            self.ack(entry, stage)
+
+    # ------------------------------------------------------------------ reading
+    def read(self, stage: str, consumer: str, streams: list[str], count: int, block_ms: int) -> list[Entry]:
+        if not streams:
+            return []
+        resp = self.r.xreadgroup(stage, consumer, {s: ">" for s in streams}, count=count, block=block_ms)
+        return [Entry.parse(s, i, f) for s, items in (resp or []) for i, f in items if f]
+
+    def read_own_pending(self, stage: str, consumer: str, stream: str, count: int = 1000) -> list[Entry]:
+        resp = self.r.xreadgroup(stage, consumer, {stream: "0"}, count=count)
+        return [Entry.parse(s, i, f) for s, items in (resp or []) for i, f in items if f]
+
+    def claim_idle(self, stage: str, consumer: str, stream: str, min_idle_ms: int, count: int = 100) -> list[Entry]:
+        """XAUTOCLAIM entries idle longer than ``min_idle_ms`` (their consumer died) for ``consumer``."""
+        out, start = [], "0-0"
+        while True:
+            resp = self.r.xautoclaim(stream, stage, consumer, min_idle_time=min_idle_ms, start_id=start, count=count)
+            nxt, items = resp[0], resp[1]
+            out += [Entry.parse(stream, i, f) for i, f in items if f]
+            nxt = nxt.decode() if isinstance(nxt, bytes) else nxt
+            if nxt in ("0-0", start) or not items:
+                return out
+            start = nxt
+
+    def deliveries(self, stage: str, entry: Entry) -> int:
+        info = self.r.xpending_range(entry.stream, stage, min=entry.id, max=entry.id, count=1)
+        return int(info[0]["times_delivered"]) if info else 0
+
+    # ------------------------------------------------------------------ session state
+    def load_session(self, stage: str, session: str) -> tuple[bytes | None, int]:
+        blob, nxt = self.r.mget(f"{self.prefix}:state:{stage}:{session}", f"{self.prefix}:next:{stage}:{session}")
+        return blob, int(nxt) if nxt is not None else 0
+
+    # ------------------------------------------------------------------ leases (stateful stages)
+    def try_lease(self, stage: str, p: int, owner: str, ttl_ms: int) -> bool:
+        return bool(self.r.set(self.lease_key(stage, p), owner, nx=True, px=ttl_ms))
+
+    def renew_lease(self, stage: str, p: int, owner: str, ttl_ms: int) -> bool:
+        return bool(self._renew(keys=[self.lease_key(stage, p)], args=[owner, ttl_ms]))
+
+    def release_lease(self, stage: str, p: int, owner: str) -> None:
+        self._release(keys=[self.lease_key(stage, p)], args=[owner])
+
+    def heartbeat(self, stage: str, owner: str, now: float, stale_s: float) -> int:
+        key = f"{self.prefix}:workers:{stage}"
+        pipe = self.r.pipeline()
+        pipe.zadd(key, {owner: now})
+        pipe.zremrangebyscore(key, 0, now - stale_s)
+        pipe.zcard(key)
+        return int(pipe.execute()[-1])
+
+    def leave(self, stage: str, owner: str) -> None:
+        self.r.zrem(f"{self.prefix}:workers:{stage}", owner)
+
+    def lag(self, stage: str) -> int:
+        total = 0
+        for s in self.stage_streams(stage):
+            try:
+                for g in self.r.xinfo_groups(s):
+                    name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
+                    if name == stage:
+                        total += int(g.get("lag") or 0) + int(g.get("pending") or 0)
+            except redis.ResponseError:
+                pass
+        return total

@@ -1,0 +1,308 @@
+"""A stage worker: reads its stage's Redis streams, runs the stage object, commits the output.
+
+Stateless stages (pose, render) share one stream through a consumer group; entries of a dead
+consumer are reclaimed with XAUTOCLAIM after ``claim_idle_ms``. Stateful stages (ik, geometry)
+read partition streams they hold a lease on (fair share over the live workers); on taking a
+partition they claim all its pending entries at once, so a crashed owner's in-flight frames are
+continued by the new owner from the session state in Redis. Within a session, frames are
+processed strictly in sequence order (out-of-order arrivals wait in a stash, unacknowledged).
+Errors never crash the worker: a failing frame becomes a FrameError that travels down the
+pipeline (so later stages keep their sequence) and ends up as that frame's result; an entry
+delivered more than ``max_deliveries`` times goes to the dead-letter stream.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+
+import redis
+from google.protobuf.message import DecodeError
+from prometheus_client import Counter, Gauge, Histogram
+
+from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.pipeline.messages import STAGE_ORDER, add_span, error_result, worker_id
+from egoavatar.pipeline.stage import Stage
+from egoavatar.pipeline.transport import Entry, RedisBus
+from egoavatar.v1 import egoavatar_pb2 as pb
+
+log = logging.getLogger("egoavatar.worker")
+
+FRAMES_IN = Counter("egoavatar_frames_in_total", "frames read", ["stage"])
+FRAMES_OUT = Counter("egoavatar_frames_out_total", "frames committed", ["stage"])
+FRAMES_DROPPED = Counter("egoavatar_frames_dropped_total", "live frames dropped as stale", ["stage"])
+FRAME_ERRORS = Counter("egoavatar_frame_errors_total", "frames that failed", ["stage", "code"])
+STAGE_LATENCY = Histogram("egoavatar_stage_seconds", "stage processing time", ["stage"],
+                          buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5))
+STREAM_LAG = Gauge("egoavatar_stream_lag", "entries not yet acknowledged", ["stage"])
+PARTITIONS = Gauge("egoavatar_partitions_owned", "partitions leased by this worker", ["stage"])
+
+
+@dataclass
+class WorkerConfig:
+    batch: int = 16
+    block_ms: int = 200
+    claim_idle_ms: int = 5000
+    max_deliveries: int = 3
+    lease_ms: int = 3000
+    live_max_age_s: float = 1.0  # live frames older than this are dropped before expensive stages
+    gap_timeout_s: float = 30.0  # a stateful stage waits this long for a missing frame before skipping it
+
+
+class StageWorker:
+    def __init__(self, stage: Stage, bus: RedisBus, config: WorkerConfig | None = None, consumer: str | None = None):
+        self.stage, self.bus, self.cfg = stage, bus, config or WorkerConfig()
+        self.consumer = consumer or worker_id()
+        self.stop = threading.Event()
+        self.connected = False
+        self.owned: set[int] = set()
+        self.next_stage = self._next_stage()
+        self._cache: dict[str, tuple[object, int]] = {}  # session -> (state, next seq) while owning it
+        self._stash: dict[str, dict[int, Entry]] = defaultdict(dict)
+        self._stash_since: dict[str, float] = {}
+        self._last_claim = 0.0
+        self._poison: set[str] = set()
+
+    def _next_stage(self) -> str | None:
+        if self.stage.name not in STAGE_ORDER:
+            return None
+        i = STAGE_ORDER.index(self.stage.name)
+        return STAGE_ORDER[i + 1] if i + 1 < len(STAGE_ORDER) else None
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> None:
+        backoff = 0.1
+        while not self.stop.is_set():
+            try:
+                if not self.connected:
+                    self.bus.r.ping()
+                    self.bus.ensure_groups(self.stage.name)
+                    self.connected, backoff = True, 0.1
+                    log.info("connected", extra={"stage": self.stage.name})
+                self.step()
+            except (redis.ConnectionError, redis.TimeoutError) as exc:
+                self.connected = False
+                self._cache.clear()
+                self._stash.clear()
+                log.warning("redis unavailable, retrying in %.1fs: %s", backoff, exc)
+                self.stop.wait(backoff)
+                backoff = min(backoff * 2, 5.0)
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        """Hand back partitions at once (their pending entries are claimed by the next owner)."""
+        try:
+            for p in list(self.owned):
+                self.bus.release_lease(self.stage.name, p, self.consumer)
+            self.owned.clear()
+            if self.stage.stateful:
+                self.bus.leave(self.stage.name, self.consumer)
+        except redis.RedisError:
+            pass
+
+    def step(self) -> None:
+        if self.stage.stateful:
+            self._manage_leases()
+            streams = [self.bus.stage_streams(self.stage.name)[p] for p in sorted(self.owned)]
+            if not streams:
+                self.stop.wait(self.cfg.block_ms / 1000)
+                return
+            entries = self.bus.read(self.stage.name, self.consumer, streams, self.cfg.batch, self.cfg.block_ms)
+            for e in entries:
+                self._stateful_entry(e)
+            self._flush_gaps()
+        else:
+            now = time.monotonic()
+            entries = []
+            if now - self._last_claim > self.cfg.claim_idle_ms / 2000:
+                self._last_claim = now
+                for s in self.bus.stage_streams(self.stage.name):
+                    for e in self.bus.claim_idle(self.stage.name, self.consumer, s, self.cfg.claim_idle_ms):
+                        if self.bus.deliveries(self.stage.name, e) > self.cfg.max_deliveries:
+                            self._poison.add(e.id)
+                        entries.append(e)
+            entries += self.bus.read(self.stage.name, self.consumer, self.bus.stage_streams(self.stage.name),
+                                     self.cfg.batch, self.cfg.block_ms)
+            for e in self._drop_stale(entries):
+                self._handle(e, None)
+        STREAM_LAG.labels(self.stage.name).set(self.bus.lag(self.stage.name))
+
+    # ------------------------------------------------------------------ leases
+    def _manage_leases(self) -> None:
+        name, P = self.stage.name, self.bus.partitions
+        live = max(1, self.bus.heartbeat(name, self.consumer, time.time(), 3 * self.cfg.lease_ms / 1000))
+        for p in list(self.owned):
+            if not self.bus.renew_lease(name, p, self.consumer, self.cfg.lease_ms):
+                self._lose(p)
+        share = math.ceil(P / live)
+        for p in sorted(self.owned, reverse=True)[: max(0, len(self.owned) - share)]:
+            self.bus.release_lease(name, p, self.consumer)
+            self._lose(p)
+        if len(self.owned) < share:
+            for p in range(P):
+                if p in self.owned:
+                    continue
+                if self.bus.try_lease(name, p, self.consumer, self.cfg.lease_ms):
+                    self.owned.add(p)
+                    self._take_over(p)
+                    if len(self.owned) >= share:
+                        break
+        PARTITIONS.labels(name).set(len(self.owned))
+
+    def _take_over(self, p: int) -> None:
+        """A newly leased partition: claim every pending entry (any consumer) and replay them in order."""
+        stream = self.bus.stage_streams(self.stage.name)[p]
+        self.bus.claim_idle(self.stage.name, self.consumer, stream, 0)
+        pending = self.bus.read_own_pending(self.stage.name, self.consumer, stream)
+        for e in sorted(pending, key=lambda e: (e.session, e.seq)):
+            if self.bus.deliveries(self.stage.name, e) > self.cfg.max_deliveries:
+                self._poison.add(e.id)
+            self._stateful_entry(e)
+
+    def _lose(self, p: int) -> None:
+        self.owned.discard(p)
+        for s in [s for s in self._cache if self.bus.partition(s) == p]:
+            self._cache.pop(s, None)
+            self._stash.pop(s, None)
+            self._stash_since.pop(s, None)
+
+    # ------------------------------------------------------------------ per-entry logic
+    def _stateful_entry(self, e: Entry) -> None:
+        if e.seq < 0 or not e.session:
+            self._dead(e, "entry without session or sequence number")
+            return
+        if e.session not in self._cache:
+            blob, nxt = self.bus.load_session(self.stage.name, e.session)
+            self._cache[e.session] = (self.stage.load_state(blob), nxt)
+        _state, nxt = self._cache[e.session]
+        if e.seq < nxt:  # already processed (redelivery after a crash)
+            self.bus.ack(e, self.stage.name)
+            return
+        self._stash[e.session][e.seq] = e
+        self._stash_since.setdefault(e.session, time.monotonic())
+        self._drain(e.session)
+
+    def _drain(self, session: str) -> None:
+        stash = self._stash[session]
+        while True:
+            state, nxt = self._cache[session]
+            e = stash.pop(nxt, None)
+            if e is None:
+                break
+            new_state = self._handle(e, state)
+            self._cache[session] = (new_state, nxt + 1)
+            self._stash_since[session] = time.monotonic()
+        if not stash:
+            self._stash.pop(session, None)
+            self._stash_since.pop(session, None)
+
+    def _flush_gaps(self) -> None:
+        """A frame that never comes (lost upstream) must not stall its session forever."""
+        now = time.monotonic()
+        for session, since in list(self._stash_since.items()):
+            if now - since > self.cfg.gap_timeout_s and self._stash.get(session):
+                state, nxt = self._cache[session]
+                first = min(self._stash[session])
+                log.warning("session %s: frames %d..%d never arrived, skipping", session, nxt, first - 1)
+                self._cache[session] = (state, first)
+                self._drain(session)
+
+    def _drop_stale(self, entries: list[Entry]) -> list[Entry]:
+        """Live sessions: newest first; older frames in the batch and frames past the age budget are dropped."""
+        if self.stage.name not in ("pose", "render"):
+            return entries
+        newest: dict[str, int] = {}
+        decoded: dict[str, object] = {}
+        for e in entries:
+            msg = self._decode(e)
+            decoded[e.id] = msg
+            if msg is not None and msg.header.flow == pb.LIVE:
+                newest[e.session] = max(newest.get(e.session, -1), e.seq)
+        keep = []
+        now = time.time()
+        for e in entries:
+            msg = decoded[e.id]
+            if msg is not None and msg.header.flow == pb.LIVE and (
+                    e.seq < newest[e.session] or now - msg.header.capture_time > self.cfg.live_max_age_s):
+                FRAMES_DROPPED.labels(self.stage.name).inc()
+                self._forward_error(e, msg.header, "dropped", "stale live frame dropped", None)
+                continue
+            keep.append(e)
+        return keep
+
+    def _decode(self, e: Entry):
+        msg = pb.FrameError() if e.kind == "FrameError" else self.stage.input_type()
+        try:
+            msg.ParseFromString(e.payload)
+            return msg
+        except DecodeError:
+            return None
+
+    def _handle(self, e: Entry, state):
+        """Process one entry (in order, for stateful stages); returns the new session state."""
+        FRAMES_IN.labels(self.stage.name).inc()
+        if e.id in self._poison:
+            self._poison.discard(e.id)
+            self._dead(e, f"delivered more than {self.cfg.max_deliveries} times", state)
+            return state
+        if e.kind not in (self.stage.input_type.__name__, "FrameError"):
+            self._dead(e, f"stage {self.stage.name} got a {e.kind or 'untyped'} entry", state)
+            return state
+        msg = self._decode(e)
+        if msg is None:
+            self._dead(e, "malformed protobuf payload", state)
+            return state
+        if e.kind == "FrameError":  # travel on, keeping every later stage's sequence
+            self._commit(e, msg, "FrameError", state)
+            return state
+        t0 = time.time()
+        try:
+            out, new_state = self.stage.process(msg, state)
+            add_span(out.header, self.stage.name, t0)
+        except (InvalidInputError, NotFoundError) as exc:
+            code = "not_found" if isinstance(exc, NotFoundError) else "invalid_input"
+            FRAME_ERRORS.labels(self.stage.name, code).inc()
+            self._forward_error(e, msg.header, code, str(exc), state)
+            return state
+        except Exception as exc:  # a bug or an unexpected failure: this frame fails, the worker lives
+            log.exception("stage %s failed on %s/%d", self.stage.name, e.session, e.seq)
+            FRAME_ERRORS.labels(self.stage.name, "internal").inc()
+            self._forward_error(e, msg.header, "internal", f"{type(exc).__name__}: {exc}", state)
+            return state
+        STAGE_LATENCY.labels(self.stage.name).observe(time.time() - t0)
+        self._commit(e, out, type(out).__name__, new_state)
+        return new_state
+
+    def _forward_error(self, e: Entry, header, code: str, message: str, state) -> None:
+        err = error_result(header, self.stage.name, code, message)
+        self._commit(e, err, "FrameError", state)
+
+    def _commit(self, e: Entry, out, kind: str, state) -> None:
+        session, seq = e.session, e.seq
+        if self.next_stage is None:  # final stage: the session's result stream
+            res = pb.FrameResult()
+            if kind == "FrameError":
+                res.error.CopyFrom(out)
+            else:
+                res.frame.CopyFrom(out)
+            dest, payload, kind, is_out = self.bus.out_stream(session), res.SerializeToString(), "FrameResult", True
+        else:
+            dest, payload, is_out = self.bus.in_stream(self.next_stage, session), out.SerializeToString(), False
+        blob = self.stage.dump_state(state) if self.stage.stateful else None
+        self.bus.commit(self.stage.name, e, dest, kind, session, seq, payload, state=blob,
+                        next_seq=seq + 1 if self.stage.stateful else None, is_out=is_out)
+        FRAMES_OUT.labels(self.stage.name).inc()
+
+    def _dead(self, e: Entry, reason: str, state=None) -> None:
+        """Dead-letter an entry; its frame still gets exactly one (error) result, through the later stages."""
+        log.error("dead-letter %s/%s: %s", e.session, e.seq, reason)
+        FRAME_ERRORS.labels(self.stage.name, "dead_letter").inc()
+        self.bus.dead_letter(self.stage.name, e, reason, ack=False)
+        if e.session and e.seq >= 0:
+            self._forward_error(e, pb.FrameHeader(session_id=e.session, seq=e.seq), "dead_letter", reason, state)
+        else:
+            self.bus.ack(e, self.stage.name)

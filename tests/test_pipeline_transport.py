@@ -1,0 +1,137 @@
+"""Redis Streams transport with real Redis: ordering, replicas, dedupe, dead letters, live dropping."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from egoavatar.pipeline.client import ResultReader, result_header, submit
+from egoavatar.pipeline.messages import STAGE_TYPES
+from egoavatar.pipeline.stage import PassThrough
+from egoavatar.pipeline.transport import RedisBus
+from egoavatar.pipeline.worker import StageWorker, WorkerConfig
+from egoavatar.v1 import egoavatar_pb2 as pb
+from redis_server import redis_server
+
+
+@pytest.fixture()
+def url():
+    with redis_server() as u:
+        yield u
+
+
+class Topology:
+    """Pass-through workers for the four stages, as threads."""
+
+    def __init__(self, url: str, replicas: int = 1, work_s: float = 0.0, cfg: WorkerConfig | None = None):
+        self.url, self.workers, self.threads = url, [], []
+        for name in ("pose", "ik", "geometry", "render"):
+            for r in range(replicas):
+                self.add(name, f"{name}-{r}", work_s, cfg)
+
+    def add(self, name: str, consumer: str, work_s: float = 0.0, cfg: WorkerConfig | None = None) -> StageWorker:
+        stage = PassThrough(name, *STAGE_TYPES[name], stateful=name in ("ik", "geometry"), work_s=work_s)
+        w = StageWorker(stage, RedisBus.from_url(self.url), cfg or WorkerConfig(block_ms=50, lease_ms=1000), consumer)
+        t = threading.Thread(target=w.run, daemon=True)
+        t.start()
+        self.workers.append(w)
+        self.threads.append(t)
+        return w
+
+    def close(self) -> None:
+        for w in self.workers:
+            w.stop.set()
+        for t in self.threads:
+            t.join(5)
+
+
+def frames(session: str, n: int, flow=pb.LOSSLESS, start: int = 0):
+    for i in range(start, start + n):
+        f = pb.EgoFrame()
+        f.header.session_id, f.header.seq, f.header.avatar, f.header.flow = session, i, "s1", flow
+        yield f
+
+
+def test_two_replicas_two_sessions_in_order(url):
+    topo = Topology(url, replicas=2, work_s=0.001)
+    bus = RedisBus.from_url(url)
+    try:
+        for s in ("alpha", "beta"):
+            for f in frames(s, 60):
+                submit(bus, f)
+        for s in ("alpha", "beta"):
+            res = ResultReader(bus, s).collect(60, 30)
+            assert [result_header(r).seq for r in res] == list(range(60))
+            assert all(r.WhichOneof("result") == "frame" for r in res)  # the stateful pass-throughs saw order
+            stages = [sp.stage for sp in res[0].frame.header.trace.spans]
+            assert stages == ["pose", "ik", "geometry", "render"]
+        # nothing extra in the output streams: exactly one result per frame
+        assert bus.r.xlen(bus.out_stream("alpha")) == 60
+    finally:
+        topo.close()
+
+
+def test_malformed_and_untyped_entries_become_error_results(url):
+    topo = Topology(url)
+    bus = RedisBus.from_url(url)
+    try:
+        good = list(frames("s", 3))
+        submit(bus, good[0])
+        bus.publish("pose", "EgoFrame", "s", 1, b"\xff\xff\xffnot a protobuf")
+        submit(bus, good[2])
+        res = ResultReader(bus, "s").collect(3, 20)
+        kinds = [r.WhichOneof("result") for r in res]
+        assert kinds == ["frame", "error", "frame"]
+        assert res[1].error.code == "dead_letter" and "malformed" in res[1].error.message
+        assert bus.r.xlen(bus.dlq) == 1
+    finally:
+        topo.close()
+
+
+def test_redelivery_never_duplicates_output(url):
+    bus = RedisBus.from_url(url)
+    bus.ensure_groups("render")
+    f = pb.DeformedMesh()
+    f.header.session_id, f.header.seq = "d", 0
+    bus.publish("render", "DeformedMesh", "d", 0, f.SerializeToString())
+    out = pb.RenderedFrame()
+    out.header.CopyFrom(f.header)
+    entry = bus.read("render", "c1", bus.stage_streams("render"), 1, 100)[0]
+    for _ in range(3):  # a worker that crashed after committing, and its successors, commit again
+        bus.commit("render", entry, bus.out_stream("d"), "FrameResult", "d", 0, b"x", is_out=True)
+    assert bus.r.xlen(bus.out_stream("d")) == 1
+
+
+def test_crashed_stateful_worker_is_taken_over(url):
+    cfg = WorkerConfig(block_ms=50, lease_ms=600, claim_idle_ms=600)
+    topo = Topology(url, cfg=cfg, work_s=0.002)
+    bus = RedisBus.from_url(url)
+    try:
+        ik = next(w for w in topo.workers if w.stage.name == "ik")
+        for f in frames("k", 40):
+            submit(bus, f)
+        time.sleep(0.15)
+        ik.stop.set()  # stop without releasing: simulate a dead process by dropping its leases silently
+        ik.shutdown = lambda: None
+        topo.add("ik", "ik-replacement", 0.002, cfg)
+        res = ResultReader(bus, "k").collect(40, 30)
+        assert [result_header(r).seq for r in res] == list(range(40))
+        assert all(r.WhichOneof("result") == "frame" for r in res)
+    finally:
+        topo.close()
+
+
+def test_live_sessions_drop_stale_frames(url):
+    bus = RedisBus.from_url(url)
+    for f in frames("live", 10, flow=pb.LIVE):
+        f.header.capture_time = time.time() - 5.0  # five seconds old: stale
+        submit(bus, f)
+    topo = Topology(url)
+    try:
+        res = ResultReader(bus, "live").collect(10, 20)
+        assert len(res) == 10
+        assert all(r.WhichOneof("result") == "error" and r.error.code == "dropped" for r in res)
+    finally:
+        topo.close()
