@@ -7,7 +7,7 @@ PIP := $(BIN)/pip --disable-pip-version-check -q
 SUBJECT ?= s1
 SUBJECTS := s1 s2 s3
 
-.PHONY: help setup test lint format characters character docs bench clean
+.PHONY: help setup protos test lint format characters character docs bench clean sample mocap textures datasets
 
 help:
 	@echo "make setup        create .venv and install egoavatar with pinned dependencies (+studio, dev)"
@@ -26,7 +26,13 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(PIP) install -e '.[studio,dev]'
 	touch $@
 
-setup: $(VENV)/.installed
+# generated protobuf / gRPC code (egoavatar/v1/*_pb2*.py, git-ignored)
+egoavatar/v1/egoavatar_pb2.py: protos/egoavatar/v1/egoavatar.proto protos/generate.py | $(VENV)/.installed
+	$(BIN)/python protos/generate.py
+
+protos: egoavatar/v1/egoavatar_pb2.py
+
+setup: $(VENV)/.installed protos
 	@$(BIN)/egoavatar --help > /dev/null && echo "egoavatar installed in $(VENV)"
 
 test: setup
@@ -53,3 +59,20 @@ clean:
 
 bench: setup
 	$(BIN)/python benchmarks/bench_character.py
+	$(BIN)/python benchmarks/bench_studio.py
+
+# committed studio assets
+sample: setup
+	$(BIN)/egoavatar studio sample
+
+mocap: setup
+	$(BIN)/egoavatar studio import-mocap ../shared/mocap/cmu_mb ../shared/mocap/cmu_other
+
+textures: setup
+	$(BIN)/egoavatar studio textures
+
+# the S1 training / evaluation datasets (generated, git-ignored under data/)
+datasets: setup
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --out data/$(SUBJECT)_train_nohmd_geo --force
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out data/$(SUBJECT)_test_hmd --force
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views 0 --out data/$(SUBJECT)_train_hmd --force
