@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from egoavatar.cli import character, studio
+from egoavatar.cli import character, ik, studio
 
 app = typer.Typer(
     name="egoavatar",
@@ -14,6 +14,7 @@ app = typer.Typer(
 )
 app.add_typer(character.app, name="character")
 app.add_typer(studio.app, name="studio")
+app.add_typer(ik.app, name="ik")
 
 
 @app.callback()

@@ -1,0 +1,109 @@
+"""`egoavatar ik ...` and the IK evaluation."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from egoavatar.cli.common import console, handle_errors
+
+app = typer.Typer(help="The IKSolver: mean pose, evaluation.", no_args_is_help=True)
+
+
+def mean_pose(subject: str) -> np.ndarray:
+    """θ̄: the mean of the subject's training motions (train_nohmd ∪ train_hmd), 25 fps."""
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.studio.mocap import load_clip, sequence_clips
+    from egoavatar.studio.retarget import retarget
+
+    char = AvatarBundle.open(subject).character()
+    thetas = [retarget(load_clip(c), char, fps=25.0).numpy() for s in ("train_nohmd", "train_hmd") for c in sequence_clips(s)]
+    theta = np.concatenate(thetas)
+    mean = theta.mean(0)
+    mean[:6] = 0.0  # the global DoFs are not regularised
+    return mean
+
+
+@app.command()
+@handle_errors
+def build(subject: Annotated[str, typer.Option(help="s1, s2 or s3.")] = "s1") -> None:
+    """Compute the subject's mean training pose θ̄ and the IK defaults into its bundle (ik.json)."""
+    from dataclasses import asdict
+
+    from egoavatar.bundle import AvatarBundle, register_component
+    from egoavatar.ik_solver import IKConfig
+
+    bundle = AvatarBundle.open(subject)
+    m = mean_pose(subject)
+    (bundle.root / "ik.json").write_text(json.dumps({"mean_theta": [round(float(x), 6) for x in m],
+                                                     "config": asdict(IKConfig())}, indent=1) + "\n")
+    register_component(bundle.root, "ik", "ik.json", f"egoavatar ik build --subject {subject}", bundle.subject)
+    console.print(f"wrote {bundle.root / 'ik.json'}")
+
+
+def load_solver(avatar: str):
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.ik_solver import IKConfig, IKSolver
+
+    bundle = AvatarBundle.open(avatar)
+    data = json.loads(bundle.path("ik").read_text())
+    return IKSolver(bundle.character(), np.array(data["mean_theta"]), IKConfig.from_dict(data.get("config", {})))
+
+
+def eval_ik(avatar: str, dataset: Path, joints: str = "gt-noisy", seed: int = 0) -> dict:
+    """MPJPE of IK on a studio dataset, with/without E_Reg, on noisy GT joints (and detector joints when given)."""
+    from dataclasses import replace
+
+    from egoavatar.ik_solver import IKSolver
+
+    m = np.load(dataset / "motion.npz")
+    gt = m["joints_world"].astype(np.float64)
+    solver = load_solver(avatar)
+    rng = np.random.default_rng(seed)
+    noisy = gt + rng.normal(scale=0.02, size=gt.shape)
+    conf = (rng.random(gt.shape[:2]) > 0.10).astype(np.float64)  # 10 % of the joints dropped
+    out: dict = {"frames": len(gt)}
+
+    def run(s: IKSolver, j, c) -> tuple[float, float, float]:
+        sess = s.session()
+        t = time.perf_counter()
+        kp = np.stack([sess.step(j[i], c[i]).keypoints[0] for i in range(len(j))])
+        ms = 1e3 * (time.perf_counter() - t) / len(j)
+        err = np.linalg.norm(kp - gt, axis=-1).mean() * 100
+        jitter = np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1).mean() * 100
+        return float(err), float(jitter), ms
+
+    err, jit, ms = run(solver, noisy, conf * 0.5 + 0.5 * (conf > 0))
+    out["mpjpe_cm_gt_joints_noisy"], out["jitter_cm_per_frame_gt_joints_noisy"], out["ms_per_frame_streaming"] = err, jit, ms
+    no_reg = IKSolver.__new__(IKSolver)
+    no_reg.__dict__.update(solver.__dict__)
+    no_reg.config = replace(solver.config, w_reg=0.0)
+    out["mpjpe_cm_gt_joints_noisy_without_reg"] = run(no_reg, noisy, conf * 0.5 + 0.5 * (conf > 0))[0]
+    if joints not in ("gt-noisy",):
+        det = np.load(joints)
+        dj, dc = det["joints_world"], det["confidence"]
+        out["mpjpe_cm_detector"] = float(np.linalg.norm(dj - gt, axis=-1).mean() * 100)
+        out["mpjpe_cm"], out["jitter_cm_per_frame"], _ = run(solver, dj, dc)
+        out["mpjpe_cm_without_reg"] = run(no_reg, dj, dc)[0]
+    return out
+
+
+@app.command("eval")
+@handle_errors
+def eval_cmd(
+    dataset: Annotated[Path, typer.Option(help="A studio dataset directory (test_hmd).")],
+    avatar: Annotated[str, typer.Option(help="Avatar bundle name or directory.")] = "s1",
+    joints: Annotated[str, typer.Option(help="gt-noisy, or an .npz with joints_world [T,25,3] and confidence [T,25].")] = "gt-noisy",
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures here.")] = None,
+) -> None:
+    """Evaluate the IKSolver on a studio dataset."""
+    res = eval_ik(avatar, dataset, joints)
+    text = json.dumps(res, indent=1)
+    if json_out:
+        json_out.write_text(text + "\n")
+    console.print(text)
