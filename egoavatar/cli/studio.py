@@ -31,6 +31,7 @@ def capture(
     sequence: Annotated[str, typer.Option(help="train_nohmd, train_hmd, test_hmd or generic.")] = "test_hmd",
     motion: Annotated[list[str] | None, typer.Option(help="Clip name (e.g. 02_01), BVH path, or a calibration pose (tpose, apose); repeatable. Default: the sequence's clips.")] = None,
     frames: Annotated[int | None, typer.Option(help="Only the first N frames at 25 fps.")] = None,
+    stride: Annotated[int, typer.Option(help="Record every k-th frame (motion and cloth still simulated at 25 fps).")] = 1,
     views: Annotated[str, typer.Option(help="Studio views besides ego: 0, N (training views), holdout, train, all, or names.")] = "holdout",
     size: Annotated[int, typer.Option(help="Studio view resolution (square, up to 4096).")] = 512,
     ego_scale: Annotated[float, typer.Option(help="Ego image scale of the native 1280×1024.")] = 0.25,
@@ -51,7 +52,7 @@ def capture(
     command = "egoavatar studio capture " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     cfg = CaptureConfig(subject=subject, sequence=sequence, motion=list(motion or []), frames=frames, views=views,
                         size=size, ego_scale=ego_scale, outdoor=outdoor, seed=seed, workers=max(1, workers),
-                        command=command)
+                        stride=stride, command=command)
     import time
 
     with _bar() as bar:

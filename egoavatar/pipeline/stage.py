@@ -59,6 +59,14 @@ class PassThrough(Stage):
             raise RuntimeError(f"out of order: got seq {msg.header.seq} after {state}")
         out = self.output_type()
         out.header.CopyFrom(msg.header)
-        if isinstance(msg, pb.DeformedMesh) or self.output_type is pb.RenderedFrame:
-            out.views.add(name="passthrough", image=b"", encoding="none")
+        if self.output_type is pb.RenderedFrame:  # a real, decodable image per requested view (grey)
+            import cv2
+            import numpy as np
+
+            views = list(msg.header.views) or [pb.VirtualCamera(name="front", width=64, height=64)]
+            for v in views:
+                w, h = max(8, v.width or 64), max(8, v.height or 64)
+                img = np.full((h, w, 3), 96 + (msg.header.seq * 7) % 64, np.uint8)
+                ok, jpg = cv2.imencode(".jpg", img)
+                out.views.add(name=v.name or "view", image=jpg.tobytes(), encoding="jpeg", width=w, height=h)
         return out, (msg.header.seq if self.stateful else None)

@@ -58,6 +58,7 @@ class CaptureConfig:
     workers: int = 2
     jpeg_quality: int = 92
     hmd: bool | None = None  # headset on (default: the sequence's *_hmd suffix)
+    stride: int = 1  # record every k-th 25 fps frame (the motion and cloth still run at 25 fps)
     command: str = ""
 
 
@@ -218,10 +219,21 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
     sim = ClothSimulator(char, style or cfg.subject, fps=FPS, seed=cfg.seed)
     for th in warm:
         sim.step(th)
-    body = np.empty((T, char.body.vertices.shape[0], 3), dtype=np.float32)
+    if cfg.stride < 1:
+        raise InvalidInputError("--stride must be ≥ 1")
+    keep = np.arange(0, T, cfg.stride)  # recorded frames; the cloth is simulated at every 25 fps frame
+    theta_25fps = theta
+    body = np.empty((len(keep), char.body.vertices.shape[0], 3), dtype=np.float32)
     lbs = np.empty_like(body)
+    k = 0
     for i, th in enumerate(theta):
-        body[i], lbs[i] = sim.step(th)
+        b, l_ = sim.step(th)
+        if k < len(keep) and keep[k] == i:
+            body[k], lbs[k] = b, l_
+            k += 1
+    theta = theta[keep]
+    T = len(theta)
+    fps = FPS / cfg.stride
     theta_t = torch.from_numpy(theta)
     with torch.no_grad():
         joints = char.keypoints(theta_t).numpy()
@@ -262,12 +274,13 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
                 progress(i + 1, T)
     render_s = time.perf_counter() - t_render
 
-    write_video(out / "ego.mp4", ego_frames, FPS)
+    write_video(out / "ego.mp4", ego_frames, fps)
     write_head_pose_csv(out / "head_pose.csv", c2w)
     tmpl_idx = char.template_body_vertex.numpy()
     np.savez_compressed(
         out / "motion.npz", theta=theta, joints_world=joints, head_pose=c2w.astype(np.float64),
-        ego_keypoints_2d=kp2d, ego_keypoints_visible=vis, fps=np.float32(FPS),
+        ego_keypoints_2d=kp2d, ego_keypoints_visible=vis, fps=np.float32(fps),
+        frame_index=keep.astype(np.int32), theta_25fps=theta_25fps,
         dof_names=np.array(S.DOF_NAMES), keypoint_names=np.array(S.KEYPOINT_NAMES),
     )
     np.savez_compressed(
@@ -275,14 +288,14 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
         template_vertices=body[:, tmpl_idx], template_faces=char.template.faces.numpy().astype(np.int32),
         template_body_vertex=tmpl_idx.astype(np.int32),
     )
-    cameras = {"fps": FPS, "cameras": [c.to_json() for c in views] + [ego0.to_json()],
+    cameras = {"fps": fps, "cameras": [c.to_json() for c in views] + [ego0.to_json()],
                "ego_mount_camera_to_head": ego_mount(char).tolist()}
     (out / "cameras.json").write_text(json.dumps(cameras, indent=1))
     loose = sim.body_looseness > 0.5
     diff = np.linalg.norm(body - lbs, axis=-1)
     meta = {
         "format": DATASET_FORMAT, "version": DATASET_VERSION, "subject": cfg.subject, "sequence": cfg.sequence,
-        "hmd": hmd, "frames": T, "fps": FPS, "clips": spans, "views": [c.name for c in views],
+        "hmd": hmd, "frames": T, "fps": fps, "stride": cfg.stride, "clips": spans, "views": [c.name for c in views],
         "lighting": lighting.name if lighting else ("outdoor" if cfg.outdoor else "studio"), "config": asdict(cfg),
         "phenotype": char.meta.get("phenotype"),
         "cloth_minus_lbs_cm": {"loose_mean": float(diff[:, loose].mean() * 100), "loose_max": float(diff[:, loose].max() * 100),
@@ -364,7 +377,7 @@ conventions (x right, y down, z forward); `world_to_camera` is a row-major 4×4.
 |------|---------|
 | `dataset.json` | metadata: clips and their frame spans, configuration, cloth-minus-LBS statistics, timings |
 | `cameras.json` | every camera: `name`, `model` (`pinhole`/`opencv_fisheye`), `width`, `height`, `K` (3×3), `D` (k1..k4), `world_to_camera` (4×4; the ego camera's per-frame pose is `head_pose` in motion.npz) |
-| `motion.npz` | `theta` [T,54] (docs/SKELETON.md), `joints_world` [T,25,3], `head_pose` [T,4,4] ego camera-to-world, `ego_keypoints_2d` [T,25,2] pixels (OpenCV fisheye projection), `ego_keypoints_visible` [T,25], `fps` |
+| `motion.npz` | `theta` [T,54] (docs/SKELETON.md), `joints_world` [T,25,3], `head_pose` [T,4,4] ego camera-to-world, `ego_keypoints_2d` [T,25,2] pixels (OpenCV fisheye projection), `ego_keypoints_visible` [T,25], `fps`; `frame_index` [T] (index of each recorded frame at 25 fps) and `theta_25fps` (the full 25 fps motion, for motion windows when `--stride` > 1) |
 | `meshes.npz` | `body_vertices` [T,Vb,3] clothed ground-truth surfaces (full resolution), `body_faces`; `template_vertices` [T,V,3] the same surfaces registered on the template (for P2SD), `template_faces`, `template_body_vertex` |
 | `images/<camera>/NNNNNN.jpg` | RGB |
 | `masks/<camera>/NNNNNN.png` | alpha: 255 on the body and headset |
