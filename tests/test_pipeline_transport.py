@@ -6,6 +6,7 @@ import threading
 import time
 
 import pytest
+from redis_server import redis_server
 
 from egoavatar.pipeline.client import ResultReader, result_header, submit
 from egoavatar.pipeline.messages import STAGE_TYPES
@@ -13,7 +14,6 @@ from egoavatar.pipeline.stage import PassThrough
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.pipeline.worker import StageWorker, WorkerConfig
 from egoavatar.v1 import egoavatar_pb2 as pb
-from redis_server import redis_server
 
 
 @pytest.fixture()

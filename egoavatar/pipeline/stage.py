@@ -67,6 +67,6 @@ class PassThrough(Stage):
             for v in views:
                 w, h = max(8, v.width or 64), max(8, v.height or 64)
                 img = np.full((h, w, 3), 96 + (msg.header.seq * 7) % 64, np.uint8)
-                ok, jpg = cv2.imencode(".jpg", img)
+                _, jpg = cv2.imencode(".jpg", img)
                 out.views.add(name=v.name or "view", image=jpg.tobytes(), encoding="jpeg", width=w, height=h)
         return out, (msg.header.seq if self.stateful else None)
