@@ -40,12 +40,12 @@ class IKConfig:
     w_data: float = 1.0
     w_temporal: float = 0.25
     w_limit: float = 20.0
-    w_reg: float = 0.01
+    w_reg: float = 0.05
     coarse_iterations: int = 3
     fine_iterations: int = 6
     cold_iterations: int = 30  # first frame of a session / batch initialisation (no warm start)
     damping: float = 1e-3
-    irls_eps: float = 5e-3  # metres / radians: below this a norm is treated as quadratic
+    irls_eps: float = 0.02  # metres / radians: below this a norm is treated as quadratic (Charbonnier-like)
     min_valid_joints: int = 4
     jump_threshold_m: float = 0.5  # median joint displacement in one frame that counts as a jump
     jump_patience: int = 5  # consecutive jump frames after which the new position is accepted

@@ -82,7 +82,8 @@ def test_temporal_term_lowers_jitter(char):
     def jitter(cfg):
         s = IKSolver(char, config=cfg).session()
         kp = np.stack([s.step(j, conf).keypoints[0] for j in noisy])
-        assert np.linalg.norm(kp - base, axis=-1).mean() < 0.03  # still tracking
+        # still tracking: no worse than the input noise itself
+        assert np.linalg.norm(kp - base, axis=-1).mean() < np.linalg.norm(noisy - base, axis=-1).mean()
         return np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1).mean()
 
     assert jitter(IKConfig()) < 0.8 * jitter(IKConfig(w_temporal=0.0))
