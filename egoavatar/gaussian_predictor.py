@@ -1,0 +1,252 @@
+"""GaussianPredictor (paper §5, supp. "Details about the GaussianPredictor").
+
+One 3D Gaussian per UV texel covered by the template's atlas. Per frame: the posed, deformed mesh
+gives every texel an initial position x̂, rotation φ̂ (its triangle's tangent frame) and normal n̂ by
+barycentric interpolation; a UNet in UV space takes the normal map and the skeleton root position
+and predicts per texel Δx (3), Δφ (quaternion, 4), SH colour of degree 3 (48), scale (3) and
+opacity (1) — 59 channels. The Gaussian is (x̂ + Δx, φ̂ ⊗ Δφ, SH, scale, opacity), splatted by
+``egoavatar.splatting.rasterization``. Head and body Gaussians are separate sets (texels of head
+triangles vs the rest): all are trained on ``train_nohmd``, the body ones fine-tuned on ``train_hmd``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from egoavatar.character import skeleton as S
+from egoavatar.character.model import Character
+from egoavatar.character.uv import rasterize_uv
+from egoavatar.errors import ArtifactError, InvalidInputError
+
+OUT_CHANNELS = 59  # Δx 3 + Δφ 4 + SH 48 + scale 3 + opacity 1
+SH_DEGREE = 3
+PRESETS = {"realtime": 128, "quality": 512, "medium": 256}
+
+
+@dataclass
+class GaussianConfig:
+    uv_resolution: int = 128
+    width: float = 0.25  # channel multiplier of the supplementary's UNet (1.0 = 64/128/256/512/512)
+    max_offset_m: float = 0.015
+    sh_degree: int = SH_DEGREE
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GaussianConfig:
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+# ----------------------------------------------------------------------------- UV-space geometry
+@dataclass
+class TexelTable:
+    """Which triangle covers each used texel and where (precomputed once per character and resolution)."""
+
+    resolution: int
+    rows: Tensor  # [N] int64
+    cols: Tensor  # [N] int64
+    face: Tensor  # [N] int64
+    bary: Tensor  # [N, 3] float32
+    is_head: Tensor  # [N] bool, texels of head triangles (the separately trained head Gaussians)
+    texel_area: Tensor  # [N] float32, rest surface area each texel stands for (m²)
+
+    @classmethod
+    def build(cls, char: Character, resolution: int) -> TexelTable:
+        uv = char.template.uv.numpy()
+        face_idx, bary = rasterize_uv(uv, resolution)
+        rows, cols = np.nonzero(face_idx >= 0)
+        face = face_idx[rows, cols]
+        f = char.template.faces.numpy()
+        v = char.template.vertices.numpy()
+        area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+        count = np.bincount(face, minlength=len(f))
+        head = (char.template.parts.numpy()[f] == S.PARTS.index("head")).all(1)
+        return cls(resolution, torch.as_tensor(rows), torch.as_tensor(cols), torch.as_tensor(face),
+                   torch.as_tensor(bary[rows, cols]), torch.as_tensor(head[face]),
+                   torch.as_tensor(area[face] / np.maximum(count[face], 1), dtype=torch.float32))
+
+
+def vertex_normals_t(vertices: Tensor, faces: Tensor) -> Tensor:
+    """vertices [B, V, 3], faces [F, 3] -> unit area-weighted vertex normals [B, V, 3] (differentiable)."""
+    tri = vertices[:, faces]
+    fn = torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0], dim=-1)
+    n = torch.zeros_like(vertices).index_add_(1, faces.reshape(-1), fn.repeat_interleave(3, dim=1))
+    return F.normalize(n, dim=-1, eps=1e-12)
+
+
+def texel_geometry(vertices: Tensor, faces: Tensor, table: TexelTable) -> tuple[Tensor, Tensor, Tensor]:
+    """Posed vertices [B, V, 3] -> per texel (position [B, N, 3], normal [B, N, 3], rotation quat wxyz [B, N, 4])."""
+    tri = vertices[:, faces[table.face]]  # [B, N, 3, 3]
+    pos = (table.bary[None, :, :, None] * tri).sum(2)
+    vn = vertex_normals_t(vertices, faces)[:, faces[table.face]]
+    n = F.normalize((table.bary[None, :, :, None] * vn).sum(2), dim=-1, eps=1e-12)
+    t = tri[:, :, 1] - tri[:, :, 0]
+    t = F.normalize(t - (t * n).sum(-1, keepdim=True) * n, dim=-1, eps=1e-12)
+    b = torch.cross(n, t, dim=-1)
+    R = torch.stack([t, b, n], dim=-1)  # columns: tangent, bitangent, normal
+    q = roma.rotmat_to_unitquat(R)  # (x, y, z, w)
+    return pos, n, torch.cat([q[..., 3:], q[..., :3]], dim=-1)
+
+
+def normal_map(normals: Tensor, table: TexelTable) -> Tensor:
+    """Per-texel normals [B, N, 3] -> UV normal map [B, 3, R, R] (zero where no triangle)."""
+    B, R = normals.shape[0], table.resolution
+    out = normals.new_zeros(B, 3, R * R)
+    out[:, :, table.rows * R + table.cols] = normals.transpose(1, 2)
+    return out.reshape(B, 3, R, R)
+
+
+def quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product of (w, x, y, z) quaternions [..., 4]."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+# ----------------------------------------------------------------------------- the UNet (supplementary)
+def _block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class UNet(nn.Module):
+    """Input conv 64; down 128, 256, 512, 512 (2×2 max-pool + two conv blocks); up 256, 128, 64, 64
+    (bilinear ×2 + skip + two conv blocks); output conv 59. ``width`` scales every channel count."""
+
+    def __init__(self, in_channels: int, out_channels: int = OUT_CHANNELS, width: float = 1.0):
+        super().__init__()
+        c = lambda n: max(4, round(n * width))  # noqa: E731
+        self.inc = _block(in_channels, c(64))
+        downs = [c(64), c(128), c(256), c(512), c(512)]
+        self.down = nn.ModuleList(nn.Sequential(nn.MaxPool2d(2), _block(downs[i], downs[i + 1]),
+                                                _block(downs[i + 1], downs[i + 1])) for i in range(4))
+        ups = [c(256), c(128), c(64), c(64)]
+        prev = downs[4]
+        self.up = nn.ModuleList()
+        for i, skip in enumerate(reversed(downs[:4])):
+            self.up.append(nn.Sequential(_block(prev + skip, ups[i]), _block(ups[i], ups[i])))
+            prev = ups[i]
+        self.outc = nn.Conv2d(prev, out_channels, 1)
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, Cin, R, R] -> [B, Cout, R, R]
+        skips = [self.inc(x)]
+        for d in self.down:
+            skips.append(d(skips[-1]))
+        h = skips.pop()
+        for u in self.up:
+            s = skips.pop()
+            h = F.interpolate(h, size=s.shape[-2:], mode="bilinear", align_corners=False)
+            h = u(torch.cat([h, s], dim=1))
+        return self.outc(h)
+
+
+class GaussianPredictorNet(nn.Module):
+    """F_C-UNet(n, x0): UV normal map [B, 3, R, R] and root position [B, 3] -> raw 59-channel maps."""
+
+    def __init__(self, cfg: GaussianConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.unet = UNet(3 + 3, OUT_CHANNELS, cfg.width)
+        with torch.no_grad():  # start from small offsets, neutral colour, texel-sized, mostly opaque splats
+            self.unet.outc.weight.mul_(0.01)
+            self.unet.outc.bias.zero_()
+
+    def forward(self, normals: Tensor, root: Tensor) -> Tensor:
+        R = normals.shape[-1]
+        x = torch.cat([normals, root[:, :, None, None].expand(-1, -1, R, R)], dim=1)
+        return self.unet(x)
+
+
+def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: GaussianConfig) -> dict[str, Tensor]:
+    """Raw UNet maps [B, 59, R, R] + texel geometry -> Gaussians (means, quats, scales, opacities, sh) [B, N, ...]."""
+    R = table.resolution
+    g = raw.reshape(raw.shape[0], OUT_CHANNELS, R * R)[:, :, table.rows * R + table.cols].transpose(1, 2)  # [B,N,59]
+    dx = torch.tanh(g[..., 0:3]) * cfg.max_offset_m
+    dq = F.normalize(g[..., 3:7] + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=g.dtype), dim=-1)
+    sh = g[..., 7:55].reshape(*g.shape[:2], 16, 3)
+    base = torch.sqrt(table.texel_area).to(g)[None, :, None] * 0.6
+    scales = base * torch.exp(torch.clamp(g[..., 55:58], -3.0, 1.5))
+    opac = torch.sigmoid(g[..., 58] + 3.0)
+    return {"means": pos + dx, "quats": quat_mul(quat, dq), "scales": scales, "opacities": opac, "sh": sh}
+
+
+# ----------------------------------------------------------------------------- inference
+class GaussianPredictor:
+    """Runs the exported GaussianPredictor UNet (ONNX) for one avatar and renders its Gaussians."""
+
+    def __init__(self, char: Character, model_path: str | Path, threads: int = 1):
+        import json
+
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(str(model_path), opts, providers=_providers(ort))
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ArtifactError(f"cannot load the GaussianPredictor {model_path}: {exc}") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.cfg = GaussianConfig.from_dict(json.loads(meta.get("config", "{}")))
+        self.char = char
+        self.table = TexelTable.build(char, self.cfg.uv_resolution)
+        self.faces = char.template.faces
+
+    @classmethod
+    def from_bundle(cls, bundle, threads: int = 1) -> GaussianPredictor:
+        return cls(bundle.character(), bundle.path("gaussian_predictor"), threads)
+
+    def predict(self, vertices: np.ndarray, root: np.ndarray) -> dict[str, Tensor]:
+        """vertices [V, 3] posed mesh (M or M'), root [3] -> one frame's Gaussians."""
+        v = torch.as_tensor(np.asarray(vertices, dtype=np.float32))[None]
+        if v.shape[1:] != self.char.template.vertices.shape or not torch.isfinite(v).all():
+            raise InvalidInputError(f"mesh must be [{self.char.num_vertices}, 3] finite vertices")
+        pos, n, q = texel_geometry(v, self.faces, self.table)
+        nm = normal_map(n, self.table).numpy()
+        raw = self.session.run(None, {"normals": nm, "root": np.asarray(root, np.float32).reshape(1, 3)})[0]
+        g = assemble(torch.from_numpy(raw), self.table, pos, q, self.cfg)
+        return {k: val[0] for k, val in g.items()}
+
+
+def _providers(ort) -> list[str]:
+    avail = ort.get_available_providers()
+    return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in avail]
+
+
+def render_gaussians(g: dict[str, Tensor], camera, background=(0.0, 0.0, 0.0)) -> tuple[Tensor, Tensor]:
+    """One frame's Gaussians into an egoavatar Camera -> (rgb [H, W, 3] in [0, 1], alpha [H, W])."""
+    from egoavatar.splatting import rasterization
+
+    K = torch.tensor(camera.K, dtype=torch.float32).clone()
+    K[0, 2] += 0.5  # OpenCV pixel centres -> gsplat's
+    K[1, 2] += 0.5
+    model = "fisheye" if camera.model == "opencv_fisheye" else "pinhole"
+    radial = torch.tensor(camera.D, dtype=torch.float32)[None] if model == "fisheye" else None
+    colors, alphas, _ = rasterization(
+        g["means"], g["quats"], g["scales"], g["opacities"], g["sh"],
+        torch.tensor(camera.world_to_camera, dtype=torch.float32)[None], K[None], camera.width, camera.height,
+        sh_degree=SH_DEGREE, camera_model=model, radial_coeffs=radial,
+        backgrounds=torch.tensor(background, dtype=torch.float32)[None])
+    return colors[0].clamp(0, 1), alphas[0, ..., 0]
+
+
+def export_onnx(net: GaussianPredictorNet, path: Path) -> Path:
+    import json
+
+    import onnx
+
+    net = net.eval()
+    R = net.cfg.uv_resolution
+    args = (torch.zeros(1, 3, R, R), torch.zeros(1, 3))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(net, args, str(path), input_names=["normals", "root"], output_names=["raw"], opset_version=17,
+                      dynamo=False)
+    model = onnx.load(str(path))
+    entry = model.metadata_props.add()
+    entry.key, entry.value = "config", json.dumps(asdict(net.cfg))
+    onnx.save(model, str(path))
+    return path

@@ -1,0 +1,254 @@
+"""The four paper stages as pipeline stage objects (thin wiring around the domain modules).
+
+Models are loaded once per process from the avatar bundles, several avatars per process with an
+LRU bound. Per-session state (IK, geometry) is plain data, so the transport can keep it in Redis.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from egoavatar.bundle import AvatarBundle
+from egoavatar.cameras import Camera
+from egoavatar.character import skeleton as S
+from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.pipeline.messages import matrix, next_header, pack_floats
+from egoavatar.pipeline.stage import Stage
+from egoavatar.studio.rig import EGO_NATIVE, ego_camera
+from egoavatar.v1 import egoavatar_pb2 as pb
+from egoavatar.views import camera_from_proto
+
+MAX_IMAGE_PIXELS = 4096 * 4096
+
+
+class AvatarCache:
+    """Loaded avatars, least recently used first out."""
+
+    def __init__(self, loader, max_items: int = 4):
+        self.loader, self.max = loader, max_items
+        self.items: OrderedDict[str, Any] = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, name: str):
+        if not name:
+            raise InvalidInputError("frame names no avatar")
+        with self.lock:
+            if name in self.items:
+                self.items.move_to_end(name)
+                return self.items[name]
+        value = self.loader(name)  # outside the lock: loading may take a while
+        with self.lock:
+            self.items[name] = value
+            while len(self.items) > self.max:
+                self.items.popitem(last=False)
+        return value
+
+
+def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndarray:
+    """-> RGB uint8 [H, W, 3]; clear errors for undecodable data or sizes that disagree."""
+    if width * height > MAX_IMAGE_PIXELS or width <= 0 or height <= 0:
+        raise InvalidInputError(f"image size {width}×{height} is out of range")
+    if encoding in ("jpeg", "jpg", "png"):
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InvalidInputError(f"cannot decode the {encoding} image ({len(data)} bytes)")
+        img = img[:, :, ::-1]
+    elif encoding == "raw_rgb8":
+        if len(data) != width * height * 3:
+            raise InvalidInputError(f"raw_rgb8 image has {len(data)} bytes, expected {width * height * 3}")
+        img = np.frombuffer(data, np.uint8).reshape(height, width, 3)
+    else:
+        raise InvalidInputError(f"unknown image encoding {encoding!r} (jpeg, png, raw_rgb8)")
+    if img.shape[:2] != (height, width):
+        raise InvalidInputError(f"image is {img.shape[1]}×{img.shape[0]} but the frame says {width}×{height}")
+    return np.ascontiguousarray(img)
+
+
+def headset_camera(width: int, height: int, camera_to_world) -> Camera:
+    """The headset's fisheye (the studio's ego camera model) at this frame size and pose."""
+    if abs(width / height - EGO_NATIVE[0] / EGO_NATIVE[1]) > 0.01:
+        raise InvalidInputError(f"the headset camera is {EGO_NATIVE[0]}×{EGO_NATIVE[1]} (5:4); got {width}×{height}")
+    c2w = matrix(camera_to_world)
+    if not np.isfinite(c2w).all():
+        raise InvalidInputError("headset pose contains NaN or inf")
+    R = c2w[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(R) - 1) > 1e-3:
+        raise InvalidInputError("headset pose rotation is not orthonormal")
+    cam = ego_camera(width / EGO_NATIVE[0])
+    cam.world_to_camera = np.linalg.inv(c2w)
+    return cam
+
+
+def _bundle(name: str) -> AvatarBundle:
+    try:
+        return AvatarBundle.open(name)
+    except NotFoundError:
+        raise
+    except Exception as exc:
+        raise NotFoundError(f"avatar {name!r} cannot be loaded: {exc}") from None
+
+
+# ----------------------------------------------------------------------------- pose
+class PoseStage(Stage):
+    name, stateful, input_type, output_type = "pose", False, pb.EgoFrame, pb.PoseDetections
+
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1):
+        from egoavatar.pose_detector import EgoPoseDetector
+
+        def load(name: str):
+            b = _bundle(name)
+            return EgoPoseDetector(b.path("pose_detector"), threads=ort_threads)
+
+        self.models = AvatarCache(load, max_avatars)
+
+    def process(self, msg: pb.EgoFrame, state=None):
+        det_model = self.models.get(msg.header.avatar)
+        img = decode_image(msg.image, msg.encoding, msg.width, msg.height)
+        cam = headset_camera(msg.width, msg.height, msg.camera_to_world)
+        det = det_model.detect(img, cam, cam.camera_to_world)
+        out = pb.PoseDetections(width=msg.width, height=msg.height)
+        out.header.CopyFrom(next_header(msg))
+        out.joints_camera[:] = pack_floats(det.joints_cam)
+        out.joints_world[:] = pack_floats(det.joints_world)
+        out.confidence[:] = pack_floats(det.confidence)
+        out.camera_to_world[:] = list(msg.camera_to_world)
+        _, png = cv2.imencode(".png", (np.clip(det.silhouette, 0, 1) * 255).astype(np.uint8))
+        out.silhouette = png.tobytes()
+        return out, None
+
+
+# ----------------------------------------------------------------------------- IK
+@dataclass
+class IKState:
+    theta: np.ndarray | None = None
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
+    keypoints: np.ndarray | None = None
+    jump_count: int = 0
+
+
+class IKStage(Stage):
+    name, stateful, input_type, output_type = "ik", True, pb.PoseDetections, pb.Motion
+
+    def __init__(self, max_avatars: int = 4, **_):
+        from egoavatar.cli.ik import load_solver
+
+        self.solvers = AvatarCache(load_solver, max_avatars)
+
+    def process(self, msg: pb.PoseDetections, state: IKState | None):
+        solver = self.solvers.get(msg.header.avatar)
+        joints = np.asarray(msg.joints_world, dtype=np.float64)
+        conf = np.asarray(msg.confidence, dtype=np.float64)
+        if joints.size != S.NUM_KEYPOINTS * 3 or conf.size != S.NUM_KEYPOINTS:
+            raise InvalidInputError(f"detections need 25 joints and 25 confidences, got {joints.size // 3} and {conf.size}")
+        st = state or IKState()
+        sess = solver.session()
+        sess.theta, sess.velocity, sess.keypoints, sess.jump_count = st.theta, st.velocity, st.keypoints, st.jump_count
+        res = sess.step(joints.reshape(25, 3), conf)
+        out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette, width=msg.width, height=msg.height)
+        out.header.CopyFrom(next_header(msg))
+        out.theta[:] = pack_floats(res.theta[0])
+        out.camera_to_world[:] = list(msg.camera_to_world)
+        return out, IKState(sess.theta, sess.velocity, sess.keypoints, sess.jump_count)
+
+
+# ----------------------------------------------------------------------------- geometry
+@dataclass
+class GeometryState:
+    history: list = field(default_factory=list)  # θ of the previous frames (MotionDeformer window)
+    refine: Any = None  # the EgoDeformer's per-session state (MLP weights, low-pass filter)
+
+
+class GeometryStage(Stage):
+    name, stateful, input_type, output_type = "geometry", True, pb.Motion, pb.DeformedMesh
+
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, **_):
+        def load(name: str):
+            b = _bundle(name)
+            char = b.character()
+            md = None
+            if "motion_deformer" in b.manifest["components"]:
+                from egoavatar.motion_deformer import MotionDeformer
+
+                md = MotionDeformer.from_bundle(b, threads=ort_threads)
+            return char, md
+
+        self.models = AvatarCache(load, max_avatars)
+
+    def process(self, msg: pb.Motion, state: GeometryState | None):
+        import torch
+
+        char, md = self.models.get(msg.header.avatar)
+        theta = np.asarray(msg.theta, dtype=np.float32)
+        if theta.shape != (S.NUM_DOF,) or not np.isfinite(theta).all():
+            raise InvalidInputError("motion needs 54 finite DoFs")
+        st = state or GeometryState()
+        st.history = ([*st.history, theta] if st.history else [theta] * 3)[-3:]
+        if md is not None:
+            verts = md(np.stack(st.history))["vertices"][0]
+        else:  # the avatar has no MotionDeformer: linear blend skinning of the template (eq. 1, α = I, t = d = 0)
+            with torch.no_grad():
+                verts = char.pose(torch.from_numpy(theta)[None])[0].numpy()
+        if st.refine is not None or msg.silhouette:
+            verts, st.refine = self._refine(char, verts, msg, st.refine)
+        out = pb.DeformedMesh(vertices=np.asarray(verts, dtype="<f4").tobytes(), num_vertices=len(verts))
+        out.header.CopyFrom(next_header(msg))
+        out.theta[:] = list(msg.theta)
+        return out, st
+
+    def _refine(self, char, verts, msg, refine_state):
+        """EgoDeformer against the detector's silhouette (when the module is available)."""
+        try:
+            from egoavatar import ego_deformer
+        except ImportError:
+            return verts, None
+        mask = cv2.imdecode(np.frombuffer(msg.silhouette, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise InvalidInputError("silhouette is not a decodable PNG")
+        cam = headset_camera(msg.width, msg.height, msg.camera_to_world)
+        return ego_deformer.refine_step(char, verts, mask.astype(np.float32) / 255, cam, refine_state,
+                                        preset=msg.header.preset or "realtime")
+
+
+# ----------------------------------------------------------------------------- render
+class RenderStage(Stage):
+    name, stateful, input_type, output_type = "render", False, pb.DeformedMesh, pb.RenderedFrame
+
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, **_):
+        from egoavatar.gaussian_predictor import GaussianPredictor
+
+        self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars)
+
+    def process(self, msg: pb.DeformedMesh, state=None):
+        from egoavatar.gaussian_predictor import render_gaussians
+
+        gp = self.models.get(msg.header.avatar)
+        n = msg.num_vertices
+        if len(msg.vertices) != n * 12:
+            raise InvalidInputError(f"mesh has {len(msg.vertices)} bytes for {n} vertices")
+        verts = np.frombuffer(msg.vertices, dtype="<f4").reshape(n, 3)
+        theta = np.asarray(msg.theta, dtype=np.float32)
+        root = theta[:3] + gp.char.joint_centers[0].numpy() if theta.size == S.NUM_DOF else verts.mean(0)
+        g = gp.predict(verts, root)
+        out = pb.RenderedFrame()
+        out.header.CopyFrom(next_header(msg))
+        if not msg.header.views:
+            raise InvalidInputError("the frame requests no views")
+        for vc in msg.header.views:
+            cam = camera_from_proto(vc)
+            rgb, _ = render_gaussians(g, cam)
+            _, jpg = cv2.imencode(".jpg", (rgb.detach().numpy()[:, :, ::-1] * 255).astype(np.uint8))
+            out.views.add(name=cam.name, image=jpg.tobytes(), encoding="jpeg", width=cam.width, height=cam.height)
+        return out, None
+
+
+STAGES = {"pose": PoseStage, "ik": IKStage, "geometry": GeometryStage, "render": RenderStage}
+
+
+def make_stage(name: str, **kw) -> Stage:
+    return STAGES[name](**kw)
