@@ -59,7 +59,8 @@ class PassThrough(Stage):
             raise RuntimeError(f"out of order: got seq {msg.header.seq} after {state}")
         out = self.output_type()
         out.header.CopyFrom(msg.header)
-        if self.output_type is pb.RenderedFrame:  # a real, decodable image per requested view (grey)
+        if self.output_type is pb.RenderedFrame:
+            out.theta[:] = [0.0] * 54  # a real, decodable image per requested view (grey)
             import cv2
             import numpy as np
 

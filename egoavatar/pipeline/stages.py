@@ -235,8 +235,11 @@ class RenderStage(Stage):
         theta = np.asarray(msg.theta, dtype=np.float32)
         root = theta[:3] + gp.char.joint_centers[0].numpy() if theta.size == S.NUM_DOF else verts.mean(0)
         g = gp.predict(verts, root)
-        out = pb.RenderedFrame()
+        out = pb.RenderedFrame(vertices=msg.vertices, num_vertices=n)
         out.header.CopyFrom(next_header(msg))
+        out.theta[:] = list(msg.theta)
+        if "gaussians" in msg.header.outputs:
+            out.gaussians_ply = gaussians_ply_bytes(g)
         if not msg.header.views:
             raise InvalidInputError("the frame requests no views")
         for vc in msg.header.views:
@@ -245,6 +248,19 @@ class RenderStage(Stage):
             _, jpg = cv2.imencode(".jpg", (rgb.detach().numpy()[:, :, ::-1] * 255).astype(np.uint8))
             out.views.add(name=cam.name, image=jpg.tobytes(), encoding="jpeg", width=cam.width, height=cam.height)
         return out, None
+
+
+def gaussians_ply_bytes(g: dict) -> bytes:
+    import tempfile
+    from pathlib import Path
+
+    from egoavatar.splatting import save_ply
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "g.ply"
+        save_ply(path, g["means"].detach(), g["quats"].detach(), g["scales"].detach(), g["opacities"].detach(),
+                 g["sh"].detach())
+        return path.read_bytes()
 
 
 STAGES = {"pose": PoseStage, "ik": IKStage, "geometry": GeometryStage, "render": RenderStage}
