@@ -1,0 +1,121 @@
+"""The embedded pipeline behind `egoavatar run`: the same stage objects as the services, in one process."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from egoavatar.errors import InvalidInputError
+from egoavatar.pipeline.messages import STAGE_ORDER
+from egoavatar.pipeline.stages import make_stage
+from egoavatar.v1 import egoavatar_pb2 as pb
+from egoavatar.views import camera_to_proto, preset_camera
+
+MAX_FRAMES = 100_000
+
+
+def read_video(path: Path) -> Iterator[tuple[np.ndarray, float]]:
+    """Frames (RGB uint8) and the stream's frame rate, with clear errors for unreadable files."""
+    import av
+
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, OSError) as exc:
+        raise InvalidInputError(f"{path} is not a readable video: {exc}") from None
+    with container:
+        if not container.streams.video:
+            raise InvalidInputError(f"{path} has no video stream")
+        stream = container.streams.video[0]
+        fps = float(stream.average_rate or 25)
+        try:
+            for frame in container.decode(stream):
+                yield frame.to_ndarray(format="rgb24"), fps
+        except av.error.FFmpegError as exc:
+            raise InvalidInputError(f"{path}: the video is corrupt or truncated ({exc})") from None
+
+
+def static_head_pose(avatar: str) -> np.ndarray:
+    """Without a tracked pose (in-the-wild clips): the headset where it sits on the standing avatar."""
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.studio.rig import ego_mount
+
+    return ego_mount(AvatarBundle.open(avatar).character())
+
+
+@dataclass
+class StageTimes:
+    ms: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGE_ORDER})
+
+    def summary(self) -> dict[str, float]:
+        return {s: float(np.mean(v)) if v else 0.0 for s, v in self.ms.items()}
+
+
+class EmbeddedPipeline:
+    """pose → ik → geometry → render for one session, in order, in this process."""
+
+    def __init__(self, avatar: str, views: list[str], preset: str = "realtime", outputs: tuple[str, ...] = ()):
+        self.avatar, self.views, self.preset, self.outputs = avatar, views, preset, outputs
+        self.stages = {name: make_stage(name, max_avatars=1, ort_threads=1) for name in STAGE_ORDER}
+        self.states: dict[str, object] = {}
+        self.times = StageTimes()
+
+    def frame(self, seq: int, rgb: np.ndarray, camera_to_world: np.ndarray, root_hint: np.ndarray) -> pb.FrameResult:
+        h, w = rgb.shape[:2]
+        msg = pb.EgoFrame(image=np.ascontiguousarray(rgb).tobytes(), encoding="raw_rgb8", width=w, height=h)
+        msg.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
+        hd = msg.header
+        hd.session_id, hd.seq, hd.capture_time, hd.avatar, hd.preset = "embedded", seq, time.time(), self.avatar, self.preset
+        hd.flow = pb.LOSSLESS
+        hd.outputs[:] = list(self.outputs)
+        for name in self.views:
+            if name == "ego":
+                from egoavatar.pipeline.stages import headset_camera
+
+                cam = headset_camera(w, h, msg.camera_to_world)
+                cam.name = "ego"
+            else:
+                cam = preset_camera(name, root_hint, seq)
+            camera_to_proto(cam, hd.views.add())
+        cur = msg
+        for name in STAGE_ORDER:
+            stage = self.stages[name]
+            t = time.perf_counter()
+            try:
+                cur, self.states[name] = stage.process(cur, self.states.get(name))
+            except InvalidInputError as exc:
+                res = pb.FrameResult()
+                res.error.header.CopyFrom(cur.header)
+                res.error.stage, res.error.code, res.error.message = name, "invalid_input", str(exc)
+                return res
+            self.times.ms[name].append(1e3 * (time.perf_counter() - t))
+        res = pb.FrameResult()
+        res.frame.CopyFrom(cur)
+        return res
+
+
+def run_video(video: Path, avatar: str, views: list[str], preset: str, head_pose: Path | None = None,
+              outputs: tuple[str, ...] = (), on_frame: Callable | None = None) -> tuple[list[pb.FrameResult], StageTimes]:
+    from egoavatar.studio.capture import read_head_pose_csv
+
+    poses = read_head_pose_csv(head_pose) if head_pose else None
+    static = static_head_pose(avatar) if poses is None else None
+    pipe = EmbeddedPipeline(avatar, views, preset, outputs)
+    results = []
+    root = np.array([0.0, 0.9, 0.0])
+    for seq, (rgb, _fps) in enumerate(read_video(video)):
+        if seq >= MAX_FRAMES:
+            raise InvalidInputError(f"videos are limited to {MAX_FRAMES} frames")
+        if poses is not None and seq >= len(poses):
+            raise InvalidInputError(f"{head_pose} has {len(poses)} poses but the video has more frames")
+        c2w = poses[seq] if poses is not None else static
+        res = pipe.frame(seq, rgb, c2w, root)
+        if res.WhichOneof("result") == "frame" and len(res.frame.theta) == 54:
+            root = np.asarray(res.frame.theta[:3]) + np.array([0.0, 0.9, 0.0])
+        results.append(res)
+        if on_frame:
+            on_frame(seq, res)
+    return results, pipe.times
