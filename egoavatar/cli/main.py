@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from egoavatar.cli import character, ik, studio
+from egoavatar.cli import character, gaussians, ik, studio
 
 app = typer.Typer(
     name="egoavatar",
@@ -15,6 +15,7 @@ app = typer.Typer(
 app.add_typer(character.app, name="character")
 app.add_typer(studio.app, name="studio")
 app.add_typer(ik.app, name="ik")
+app.add_typer(gaussians.app, name="gaussians")
 
 
 @app.callback()
