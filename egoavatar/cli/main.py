@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from egoavatar.cli import character, gaussians, ik, studio
+from egoavatar.cli.run import run
 
 app = typer.Typer(
     name="egoavatar",
@@ -16,6 +17,7 @@ app.add_typer(character.app, name="character")
 app.add_typer(studio.app, name="studio")
 app.add_typer(ik.app, name="ik")
 app.add_typer(gaussians.app, name="gaussians")
+app.command("run")(run)
 
 
 @app.callback()

@@ -1,0 +1,112 @@
+"""`egoavatar run`: the whole pipeline in one process on a video file."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from egoavatar.cli.common import console, handle_errors
+
+
+def _decode(view) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(view.image, np.uint8), cv2.IMREAD_COLOR)
+    return img[:, :, ::-1]
+
+
+def _fit(img: np.ndarray, h: int) -> np.ndarray:
+    import cv2
+
+    return cv2.resize(img, (round(img.shape[1] * h / img.shape[0]), h), interpolation=cv2.INTER_AREA)
+
+
+@handle_errors
+def run(
+    video: Annotated[Path, typer.Argument(help="Egocentric fisheye video (mp4/mov/mkv).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output MP4.")],
+    head_pose: Annotated[Path | None, typer.Option(help="head_pose.csv (frame,tx,ty,tz,qw,qx,qy,qz); default: static.")] = None,
+    avatar: Annotated[str, typer.Option(help="Avatar bundle name or directory.")] = "s1",
+    views: Annotated[str, typer.Option(help="Comma-separated presets: front, orbit, side, back, ego.")] = "front,orbit",
+    preset: Annotated[str, typer.Option(help="realtime | quality")] = "realtime",
+    side_by_side: Annotated[bool, typer.Option(help="Put the egocentric input left of the renders.")] = True,
+    bvh: Annotated[Path | None, typer.Option(help="Also write the solved motion as BVH.")] = None,
+    meshes: Annotated[Path | None, typer.Option(help="Also write one GLB per frame into this directory.")] = None,
+    gaussians: Annotated[Path | None, typer.Option(help="Also write one 3DGS PLY per frame into this directory.")] = None,
+    contact_sheet: Annotated[Path | None, typer.Option(help="Also write a PNG contact sheet.")] = None,
+) -> None:
+    """Run detector → IK → deformers → Gaussians on a video and write the rendered MP4."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from egoavatar.errors import InvalidInputError
+    from egoavatar.pipeline.embedded import read_video, run_video
+    from egoavatar.studio.capture import write_video
+
+    names = [v.strip() for v in views.split(",") if v.strip()]
+    if not names:
+        raise InvalidInputError("--views needs at least one view")
+    if preset not in ("realtime", "quality"):
+        raise InvalidInputError("--preset must be realtime or quality")
+    total = sum(1 for _ in read_video(video))
+    inputs = [f for f, _ in read_video(video)] if side_by_side else None
+    fps = next(read_video(video))[1]
+    t0 = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                  TimeElapsedColumn(), console=console) as bar:
+        task = bar.add_task("avatar", total=total, rate="")
+        results, times = run_video(video, avatar, names, preset, head_pose,
+                                   outputs=("gaussians",) if gaussians else (),
+                                   on_frame=lambda s, r: bar.update(task, completed=s + 1,
+                                                                    rate=f"{(s + 1) / (time.perf_counter() - t0):.2f} frames/s"))
+    elapsed = time.perf_counter() - t0
+    frames, thetas, errors = [], [], 0
+    for i, res in enumerate(results):
+        if res.WhichOneof("result") != "frame":
+            errors += 1
+            console.print(f"[yellow]frame {i}: {res.error.stage}: {res.error.message}[/yellow]")
+            continue
+        imgs = [_decode(v) for v in res.frame.views]
+        h = imgs[0].shape[0]
+        row = ([_fit(inputs[i], h)] if inputs is not None else []) + [_fit(im, h) for im in imgs]
+        frames.append(np.concatenate(row, axis=1))
+        thetas.append(np.asarray(res.frame.theta, np.float32))
+        if meshes is not None:
+            _write_glb(meshes / f"{i:06d}.glb", avatar, res.frame)
+        if gaussians is not None and res.frame.gaussians_ply:
+            gaussians.mkdir(parents=True, exist_ok=True)
+            (gaussians / f"{i:06d}.ply").write_bytes(res.frame.gaussians_ply)
+    if not frames:
+        raise InvalidInputError("no frame could be processed")
+    write_video(out, frames, fps)
+    if bvh is not None:
+        from egoavatar.bundle import AvatarBundle
+        from egoavatar.studio.bvh import write_bvh
+
+        write_bvh(bvh, AvatarBundle.open(avatar).character(), np.stack(thetas), fps)
+    if contact_sheet is not None:
+        from egoavatar.cli.gaussians import save_contact_sheet
+
+        pick = np.linspace(0, len(frames) - 1, min(12, len(frames))).round().astype(int)
+        save_contact_sheet(contact_sheet, [frames[i] for i in pick], cols=3)
+    stats = {"frames": len(results), "errors": errors, "seconds": elapsed, "frames_per_s": len(results) / elapsed,
+             "ms_per_stage": times.summary()}
+    console.print(json.dumps(stats, indent=1))
+    console.print(f"wrote {out}")
+
+
+def _write_glb(path: Path, avatar: str, frame) -> None:
+    import trimesh
+
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.character.export import uv_split
+
+    char = AvatarBundle.open(avatar).character()
+    v = np.frombuffer(frame.vertices, dtype="<f4").reshape(-1, 3)
+    sv, sf, suv, _ = uv_split(v, char.template.faces.numpy(), char.template.uv.numpy())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(sv, sf, visual=trimesh.visual.TextureVisuals(uv=suv), process=False).export(path)
