@@ -7,9 +7,11 @@ PIP := $(BIN)/pip --disable-pip-version-check -q
 SUBJECT ?= s1
 SUBJECTS := s1 s2 s3
 
-.PHONY: help setup protos test lint format characters character docs bench clean sample mocap textures datasets
+# demo first: the README's first command
+.PHONY: help demo setup protos test lint format characters character docs bench clean sample mocap textures datasets
 
 help:
+	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
 	@echo "make setup        create .venv and install egoavatar with pinned dependencies (+studio, dev)"
 	@echo "make test         run the test suite (what CI runs)"
 	@echo "make lint         ruff"
@@ -31,6 +33,12 @@ egoavatar/v1/egoavatar_pb2.py: protos/egoavatar/v1/egoavatar.proto protos/genera
 	$(BIN)/python protos/generate.py
 
 protos: egoavatar/v1/egoavatar_pb2.py
+
+DEMO_OUT := out/demo
+demo: setup
+	$(BIN)/egoavatar run assets/samples/s1_test_hmd/ego.mp4 --head-pose assets/samples/s1_test_hmd/head_pose.csv \
+		--avatar s1 --views front,orbit --out $(DEMO_OUT)/s1_demo.mp4 --contact-sheet $(DEMO_OUT)/s1_demo.png
+	@echo "demo: $(DEMO_OUT)/s1_demo.mp4 (egocentric input | front | orbit) and $(DEMO_OUT)/s1_demo.png"
 
 setup: $(VENV)/.installed protos
 	@$(BIN)/egoavatar --help > /dev/null && echo "egoavatar installed in $(VENV)"
