@@ -8,7 +8,7 @@ SUBJECT ?= s1
 SUBJECTS := s1 s2 s3
 
 # demo first: the README's first command
-.PHONY: help demo setup protos test lint format characters character docs bench clean sample mocap textures datasets
+.PHONY: help demo setup protos test lint format characters character docs bench clean sample mocap textures datasets ik
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -55,6 +55,9 @@ format: setup
 
 character: setup
 	$(BIN)/egoavatar character build --subject $(SUBJECT)
+
+ik: setup
+	$(BIN)/egoavatar ik build --subject $(SUBJECT)
 
 characters: setup
 	for s in $(SUBJECTS); do $(BIN)/egoavatar character build --subject $$s || exit 1; done
