@@ -8,7 +8,7 @@ SUBJECT ?= s1
 SUBJECTS := s1 s2 s3
 
 # demo first: the README's first command
-.PHONY: help demo setup protos test lint format characters character docs bench clean sample mocap textures datasets ik
+.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -18,7 +18,12 @@ help:
 	@echo "make characters   rebuild the committed character files of s1, s2, s3 (needs anny)"
 	@echo "make docs         regenerate generated docs (docs/SKELETON.md)"
 
-$(BIN)/python:
+# system packages the tests need: Chromium + ChromeDriver (browser test) and redis-server
+system:
+	@command -v chromium >/dev/null && command -v chromedriver >/dev/null && command -v redis-server >/dev/null || \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver redis-server)
+
+$(BIN)/python: | system
 	$(PY) -m venv $(VENV)
 	$(PIP) install --upgrade pip==26.3
 
@@ -71,6 +76,7 @@ clean:
 bench: setup
 	$(BIN)/python benchmarks/bench_character.py
 	$(BIN)/python benchmarks/bench_studio.py
+	$(BIN)/python benchmarks/bench_gateway.py
 
 # committed studio assets
 sample: setup

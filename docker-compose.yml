@@ -2,6 +2,8 @@
 # container names or host ports on workers). Stage services are reachable only on the internal
 # network; the gateway is the only published service. `egoavatar stack up` runs these same
 # services (same commands, same environment) as local processes.
+#   REDIS_PASSWORD=... EGOAVATAR_TOKENS=tenantA:<token>,tenantB:<token> docker compose up
+#   docker compose --profile monitoring up     # + Prometheus and Grafana (http://127.0.0.1:3000)
 name: egoavatar
 
 x-stage: &stage
@@ -95,9 +97,64 @@ services:
       timeout: 5s
       retries: 6
 
+  # The only service with published ports: REST + web page (8000) and the Headset gRPC API (50051).
+  # It refuses to start with the placeholder Redis password or without EGOAVATAR_TOKENS.
+  gateway:
+    <<: *stage
+    command: ["python", "-m", "services.gateway.server"]
+    environment:
+      <<: *stage-env
+      EGOAVATAR_ENVIRONMENT: ${EGOAVATAR_ENVIRONMENT:-production}
+      EGOAVATAR_TOKENS: ${EGOAVATAR_TOKENS:-}
+      EGOAVATAR_HTTP_HOST: 0.0.0.0
+      EGOAVATAR_HTTP_PORT: "8000"
+      EGOAVATAR_HEADSET_PORT: "50051"
+      EGOAVATAR_DATA_DIR: /tmp/egoavatar-jobs
+    tmpfs: ["/tmp:size=${EGOAVATAR_JOB_SPACE:-4g}"]
+    ports:
+      - "${EGOAVATAR_HTTP_PUBLISH:-8000}:8000"
+      - "${EGOAVATAR_HEADSET_PUBLISH:-50051}:50051"
+    networks: [internal, edge]
+    healthcheck:
+      test: ["CMD", "python", "-m", "egoavatar.pipeline.healthcheck", "--port", "50051"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+
+  # --profile monitoring: Prometheus scrapes the gateway (/metrics) and every stage replica (:9100);
+  # Grafana (published on the loopback interface only) shows deploy/monitoring/grafana/egoavatar.json.
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    profiles: [monitoring]
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--storage.tsdb.retention.time=7d"]
+    volumes:
+      - ./deploy/monitoring/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    read_only: true
+    networks: [internal]
+
+  grafana:
+    image: grafana/grafana:12.1.1
+    profiles: [monitoring]
+    depends_on: [prometheus]
+    environment:
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-change-me}
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_ANALYTICS_REPORTING_ENABLED: "false"
+    volumes:
+      - ./deploy/monitoring/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/monitoring/grafana/egoavatar.json:/var/lib/grafana/dashboards/egoavatar.json:ro
+      - grafana-data:/var/lib/grafana
+    ports: ["127.0.0.1:${GRAFANA_PUBLISH:-3000}:3000"]
+    networks: [internal, edge]
+
 volumes:
   redis-data: {}
+  prometheus-data: {}
+  grafana-data: {}
 
 networks:
   internal:
     internal: true
+  edge: {}

@@ -1,0 +1,56 @@
+"""FastAPI dependencies as Annotated aliases: the gateway state, its settings and the caller's tenant."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request, WebSocket
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from services.gateway.context import Gateway
+from services.gateway.core.auth import bearer
+from services.gateway.core.config import Settings
+from services.gateway.jobs import JobStore
+
+_bearer = HTTPBearer(auto_error=False, description="An API token configured by the operator (EGOAVATAR_TOKENS).")
+
+
+def get_gateway(request: Request) -> Gateway:
+    return request.app.state.gateway
+
+
+def get_ws_gateway(websocket: WebSocket) -> Gateway:
+    return websocket.app.state.gateway
+
+
+GatewayDep = Annotated[Gateway, Depends(get_gateway)]
+WsGatewayDep = Annotated[Gateway, Depends(get_ws_gateway)]
+
+
+def get_settings(gw: GatewayDep) -> Settings:
+    return gw.settings
+
+
+def get_store(gw: GatewayDep) -> JobStore:
+    return gw.store
+
+
+def current_tenant(gw: GatewayDep, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> str:
+    """The tenant of the request's bearer token (401 without a valid one, 429 over the token's rate)."""
+    return gw.auth.authenticate(creds.credentials if creds and creds.scheme.lower() == "bearer" else None)
+
+
+def ws_token(websocket: WebSocket) -> str | None:
+    """A WebSocket's token: the Authorization header, or (browsers) the subprotocol ``bearer.<token>``."""
+    token = bearer(websocket.headers.get("authorization"))
+    if token:
+        return token
+    for proto in websocket.scope.get("subprotocols") or []:
+        if proto.startswith("bearer."):
+            return proto[len("bearer."):]
+    return None
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[JobStore, Depends(get_store)]
+TenantDep = Annotated[str, Depends(current_tenant)]

@@ -1,0 +1,100 @@
+"""The gateway's state, shared by the REST app and the gRPC Headset service of one process."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import redis
+
+from egoavatar.errors import InvalidInputError
+from egoavatar.paths import avatars_dir
+from egoavatar.pipeline.transport import RedisBus
+from services.gateway.artifacts import Characters
+from services.gateway.core.auth import Auth
+from services.gateway.core.config import Settings
+from services.gateway.core.errors import UnavailableError
+from services.gateway.headset import SessionRegistry
+from services.gateway.jobs import JobRunner, JobStore
+from services.gateway.media import remove_tree
+
+log = logging.getLogger("egoavatar.gateway")
+
+
+class Gateway:
+    def __init__(self, settings: Settings):
+        s = self.settings = settings
+        self.redis = redis.Redis.from_url(s.redis_url, socket_timeout=10, socket_connect_timeout=5, health_check_interval=10)
+        self.bus = RedisBus(self.redis, partitions=s.partitions)
+        self.auth = Auth(s.token_tenants, s.rate_per_s, s.rate_burst)
+        self.store = JobStore(self.redis, s.job_ttl_s)
+        self.sessions = SessionRegistry(self.redis)
+        self.runner = JobRunner(self.store, self.bus, s.data_dir, s.job_workers, s.job_inflight, s.job_result_timeout_s,
+                                s.jpeg_quality)
+        self.characters = Characters()
+        self.draining = threading.Event()
+        self.warm = threading.Event()
+        self._stopped = threading.Event()
+        self._started = False
+
+    def start(self) -> None:
+        if self._started:
+            return
+        self._started = True
+        self.settings.data_dir.mkdir(parents=True, exist_ok=True)
+        if not self.settings.tokens:
+            log.warning("EGOAVATAR_TOKENS is empty: development placeholder token %r is accepted", "changethis")
+        threading.Thread(target=self._warm_up, daemon=True, name="warm-up").start()
+        threading.Thread(target=self._sweep, daemon=True, name="sweeper").start()
+
+    def _warm_up(self) -> None:
+        """Import the heavy modules (torch, the studio's head-pose reader, exporters) before the first request."""
+        t = time.monotonic()
+        try:
+            import egoavatar.character.export
+            import egoavatar.studio.bvh
+            import egoavatar.studio.capture
+            import egoavatar.studio.rig  # noqa: F401
+        except Exception:
+            log.exception("warm-up failed")
+        self.warm.set()
+        log.info("warm-up done in %.1f s", time.monotonic() - t)
+
+    def _sweep(self) -> None:
+        """Remove the files of jobs whose records expired."""
+        while not self._stopped.wait(600):
+            try:
+                for d in self.settings.data_dir.iterdir():
+                    if d.is_dir() and time.time() - d.stat().st_mtime > 3600 and self.store.load(d.name) is None:
+                        remove_tree(d)
+            except (OSError, redis.RedisError):
+                log.exception("sweeping job files failed")
+
+    def stop(self) -> None:
+        self.draining.set()
+        self._stopped.set()
+        self.runner.stop()
+
+    # ------------------------------------------------------------------ checks
+    def ready(self) -> tuple[bool, dict[str, str]]:
+        checks = {"redis": "ok", "warm": "ok" if self.warm.is_set() else "starting",
+                  "accepting": "no (shutting down)" if self.draining.is_set() else "ok"}
+        try:
+            self.redis.ping()
+        except redis.RedisError as exc:
+            checks["redis"] = f"unreachable: {type(exc).__name__}"
+        return all(v == "ok" for v in checks.values()), checks
+
+    def check_available(self) -> None:
+        if self.draining.is_set():
+            raise UnavailableError("the gateway is shutting down; retry on another replica")
+
+    def avatars(self) -> list[str]:
+        root = avatars_dir()
+        return sorted(d.name for d in root.iterdir() if (d / "manifest.json").is_file()) if root.is_dir() else []
+
+    def check_avatar(self, name: str) -> None:
+        known = self.avatars()
+        if name not in known:
+            raise InvalidInputError(f"unknown avatar {name!r}; known: {', '.join(known) or 'none'}")

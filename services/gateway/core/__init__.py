@@ -1,0 +1,1 @@
+"""Gateway configuration, errors, auth and metrics."""

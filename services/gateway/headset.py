@@ -1,0 +1,357 @@
+"""The gRPC Headset service: one bidirectional stream per headset session.
+
+The first request configures the session (avatar, views, preset, flow); then frames go in and results
+come out as they are ready, exactly one response per frame. The gateway numbers the frames it passes
+to the pipeline contiguously (so the stateful stages never wait for a frame it dropped) and maps the
+results back to the client's sequence numbers and capture times. LIVE flow: at most
+``live_max_inflight`` frames per session are in the pipeline; a newer frame arriving beyond that is
+dropped at once (a ``dropped`` FrameError); the stages drop stale ones too. LOSSLESS flow instead
+stops reading the stream (gRPC flow control pushes back on the client).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import uuid
+from concurrent import futures
+from typing import TYPE_CHECKING, Any
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from egoavatar.errors import EgoAvatarError, InvalidInputError, NotFoundError
+from egoavatar.pipeline.client import result_header, submit
+from egoavatar.pipeline.messages import add_span
+from egoavatar.v1 import egoavatar_pb2 as pb
+from egoavatar.v1 import egoavatar_pb2_grpc as pbg
+from services.gateway.core.auth import bearer
+from services.gateway.core.errors import PayloadTooLargeError, RateLimitedError, UnavailableError, status_of
+from services.gateway.core.metrics import LIVE_FRAMES, LIVE_LATENCY, LIVE_SESSIONS
+from services.gateway.views import Orbit, root_hint_from_head, root_hint_from_theta, views_from_config
+
+if TYPE_CHECKING:
+    import redis
+
+    from services.gateway.context import Gateway
+
+log = logging.getLogger("egoavatar.gateway.headset")
+SERVICE_NAME = "egoavatar.v1.Headset"
+ENCODINGS = ("jpeg", "png", "raw_rgb8")
+
+
+class SessionRegistry:
+    """Live sessions in Redis (``ea:gw:session:<id>``, per-tenant index), and each session's viewer camera."""
+
+    def __init__(self, r: redis.Redis, prefix: str = "ea:gw", ttl_s: int = 3600):
+        self.r, self.prefix, self.ttl = r, prefix, ttl_s
+
+    def _key(self, sid: str) -> str:
+        return f"{self.prefix}:session:{sid}"
+
+    def _index(self, tenant: str) -> str:
+        return f"{self.prefix}:sessions:{tenant}"
+
+    def open(self, sid: str, tenant: str, avatar: str, views: list[str], flow: str) -> None:
+        now = time.time()
+        pipe = self.r.pipeline()
+        pipe.hset(self._key(sid), mapping={"id": sid, "tenant": tenant, "avatar": avatar, "views": ",".join(views),
+                                           "flow": flow, "state": "live", "started": now, "frames_in": 0,
+                                           "frames_out": 0, "dropped": 0, "latency_p50_ms": 0})
+        pipe.expire(self._key(sid), self.ttl)
+        pipe.zadd(self._index(tenant), {sid: now})
+        pipe.expire(self._index(tenant), self.ttl)
+        pipe.execute()
+
+    def update(self, sid: str, **values: Any) -> None:
+        pipe = self.r.pipeline()
+        pipe.hset(self._key(sid), mapping={k: str(v) for k, v in values.items()})
+        pipe.expire(self._key(sid), self.ttl)
+        pipe.execute()
+
+    def close(self, sid: str, tenant: str, **values: Any) -> None:
+        pipe = self.r.pipeline()
+        pipe.hset(self._key(sid), mapping={"state": "closed", "ended": time.time(), **values})
+        pipe.expire(self._key(sid), 300)
+        pipe.zrem(self._index(tenant), sid)
+        pipe.delete(f"{self.prefix}:viewer:{sid}")
+        pipe.execute()
+
+    def get(self, tenant: str, sid: str) -> dict[str, str]:
+        raw = self.r.hgetall(self._key(sid)) if len(sid) <= 64 else {}
+        d = {k.decode(): v.decode() for k, v in raw.items()}
+        if not d or d.get("tenant") != tenant:
+            raise NotFoundError(f"session {sid!r} not found")
+        return d
+
+    def list(self, tenant: str) -> list[dict[str, str]]:
+        ids = [i.decode() for i in self.r.zrevrange(self._index(tenant), 0, 99)]
+        out = []
+        for sid in ids:
+            try:
+                out.append(self.get(tenant, sid))
+            except NotFoundError:
+                self.r.zrem(self._index(tenant), sid)
+        return out
+
+    def set_viewer(self, sid: str, orbit: Orbit) -> None:
+        self.r.set(f"{self.prefix}:viewer:{sid}", f"{orbit.azimuth},{orbit.elevation},{orbit.distance}", ex=120)
+
+    def viewer(self, sid: str) -> Orbit | None:
+        raw = self.r.get(f"{self.prefix}:viewer:{sid}")
+        if not raw:
+            return None
+        az, el, dist = (float(x) for x in raw.decode().split(","))
+        return Orbit(az, el, dist)
+
+
+def frame_error(session: str, seq: int, capture_time: float, code: str, message: str) -> pb.HeadsetResponse:
+    res = pb.FrameResult()
+    res.error.header.session_id, res.error.header.seq, res.error.header.capture_time = session, seq, capture_time
+    res.error.stage, res.error.code, res.error.message = "gateway", code, message
+    return pb.HeadsetResponse(result=res)
+
+
+class LiveSession:
+    def __init__(self, gw: Gateway, tenant: str, config: pb.SessionConfig):
+        s = gw.settings
+        self.gw, self.tenant, self.s = gw, tenant, s
+        self.avatar = config.avatar or "s1"
+        gw.check_avatar(self.avatar)
+        presets = list(config.view_presets) or ([] if config.views else ["front"])
+        self.spec = views_from_config(list(config.views), presets, s.max_views, s.max_view_pixels)
+        self.preset = config.preset or "realtime"
+        if self.preset not in ("realtime", "quality"):
+            raise InvalidInputError(f"preset must be realtime or quality, got {self.preset!r}")
+        self.flow = config.flow if config.flow == pb.LOSSLESS else pb.LIVE
+        self.static_pose = gw.characters.static_head_pose(self.avatar)
+        self.root = root_hint_from_theta(np.zeros(3))  # from the latest result's θ, for frames without a pose
+        self.id = uuid.uuid4().hex
+        self.started = time.time()
+        self.pending: dict[int, tuple[int, float]] = {}  # pipeline seq -> (client seq, client capture time)
+        self.outbox: queue.SimpleQueue[pb.HeadsetResponse] = queue.SimpleQueue()
+        self.submitted = self.answered = self.frames_in = self.dropped = self.delivered = 0
+        self.latencies: list[float] = []
+        self.cond = threading.Condition()
+        self.feed_done = threading.Event()
+        self.stop = threading.Event()
+        self._viewer: tuple[float, Orbit | None] = (0.0, None)
+        gw.sessions.open(self.id, tenant, self.avatar, self.spec.names(), pb.FlowMode.Name(self.flow))
+
+    # ------------------------------------------------------------------ frames in
+    def _feed(self, requests) -> None:
+        try:
+            for req in requests:
+                if self.stop.is_set():
+                    break
+                if req.WhichOneof("msg") == "frame":
+                    self._frame(req.frame)
+        except Exception as exc:  # the client went away mid-stream
+            if not isinstance(exc, grpc.RpcError):
+                log.exception("session %s: reading frames failed", self.id)
+        finally:
+            self.feed_done.set()
+
+    def _viewer_orbit(self) -> Orbit | None:
+        t, orbit = self._viewer
+        if time.monotonic() - t > 0.1:
+            orbit = self.gw.sessions.viewer(self.id)
+            self._viewer = (time.monotonic(), orbit)
+        return orbit
+
+    def _check(self, f: pb.EgoFrame) -> np.ndarray | None:
+        """Validate an incoming frame; -> its camera_to_world [4, 4] (None: not tracked)."""
+        if not f.image:
+            raise InvalidInputError("frame has no image")
+        if len(f.image) > self.s.live_max_frame_mb * 2**20:
+            raise PayloadTooLargeError(f"frame of {len(f.image) / 2**20:.1f} MiB is over {self.s.live_max_frame_mb:g} MiB")
+        if (f.encoding or "jpeg") not in ENCODINGS:
+            raise InvalidInputError(f"encoding must be one of {', '.join(ENCODINGS)}, got {f.encoding!r}")
+        if not (0 < f.width <= self.s.max_width and 0 < f.height <= self.s.max_height):
+            raise InvalidInputError(f"frame size {f.width}x{f.height} is outside 1..{self.s.max_width}x{self.s.max_height}")
+        if f.encoding == "raw_rgb8" and len(f.image) != f.width * f.height * 3:
+            raise InvalidInputError("raw_rgb8 image size does not match width x height x 3")
+        if not f.camera_to_world:
+            return None
+        c2w = np.asarray(f.camera_to_world, np.float64)
+        if c2w.size != 16 or not np.isfinite(c2w).all():
+            raise InvalidInputError("camera_to_world must be 16 finite numbers (4x4 row-major)")
+        c2w = c2w.reshape(4, 4)
+        R = c2w[:3, :3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.abs(c2w[3] - [0, 0, 0, 1]).max() > 1e-6:
+            raise InvalidInputError("camera_to_world must be a rigid transform")
+        return c2w
+
+    def _frame(self, f: pb.EgoFrame) -> None:
+        arrival = time.time()
+        self.frames_in += 1
+        cseq, cct = int(f.header.seq), float(f.header.capture_time or arrival)
+        try:
+            tracked = self._check(f)
+            c2w = self.static_pose if tracked is None else tracked
+            root = self.root if tracked is None else root_hint_from_head(tracked)
+            views = self.spec.cameras_for(self.submitted, root, c2w, (f.width, f.height), self._viewer_orbit())
+        except EgoAvatarError as exc:
+            LIVE_FRAMES.labels("invalid").inc()
+            self.outbox.put(frame_error(self.id, cseq, cct, "invalid_input", str(exc)))
+            return
+        with self.cond:
+            if self.flow == pb.LIVE and self.submitted - self.answered >= self.s.live_max_inflight:
+                self.dropped += 1
+                LIVE_FRAMES.labels("dropped_gateway").inc()
+                self.outbox.put(frame_error(self.id, cseq, cct, "dropped",
+                                            f"pipeline busy: {self.s.live_max_inflight} frames in flight"))
+                return
+            while self.submitted - self.answered >= self.s.live_max_inflight and not self.stop.is_set():
+                self.cond.wait(0.5)
+            pseq = self.submitted
+            self.pending[pseq] = (cseq, cct)
+            self.submitted += 1
+        out = pb.EgoFrame(image=f.image, encoding=f.encoding or "jpeg", width=f.width, height=f.height,
+                          camera_to_world=c2w.ravel().tolist())
+        h = out.header
+        h.session_id, h.seq, h.avatar, h.preset, h.tenant, h.flow = self.id, pseq, self.avatar, self.preset, self.tenant, self.flow
+        h.capture_time = cct if abs(cct - arrival) < self.s.clock_skew_s else arrival
+        h.views.extend(views)
+        add_span(h, "gateway", arrival)
+        submit(self.gw.bus, out)
+
+    # ------------------------------------------------------------------ results out
+    def run(self, requests, context: grpc.ServicerContext):
+        feeder = threading.Thread(target=self._feed, args=(requests,), daemon=True, name=f"feed-{self.id[:8]}")
+        feeder.start()
+        stream, last_id = self.gw.bus.out_stream(self.id), "0-0"
+        drain_until, last_update = None, 0.0
+        try:
+            while context.is_active():
+                while True:
+                    try:
+                        yield self.outbox.get_nowait()
+                    except queue.Empty:
+                        break
+                if self.feed_done.is_set():
+                    with self.cond:
+                        idle = self.answered >= self.submitted
+                    if idle and self.outbox.empty():
+                        break
+                    drain_until = drain_until or time.monotonic() + self.s.live_drain_s
+                    if time.monotonic() > drain_until:
+                        break
+                resp = self.gw.bus.r.xread({stream: last_id}, count=64, block=20)
+                for _, items in resp or []:
+                    for entry_id, fields in items:
+                        last_id = entry_id
+                        msg = self._result(fields[b"p"])
+                        if msg is not None:
+                            yield msg
+                if time.monotonic() - last_update > 1.0:
+                    last_update = time.monotonic()
+                    self.gw.sessions.update(self.id, **self.counters())
+        finally:
+            self.stop.set()
+            with self.cond:
+                self.cond.notify_all()
+
+    def _result(self, payload: bytes) -> pb.HeadsetResponse | None:
+        t = time.time()
+        res = pb.FrameResult()
+        res.ParseFromString(payload)
+        header = result_header(res)
+        with self.cond:
+            meta = self.pending.pop(int(header.seq), None)
+            if meta is None:
+                return None
+            self.answered += 1
+            self.cond.notify_all()
+        header.seq, header.capture_time = meta
+        add_span(header, "gateway", t)
+        if res.WhichOneof("result") == "frame":
+            self.delivered += 1
+            if len(res.frame.theta) == 54:
+                self.root = root_hint_from_theta(res.frame.theta)
+            LIVE_FRAMES.labels("delivered").inc()
+            if abs(t - meta[1]) < self.s.clock_skew_s:
+                LIVE_LATENCY.observe(t - meta[1])
+                self.latencies.append(t - meta[1])
+        else:
+            self.dropped += res.error.code == "dropped"
+            LIVE_FRAMES.labels("dropped_pipeline" if res.error.code == "dropped" else "failed").inc()
+        return pb.HeadsetResponse(result=res)
+
+    def counters(self) -> dict[str, Any]:
+        lat = self.latencies[-500:]
+        return {"frames_in": self.frames_in, "frames_out": self.delivered, "dropped": self.dropped,
+                "latency_p50_ms": round(1000 * float(np.median(lat)), 1) if lat else 0}
+
+    def close(self) -> None:
+        self.gw.sessions.close(self.id, self.tenant, **self.counters())
+        self.gw.bus.r.delete(self.gw.bus.out_stream(self.id))
+
+
+class HeadsetServicer(pbg.HeadsetServicer):
+    def __init__(self, gw: Gateway):
+        self.gw = gw
+        self._lock = threading.Lock()
+        self.open = 0
+
+    def Stream(self, request_iterator, context):
+        session = None
+        try:
+            metadata = {k.lower(): v for k, v in context.invocation_metadata()}
+            tenant = self.gw.auth.authenticate(bearer(metadata.get("authorization")))
+            self.gw.check_available()
+            first = next(request_iterator, None)
+            if first is None:
+                return
+            if first.WhichOneof("msg") != "config":
+                raise InvalidInputError("the first message of a Headset stream must be a SessionConfig")
+            with self._lock:
+                if self.open >= self.gw.settings.live_max_sessions:
+                    raise UnavailableError(f"this gateway serves {self.gw.settings.live_max_sessions} live sessions at most")
+                self.open += 1
+                LIVE_SESSIONS.set(self.open)
+            try:
+                session = LiveSession(self.gw, tenant, first.config)
+            except BaseException:
+                self._release()
+                raise
+        except EgoAvatarError as exc:
+            _, code, _ = status_of(exc)
+            if isinstance(exc, RateLimitedError):
+                context.set_trailing_metadata((("retry-after", f"{exc.retry_after_s:.1f}"),))
+            context.abort(code, str(exc))
+        log.info("session %s opened (tenant %s)", session.id, session.tenant)
+        try:
+            yield pb.HeadsetResponse(session_id=session.id)
+            yield from session.run(request_iterator, context)
+        finally:
+            session.close()
+            self._release()
+            log.info("session %s closed: %s", session.id, session.counters())
+
+    def _release(self) -> None:
+        with self._lock:
+            self.open -= 1
+            LIVE_SESSIONS.set(self.open)
+
+
+def build_server(gw: Gateway, port: int | None = None) -> tuple[grpc.Server, health.HealthServicer, int]:
+    """The gateway's gRPC server (Headset + health + reflection), not started; -> (server, health, bound port)."""
+    s = gw.settings
+    frame_bytes = int(s.live_max_frame_mb * 2**20) + 2**20
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=s.live_max_sessions + 8, thread_name_prefix="grpc"),
+                         options=[("grpc.max_receive_message_length", frame_bytes),
+                                  ("grpc.max_send_message_length", 64 * 2**20)],
+                         maximum_concurrent_rpcs=s.live_max_sessions + 16)
+    pbg.add_HeadsetServicer_to_server(HeadsetServicer(gw), server)
+    health_servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    bound = server.add_insecure_port(f"{s.grpc_host}:{s.headset_port if port is None else port}")
+    if not bound:
+        raise UnavailableError(f"cannot listen on {s.grpc_host}:{s.headset_port}")
+    return server, health_servicer, bound

@@ -1,0 +1,61 @@
+"""The gateway's FastAPI app: /v1 routers, probes, metrics, the web page, and the domain-error mapping."""
+
+from __future__ import annotations
+
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from egoavatar.errors import EgoAvatarError
+from services.gateway.api.main import api_router
+from services.gateway.api.routes import health
+from services.gateway.context import Gateway
+from services.gateway.core.config import Settings
+from services.gateway.core.errors import RateLimitedError, status_of
+from services.gateway.core.metrics import REQUEST_SECONDS, REQUESTS
+
+STATIC = Path(__file__).parent / "static"
+
+
+def create_app(gateway: Gateway | None = None, settings: Settings | None = None) -> FastAPI:
+    """The app; without ``gateway`` it makes one from ``settings`` and owns its start and stop."""
+    owned = gateway is None
+    gw = gateway or Gateway(settings or Settings())
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        gw.start()
+        yield
+        if owned:
+            gw.stop()
+
+    app = FastAPI(title="egoavatar gateway", version="1", lifespan=lifespan,
+                  description="Egocentric fisheye video → free-viewpoint full-body avatar. Every /v1 call needs "
+                              "`Authorization: Bearer <token>`; the live Headset API is gRPC (egoavatar.v1.Headset).")
+    app.state.gateway = gw
+    app.include_router(health.router)
+    app.include_router(api_router)
+    app.mount("/", StaticFiles(directory=STATIC, html=True), name="web")
+
+    @app.exception_handler(EgoAvatarError)
+    async def domain_error(_request: Request, exc: EgoAvatarError) -> JSONResponse:
+        http, _, code = status_of(exc)
+        headers = {"WWW-Authenticate": "Bearer"} if http == 401 else {}
+        if isinstance(exc, RateLimitedError):
+            headers["Retry-After"] = str(max(1, round(exc.retry_after_s)))
+        return JSONResponse({"detail": str(exc), "code": code}, status_code=http, headers=headers)
+
+    @app.middleware("http")
+    async def count(request: Request, call_next):
+        t = time.perf_counter()
+        response = await call_next(request)
+        route = getattr(request.scope.get("route"), "path", "other")
+        REQUESTS.labels(request.method, route, str(response.status_code)).inc()
+        REQUEST_SECONDS.labels(route).observe(time.perf_counter() - t)
+        return response
+
+    return app

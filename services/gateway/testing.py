@@ -1,0 +1,89 @@
+"""An in-process gateway over model-free (pass-through) stage workers, for tests, the browser test and demos.
+
+Real ports (uvicorn and the gRPC server in threads), a private password-protected redis-server, and
+the four stages as worker threads instead of processes (``egoavatar stack up`` runs the processes).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import secrets
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+
+from egoavatar.pipeline.messages import STAGE_ORDER, STAGE_TYPES
+from egoavatar.pipeline.stage import PassThrough
+from egoavatar.pipeline.topology import free_port
+from egoavatar.pipeline.transport import STATEFUL, RedisBus
+from egoavatar.pipeline.worker import StageWorker, WorkerConfig
+from services.gateway.context import Gateway
+from services.gateway.core.config import Settings
+
+TOKENS = {"tenantA": "tokA-test-0001", "tenantB": "tokB-test-0002"}
+
+
+@dataclass
+class LocalGateway:
+    url: str  # http://127.0.0.1:P
+    grpc_target: str  # 127.0.0.1:G
+    redis_url: str
+    gateway: Gateway
+    tokens: dict[str, str]
+
+
+@contextlib.contextmanager
+def pass_through_workers(redis_url: str, work_s: float = 0.0) -> Iterator[list[StageWorker]]:
+    cfg = WorkerConfig(block_ms=20, lease_ms=1000, claim_idle_ms=1000)
+    workers = [StageWorker(PassThrough(n, *STAGE_TYPES[n], stateful=n in STATEFUL, work_s=work_s),
+                           RedisBus.from_url(redis_url), cfg) for n in STAGE_ORDER]
+    threads = [threading.Thread(target=w.run, daemon=True, name=f"stage-{w.stage.name}") for w in workers]
+    for t in threads:
+        t.start()
+    try:
+        yield workers
+    finally:
+        for w in workers:
+            w.stop.set()
+        for t in threads:
+            t.join(5)
+
+
+@contextlib.contextmanager
+def local_gateway(data_dir: Path, tokens: dict[str, str] | None = None, stages: bool = True, work_s: float = 0.0,
+                  **settings) -> Iterator[LocalGateway]:
+    from egoavatar.cli.stack import redis_process
+    from services.gateway.server import serve
+
+    tokens = tokens or TOKENS
+    with contextlib.ExitStack() as stack:
+        redis_url = stack.enter_context(redis_process(secrets.token_hex(12)))
+        if stages:
+            stack.enter_context(pass_through_workers(redis_url, work_s))
+        s = Settings(environment="development", tokens=",".join(f"{k}:{v}" for k, v in tokens.items()),
+                     redis_url=redis_url, data_dir=data_dir, http_port=free_port(), headset_port=free_port(),
+                     **settings)
+        gw = Gateway(s)
+        stop = threading.Event()
+        thread = threading.Thread(target=serve, args=(s, stop, gw), daemon=True, name="gateway")
+        thread.start()
+        url = f"http://127.0.0.1:{s.http_port}"
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline or not thread.is_alive():
+                raise RuntimeError("the in-process gateway did not become ready")
+            time.sleep(0.1)
+        try:
+            yield LocalGateway(url, f"127.0.0.1:{s.headset_port}", redis_url, gw, tokens)
+        finally:
+            stop.set()
+            thread.join(30)
