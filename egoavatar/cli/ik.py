@@ -107,3 +107,30 @@ def eval_cmd(
     if json_out:
         json_out.write_text(text + "\n")
     console.print(text)
+
+
+def detector_joints(avatar: str, dataset: Path) -> Path:
+    """Run the bundle's EgoPoseDetector over a dataset's ego frames -> .npz (joints_world, confidence)."""
+    import cv2
+
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.cameras import Camera
+    from egoavatar.pose_detector import EgoPoseDetector
+
+    bundle = AvatarBundle.open(avatar)
+    out = Path(dataset) / f"detections_{bundle.subject}.npz"
+    model_file = bundle.path("pose_detector")
+    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime:
+        return out
+    det = EgoPoseDetector(model_file, threads=1)
+    cams = json.loads((Path(dataset) / "cameras.json").read_text())["cameras"]
+    ego = Camera.from_json(next(c for c in cams if c["name"] == "ego"))
+    m = np.load(Path(dataset) / "motion.npz")
+    joints, conf = [], []
+    for t in range(len(m["theta"])):
+        img = cv2.imread(str(Path(dataset) / "images" / "ego" / f"{t:06d}.jpg"))[:, :, ::-1]
+        d = det.detect(np.ascontiguousarray(img), ego, m["head_pose"][t])
+        joints.append(d.joints_world)
+        conf.append(d.confidence)
+    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf))
+    return out

@@ -1,0 +1,66 @@
+"""`egoavatar eval ...`: every component's evaluation on a studio dataset (JSON out)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from egoavatar.cli.common import console, handle_errors
+
+app = typer.Typer(help="Evaluate components on studio datasets (paper metrics).", no_args_is_help=True)
+
+AvatarOpt = Annotated[str, typer.Option(help="Avatar bundle name or directory.")]
+DatasetOpt = Annotated[Path, typer.Option(help="A studio test_hmd dataset directory.")]
+JsonOpt = Annotated[Path | None, typer.Option("--json", help="Write the figures here.")]
+
+
+def _emit(res: dict, json_out: Path | None) -> None:
+    text = json.dumps(res, indent=1)
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+    console.print(text)
+
+
+@app.command()
+@handle_errors
+def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None) -> None:
+    """EgoPoseDetector: MPJPE generic vs personalised, PA-MPJPE, silhouette IoU, ONNX ms/frame."""
+    from egoavatar.training.pose_detector import eval_pose
+
+    _emit(eval_pose(avatar, dataset, json_out), None)
+
+
+@app.command()
+@handle_errors
+def ik(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
+       joints: Annotated[str, typer.Option(help="detector (run the bundle's detector), gt-noisy, or an .npz")] = "detector") -> None:
+    """IKSolver: MPJPE with/without E_Reg, on noisy GT joints and on the detector's joints; jitter; ms/frame."""
+    from egoavatar.cli.ik import detector_joints, eval_ik
+
+    src = str(detector_joints(avatar, dataset)) if joints == "detector" else joints
+    _emit(eval_ik(avatar, dataset, src), json_out)
+
+
+@app.command()
+@handle_errors
+def geometry(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
+             theta: Annotated[str, typer.Option(help="gt, ik-gt-noisy, or a .npy of θ [T,54]")] = "gt",
+             preset: Annotated[str, typer.Option(help="realtime, quality or both")] = "both") -> None:
+    """MotionDeformer / EgoDeformer: P2SD (cm, head excluded) and egocentric silhouette IoU."""
+    from egoavatar.cli.geometry import eval_geometry
+
+    _emit(eval_geometry(avatar, dataset, json_out, preset=preset, theta=theta), None)
+
+
+@app.command()
+@handle_errors
+def appearance(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
+               frames: Annotated[int, typer.Option(help="Frames evaluated (evenly spread).")] = 40) -> None:
+    """GaussianPredictor: PSNR/SSIM on the hold-out views (head excluded)."""
+    from egoavatar.cli.gaussians import eval_appearance
+
+    _emit(eval_appearance(avatar, dataset, frames), json_out)

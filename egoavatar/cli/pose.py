@@ -1,0 +1,120 @@
+"""`egoavatar pose ...`: train, export, evaluate and run the EgoPoseDetector."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from egoavatar.cli.common import console, handle_errors
+
+app = typer.Typer(help="The EgoPoseDetector: generic pretraining, personalisation, ONNX export, evaluation.",
+                  no_args_is_help=True)
+
+PresetOpt = Annotated[str, typer.Option(help="Training preset: tiny (minutes, proves the pipeline) or default.")]
+ResumeOpt = Annotated[bool, typer.Option(help="Continue from RUN/last.pt when it exists.")]
+EpochsOpt = Annotated[int | None, typer.Option(help="Override the preset's epochs.")]
+MinutesOpt = Annotated[float | None, typer.Option(help="Override the preset's training-time budget (minutes).")]
+ThreadsOpt = Annotated[int, typer.Option(help="torch threads (2 on an idle 2-core machine; 1 when it is shared).")]
+SizeOpt = Annotated[int | None, typer.Option(help="Network input side (multiple of 16; default 256).")]
+
+
+def _command() -> str:
+    """The producing command as `egoavatar pose ...` (also when run as `python -m egoavatar.cli.pose`)."""
+    args = sys.argv[1:]
+    if args[:1] == ["pose"]:
+        args = args[1:]
+    return "egoavatar pose " + " ".join(shlex.quote(a) for a in args)
+
+
+@app.command()
+@handle_errors
+def pretrain(
+    data: Annotated[Path, typer.Option(help="`egoavatar studio generic` output (or any studio dataset).")],
+    run: Annotated[Path, typer.Option(help="Run directory: checkpoints, log.jsonl, curves.png.")] = Path("runs/pose/generic"),
+    out: Annotated[Path | None, typer.Option(help="ONNX to write (default assets/models/pose_detector_generic.onnx); "
+                                                  "the .safetensors weights go beside it.")] = None,
+    preset: PresetOpt = "default",
+    epochs: EpochsOpt = None,
+    minutes: MinutesOpt = None,
+    size: SizeOpt = None,
+    seed: Annotated[int, typer.Option()] = 0,
+    threads: ThreadsOpt = 2,
+    resume: ResumeOpt = True,
+) -> None:
+    """Pretrain the generic detector on many random people; export it to ONNX."""
+    from egoavatar.training import pose_detector as T
+
+    cfg = T.preset(preset, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads)
+    best = T.train(cfg, T.find_datasets(data), run, resume=resume, log=console.print, stage="pretrain")
+    onnx_path = out or T.generic_model_path()
+    T.export_onnx(best, onnx_path, onnx_path.with_suffix(".safetensors"))
+    console.print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB) and its .safetensors weights")
+
+
+@app.command()
+@handle_errors
+def personalize(
+    data: Annotated[Path, typer.Option(help="The subject's train_hmd studio dataset.")],
+    subject: Annotated[str, typer.Option("--subject", "-s", help="Subject whose bundle gets the detector.")] = "s1",
+    init: Annotated[Path | None, typer.Option(help="Generic weights (.safetensors or .pt; default "
+                                                   "assets/models/pose_detector_generic.safetensors).")] = None,
+    run: Annotated[Path | None, typer.Option(help="Run directory (default runs/pose/SUBJECT).")] = None,
+    bundle: Annotated[Path | None, typer.Option(help="Avatar bundle directory (default assets/avatars/SUBJECT).")] = None,
+    preset: PresetOpt = "default",
+    epochs: EpochsOpt = None,
+    minutes: MinutesOpt = None,
+    seed: Annotated[int, typer.Option()] = 0,
+    threads: ThreadsOpt = 2,
+    resume: ResumeOpt = True,
+) -> None:
+    """Fine-tune the generic detector on the subject's data; export it into the bundle as `pose_detector`."""
+    from egoavatar.bundle import register_component, resolve_bundle_dir
+    from egoavatar.training import pose_detector as T
+
+    bundle_dir = bundle or resolve_bundle_dir(subject)
+    cfg = T.preset(preset, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads)
+    init_path = init or T.generic_model_path(".safetensors")
+    best = T.train(cfg, T.find_datasets(data), run or Path("runs/pose") / subject, init=init_path, resume=resume,
+                   log=console.print, stage="personalize")
+    T.export_onnx(best, bundle_dir / "pose_detector.onnx")
+    register_component(bundle_dir, "pose_detector", "pose_detector.onnx", _command(), subject)
+    console.print(f"wrote {bundle_dir / 'pose_detector.onnx'} and registered it in {bundle_dir / 'manifest.json'}")
+
+
+@app.command()
+@handle_errors
+def export(
+    checkpoint: Annotated[Path, typer.Argument(help="A run's best.pt / last.pt.")],
+    out: Annotated[Path, typer.Option(help="ONNX file to write.")],
+    weights: Annotated[bool, typer.Option(help="Also write .safetensors weights beside it.")] = False,
+) -> None:
+    """Export a checkpoint to ONNX (opset 17) with the detector's metadata."""
+    from egoavatar.training import pose_detector as T
+
+    T.export_onnx(checkpoint, out, out.with_suffix(".safetensors") if weights else None)
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+
+
+@app.command("eval")
+@handle_errors
+def evaluate(
+    data: Annotated[Path, typer.Option(help="A test_hmd studio dataset.")],
+    avatar: Annotated[str, typer.Option(help="Avatar bundle name or directory.")] = "s1",
+    json_out: Annotated[Path | None, typer.Option(help="Write the metrics here.")] = None,
+    generic: Annotated[Path | None, typer.Option(help="Generic ONNX (default assets/models/...).")] = None,
+    threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
+    every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
+) -> None:
+    """Generic vs personalised MPJPE (cm), PA-MPJPE, silhouette IoU and ms/frame on a test dataset."""
+    from egoavatar.training.pose_detector import eval_pose
+
+    console.print_json(json.dumps(eval_pose(avatar, data, json_out, generic, threads, every)))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()
