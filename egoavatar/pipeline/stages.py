@@ -179,6 +179,7 @@ class GeometryStage(Stage):
             return char, md
 
         self.models = AvatarCache(load, max_avatars)
+        self._sessions: dict = {}  # (avatar, preset) -> an EgoDeformerSession reused for its operators
 
     def process(self, msg: pb.Motion, state: GeometryState | None):
         import torch
@@ -194,7 +195,7 @@ class GeometryStage(Stage):
         else:  # the avatar has no MotionDeformer: linear blend skinning of the template (eq. 1, α = I, t = d = 0)
             with torch.no_grad():
                 verts = char.pose(torch.from_numpy(theta)[None])[0].numpy()
-        if st.refine is not None or msg.silhouette:
+        if msg.silhouette and msg.header.preset != "off":
             verts, st.refine = self._refine(char, verts, msg, st.refine)
         out = pb.DeformedMesh(vertices=np.asarray(verts, dtype="<f4").tobytes(), num_vertices=len(verts))
         out.header.CopyFrom(next_header(msg))
@@ -202,17 +203,32 @@ class GeometryStage(Stage):
         return out, st
 
     def _refine(self, char, verts, msg, refine_state):
-        """EgoDeformer against the detector's silhouette (when the module is available)."""
-        try:
-            from egoavatar import ego_deformer
-        except ImportError:
-            return verts, None
+        """EgoDeformer against the detector's silhouette; its per-session state is plain data (MLP and
+        Adam state dicts, the low-pass filter's value), so any replica can continue the session."""
+        from egoavatar.ego_deformer import EgoDeformerSession, ego_camera_at
+
         mask = cv2.imdecode(np.frombuffer(msg.silhouette, np.uint8), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise InvalidInputError("silhouette is not a decodable PNG")
         cam = headset_camera(msg.width, msg.height, msg.camera_to_world)
-        return ego_deformer.refine_step(char, verts, mask.astype(np.float32) / 255, cam, refine_state,
-                                        preset=msg.header.preset or "realtime")
+        preset = msg.header.preset or "realtime"
+        key = (msg.header.avatar, preset)
+        sess = self._sessions.get(key)
+        if sess is None:
+            sess = self._sessions[key] = EgoDeformerSession(char, preset)
+        sess.reset()
+        st = refine_state or {}
+        if st.get("mlp") is not None:
+            sess._fresh()
+            sess.mlp.load_state_dict(st["mlp"])
+            sess.opt.load_state_dict(st["opt"])
+        sess.filter.state = st.get("filter")
+        sess.frames = st.get("frames", 0)
+        res = sess.step(verts, mask, ego_camera_at(cam, cam.camera_to_world))
+        new_state = {"mlp": None if sess.mlp is None else sess.mlp.state_dict(),
+                     "opt": None if sess.opt is None else sess.opt.state_dict(),
+                     "filter": sess.filter.state, "frames": sess.frames}
+        return res.vertices, new_state
 
 
 # ----------------------------------------------------------------------------- render
