@@ -1,0 +1,304 @@
+"""EgoDeformer (paper §4.4, supp.): per-frame test-time refinement of the surface against the ego silhouette.
+
+A coordinate MLP F (4 layers: three of Linear + BatchNorm + ReLU with 64 channels, then a linear
+layer with 3 outputs) maps each vertex v of the MotionDeformer's surface M to a displacement;
+M' = v + F(v). Per frame, Adam (lr 1e-3, weight decay 1e-4) minimises
+    w_sil E_Sil + w_lap E_Lap + w_ARAP E_ARAP,   w_sil = 800, w_lap = 0.1, w_ARAP = 2  (supp.)
+with our normalisations (the paper gives none):
+    E_Sil  mean over pixels of (Π(M') − I_Sil)², Π our soft fisheye rasteriser (``egoavatar.silhouette``);
+           pixels marked "ignore" (the headset, which hides the body but is not part of the mesh) do not count;
+    E_Lap  mean over vertices of ‖(L F)_i‖² in cm², L the uniform 1-ring Laplacian: the displacement is
+           smooth while the MotionDeformer's folds (L v) are kept;
+    E_ARAP Σ_k mean_{i∈C(k)} ‖v_i + F(v_i) − (R_k v_i + t_k)‖₁ in cm over the five exposed parts (head,
+           hands, feet), (R_k, t_k) the rigid fit (Kabsch, by SVD) of each part's vertices before -> after,
+           held fixed within an iteration as in ARAP's local step.
+The MLP works in the ego camera's frame (the headset's: the body hangs below it in much the same
+place every frame), so a realtime session can warm-start from the previous frame's weights; its
+output is scaled by ``output_scale`` (10 cm) and its last layer starts near zero (a "small initial
+deformation"). A causal first-order low-pass filter (``LowPassFilter``) smooths over time; by
+default it filters the refinement M' − M rather than the vertices, which would make the avatar
+lag its skeletal motion (at 1 m/s and a 4 Hz cut-off, by ~1.5 cm).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from egoavatar.cameras import Camera
+from egoavatar.character import skeleton as S
+from egoavatar.character.model import Character
+from egoavatar.errors import InvalidInputError
+from egoavatar.motion_deformer import gather_matrix, mesh_edges, neighbour_table, sparse_apply
+from egoavatar.silhouette import RenderCameras, SoftRasterSettings, render_silhouettes, silhouette_loss
+
+
+@dataclass(frozen=True)
+class EgoDeformerConfig:
+    iterations: int = 1000
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    w_sil: float = 800.0
+    w_lap: float = 0.1
+    w_arap: float = 2.0
+    w_anchor: float = 1.0  # ours: mean ‖F(v)‖² (cm²) keeps what the ego view cannot see where the MotionDeformer put it
+    hidden: int = 64
+    output_scale: float = 0.1  # metres per unit of the MLP's output
+    init_std: float = 1e-3  # last-layer weights: |F(v)| starts at ~ init_std × √hidden × output_scale (< 1 mm)
+    warm_start: bool = False  # keep the MLP (and Adam's state) from the previous frame
+    render_scale: float = 1.0  # silhouette resolution relative to the ego image
+    coarse_fraction: float = 0.3  # the first part of the iterations renders at half of render_scale
+    sigma_px: float = 1.0  # soft edge of the rasteriser (pixels at the render resolution)
+    reach_px: float = 3.0
+    filter_cutoff_hz: float = 4.0  # causal low-pass; 0 disables
+    filter_target: str = "offsets"  # "offsets" (M' − M) or "vertices" (M')
+    fps: float = 25.0
+    seed: int = 0
+    threads: int = 2
+
+
+PRESETS: dict[str, EgoDeformerConfig] = {
+    # the paper: 1000 iterations per frame from a fresh MLP
+    "quality": EgoDeformerConfig(),
+    # the live pipeline: warm-started, a handful of iterations at half resolution
+    "realtime": EgoDeformerConfig(iterations=4, warm_start=True, render_scale=0.5, coarse_fraction=0.0, lr=2e-3),
+}
+
+
+def preset(name: str, **overrides) -> EgoDeformerConfig:
+    if name not in PRESETS:
+        raise InvalidInputError(f"unknown EgoDeformer preset {name!r}; known: {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)
+
+
+# ----------------------------------------------------------------------------- pure functions
+def rigid_fit(
+    src: Tensor,  # [P, 3]
+    dst: Tensor,  # [P, 3]
+) -> tuple[Tensor, Tensor]:  # R [3, 3], t [3] minimising Σ ‖R src + t − dst‖² (no reflection)
+    """Least-squares rigid transform (Kabsch, by SVD of the cross-covariance)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    H = (src - mu_s).T @ (dst - mu_d)
+    U, _, Vh = torch.linalg.svd(H)
+    d = torch.sign(torch.linalg.det(Vh.T @ U.T))
+    D = torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, torch.ones_like(d), d)]))
+    R = Vh.T @ D @ U.T
+    return R, mu_d - R @ mu_s
+
+
+def arap_energy_cm(
+    before: Tensor,  # [V, 3] v
+    after: Tensor,  # [V, 3] v + F(v)
+    parts: list[Tensor],  # vertex indices C(k) of each rigid part
+) -> Tensor:  # []
+    """Σ_k mean_{i∈C(k)} ‖v'_i − (R_k v_i + t_k)‖₁ (cm), (R_k, t_k) each part's rigid fit (held fixed)."""
+    total = after.new_zeros(())
+    for idx in parts:
+        src, dst = before[idx], after[idx]
+        with torch.no_grad():
+            R, t = rigid_fit(src.double(), dst.double())
+        total = total + (dst - (src @ R.T.to(dst) + t.to(dst))).abs().sum(-1).mean() * 100.0
+    return total
+
+
+def laplacian_energy_cm2(L: Tensor, displacement: Tensor) -> Tensor:  # sparse [V, V] mean operator, [V, 3] -> []
+    """Mean ‖F_i − mean_{j∈1-ring} F_j‖² in cm²."""
+    lap = displacement - sparse_apply(L, displacement[None])[0]
+    return lap.square().sum(-1).mean() * 1e4
+
+
+def lowpass_alpha(cutoff_hz: float, fps: float) -> float:
+    """Smoothing factor of a first-order causal low-pass at ``cutoff_hz`` (1 = no filtering)."""
+    if cutoff_hz <= 0:
+        return 1.0
+    return 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / fps)
+
+
+# ----------------------------------------------------------------------------- state
+class LowPassFilter:
+    """Causal exponential smoothing y_τ = y_{τ−1} + α (x_τ − y_{τ−1}), y_0 = x_0 (constants pass unchanged)."""
+
+    def __init__(self, alpha: float):
+        if not 0.0 < alpha <= 1.0:
+            raise InvalidInputError(f"low-pass alpha must be in (0, 1], got {alpha}")
+        self.alpha = alpha
+        self.state: np.ndarray | None = None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if self.state is None or self.state.shape != x.shape:
+            self.state = x.copy()
+        else:
+            self.state = self.state + self.alpha * (x - self.state)
+        return self.state.copy()
+
+    def reset(self) -> None:
+        self.state = None
+
+
+class DeformationMLP(nn.Module):
+    """F(v): 3 -> 64 -> 64 -> 64 (Linear + BatchNorm + ReLU) -> 3 (Linear), output × output_scale."""
+
+    def __init__(self, hidden: int = 64, output_scale: float = 0.1, init_std: float = 1e-3):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = 3
+        for _ in range(3):
+            layers += [nn.Linear(width, hidden), nn.BatchNorm1d(hidden), nn.ReLU()]
+            width = hidden
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(hidden, 3)
+        nn.init.normal_(self.head.weight, std=init_std)
+        nn.init.zeros_(self.head.bias)
+        self.output_scale = output_scale
+
+    def forward(self, x: Tensor) -> Tensor:  # [V, 3] -> [V, 3]
+        return self.head(self.body(x)) * self.output_scale
+
+
+@dataclass
+class StepResult:
+    vertices: np.ndarray  # [V, 3] refined (and filtered) surface
+    raw: np.ndarray  # [V, 3] refined before the temporal filter
+    energy: dict[str, float] = field(default_factory=dict)  # final energy terms
+    iterations: int = 0
+    ms: float = 0.0
+
+
+def body_target(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ego part labels [H, W] -> (body silhouette, ignore mask) [H, W] bool: the headset is ignored."""
+    from egoavatar.studio.scene import LABEL_HEADSET
+
+    lab = np.asarray(labels)
+    return (lab > 0) & (lab < LABEL_HEADSET), lab == LABEL_HEADSET
+
+
+def _resize(mask: np.ndarray, width: int, height: int) -> np.ndarray:
+    import cv2
+
+    m = np.asarray(mask, dtype=np.float32)
+    if m.shape == (height, width):
+        return m
+    return cv2.resize(m, (width, height), interpolation=cv2.INTER_AREA)
+
+
+class EgoDeformerSession:
+    """One user's stream: per frame, refine the MotionDeformer surface against the ego silhouette."""
+
+    def __init__(self, char: Character, config: EgoDeformerConfig | str = "realtime"):
+        self.config = cfg = preset(config) if isinstance(config, str) else config
+        self.char = char
+        self.faces = char.template.faces
+        V = char.num_vertices
+        idx, inv = neighbour_table(mesh_edges(self.faces.numpy()), V)
+        self.L = gather_matrix(torch.as_tensor(idx), torch.as_tensor(inv), V)
+        parts = char.template.parts
+        self.parts = [torch.nonzero(parts == S.PARTS.index(p)).squeeze(1) for p in S.ARAP_PARTS]
+        self.filter = LowPassFilter(lowpass_alpha(cfg.filter_cutoff_hz, cfg.fps))
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.mlp: DeformationMLP | None = None
+        self.opt: torch.optim.Optimizer | None = None
+        self.frames = 0
+
+    def _fresh(self) -> None:
+        cfg = self.config
+        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=self.gen)))
+        self.mlp = DeformationMLP(cfg.hidden, cfg.output_scale, cfg.init_std)
+        self.opt = torch.optim.Adam(self.mlp.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    def reset(self) -> None:
+        self.mlp, self.opt = None, None
+        self.filter.reset()
+        self.frames = 0
+
+    def step(
+        self,
+        vertices: np.ndarray | Tensor,  # [V, 3] world, the MotionDeformer's surface M
+        ego_mask: np.ndarray,  # [H, W] body silhouette (bool, or float in [0, 1], or uint8 0/255)
+        ego_camera: Camera,  # this frame's fisheye (world_to_camera = inverse of the headset pose)
+        ignore: np.ndarray | None = None,  # [H, W] bool pixels that do not count (e.g. headset)
+    ) -> StepResult:
+        """Refine one frame; returns M' (filtered) and the optimisation's final energies."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        threads = torch.get_num_threads()
+        torch.set_num_threads(cfg.threads)
+        try:
+            raw, energy, iters = self._optimise(vertices, ego_mask, ego_camera, ignore)
+        finally:
+            torch.set_num_threads(threads)
+        v = np.asarray(vertices, dtype=np.float64) if not isinstance(vertices, Tensor) \
+            else vertices.detach().double().numpy()
+        if cfg.filter_target == "vertices":
+            out = self.filter(raw)
+        elif cfg.filter_target == "offsets":
+            out = v + self.filter(raw - v)
+        else:
+            raise InvalidInputError(f"filter_target must be 'offsets' or 'vertices', got {cfg.filter_target!r}")
+        self.frames += 1
+        return StepResult(out.astype(np.float32), raw.astype(np.float32), energy, iters,
+                          (time.perf_counter() - t0) * 1e3)
+
+    def _targets(self, ego_mask: np.ndarray, ignore: np.ndarray | None, cams: RenderCameras) -> tuple[Tensor, Tensor]:
+        m = np.asarray(ego_mask)
+        m = m.astype(np.float32) / (255.0 if m.dtype == np.uint8 and m.max() > 1 else 1.0)
+        w = np.ones_like(m) if ignore is None else 1.0 - np.asarray(ignore, dtype=np.float32)
+        tgt = torch.from_numpy(_resize(m, cams.width, cams.height))[None]
+        wt = torch.from_numpy((_resize(w, cams.width, cams.height) > 0.999).astype(np.float32))[None]
+        return tgt, wt
+
+    def _optimise(self, vertices, ego_mask, ego_camera: Camera, ignore) -> tuple[np.ndarray, dict[str, float], int]:
+        cfg = self.config
+        v = torch.as_tensor(np.asarray(vertices, dtype=np.float32) if not isinstance(vertices, Tensor)
+                            else vertices.detach().float())
+        if v.shape != (self.char.num_vertices, 3) or not torch.isfinite(v).all():
+            raise InvalidInputError(f"vertices must be finite [{self.char.num_vertices}, 3], got {tuple(v.shape)}")
+        mask = np.asarray(ego_mask)
+        if mask.shape != (ego_camera.height, ego_camera.width):
+            raise InvalidInputError(f"ego mask {mask.shape} does not match the camera "
+                                    f"({ego_camera.height}, {ego_camera.width})")
+        if self.mlp is None or not cfg.warm_start:
+            self._fresh()
+        mlp, opt = self.mlp, self.opt
+        assert mlp is not None and opt is not None
+        full = RenderCameras.from_cameras([ego_camera])
+        w2c = full.world_to_camera[0]
+        x = v @ w2c[:3, :3].T + w2c[:3, 3]  # the MLP's input: vertices in the ego camera frame (metres)
+        R_cw = w2c[:3, :3].T  # camera -> world rotation of the displacement
+        fine = full.scaled(cfg.render_scale) if cfg.render_scale != 1.0 else full
+        coarse = full.scaled(cfg.render_scale * 0.5)
+        targets = {id(fine): self._targets(mask, ignore, fine)}
+        if cfg.coarse_fraction > 0:
+            targets[id(coarse)] = self._targets(mask, ignore, coarse)
+        raster = SoftRasterSettings(sigma_px=cfg.sigma_px, reach_px=cfg.reach_px)
+        n_coarse = int(cfg.coarse_fraction * cfg.iterations)
+        mlp.train()
+        energy: dict[str, Tensor] = {}
+        for it in range(cfg.iterations):
+            cams = coarse if it < n_coarse else fine
+            tgt, wt = targets[id(cams)]
+            disp = mlp(x) @ R_cw.T
+            refined = v + disp
+            sil = render_silhouettes(refined[None], self.faces, cams, raster)
+            energy = {"sil": silhouette_loss(sil, tgt, wt), "lap": laplacian_energy_cm2(self.L, disp),
+                      "arap": arap_energy_cm(v, refined, self.parts), "anchor": disp.square().sum(-1).mean() * 1e4}
+            total = sum(getattr(cfg, "w_" + k) * e for k, e in energy.items())
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+        with torch.no_grad():
+            refined = v + mlp(x) @ R_cw.T  # batch statistics of this frame's vertices, as in optimisation
+        out = {k: float(e.detach()) for k, e in energy.items()}
+        if energy:
+            out["total"] = sum(getattr(cfg, "w_" + k) * e for k, e in out.items())
+        return refined.double().numpy(), out, cfg.iterations
+
+
+def ego_camera_at(ego: Camera, camera_to_world: np.ndarray) -> Camera:
+    """The dataset's ego intrinsics at one frame's headset pose."""
+    return Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(camera_to_world), ego.D, ego.fov_deg)

@@ -1,0 +1,1 @@
+"""Training of the learned components (datasets, loops, checkpoints, export, evaluation)."""

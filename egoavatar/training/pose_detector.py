@@ -1,0 +1,606 @@
+"""EgoPoseDetector training: studio datasets -> generic pretraining -> personalisation -> ONNX -> evaluation.
+
+Targets per frame (from a studio dataset): the network-input crop of the ego image, the body
+silhouette without the headset (labels 1..10) at 1/2 of the input, the 25 joints in the ego camera
+frame (``inverse(head_pose) · joints_world``) and their crop pixels. Losses: heatmap KL to a
+Gaussian at the target pixel and soft-argmax L1 (both in heatmap pixels, joints inside the crop),
+distance L1 (m), 3D joint error (m), silhouette BCE + Dice. A run directory holds ``last.pt``
+(resume), ``best.pt`` (lowest validation loss), ``log.jsonl`` and ``curves.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from egoavatar.cameras import Camera
+from egoavatar.errors import ArtifactError, InvalidInputError
+from egoavatar.pose_detector import (
+    CROP_FRACTION,
+    HEATMAP_STRIDE,
+    META_KEY,
+    NUM_JOINTS,
+    OUTPUT_NAMES,
+    SILHOUETTE_STRIDE,
+    CropSpec,
+    EgoPoseDetector,
+    NetConfig,
+    PoseNet,
+    model_metadata,
+)
+
+BODY_LABELS = (1, 10)  # labels/ego values of the body parts (11 = headset, excluded)
+GENERIC_MODEL = "pose_detector_generic"  # under assets/models/: .onnx (inference) + .safetensors (fine-tuning)
+Log = Callable[[str], None]
+
+
+# ----------------------------------------------------------------------------- data
+@dataclass
+class FrameSet:
+    """Network-ready frames of one or more studio datasets, in memory."""
+
+    images: np.ndarray  # [N, S, S, 3] uint8 RGB crops
+    silhouettes: np.ndarray  # [N, S/2, S/2] uint8, 255 = body (soft at edges)
+    joints_cam: np.ndarray  # [N, 25, 3] float32 ego camera frame, metres
+    uv: np.ndarray  # [N, 25, 2] float32 crop pixels
+    source: list[str] = field(default_factory=list)  # "dataset_dir:frame"
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def take(self, idx: np.ndarray) -> FrameSet:
+        return FrameSet(self.images[idx], self.silhouettes[idx], self.joints_cam[idx], self.uv[idx],
+                        [self.source[i] for i in idx])
+
+    @staticmethod
+    def concat(sets: list[FrameSet]) -> FrameSet:
+        return FrameSet(np.concatenate([s.images for s in sets]), np.concatenate([s.silhouettes for s in sets]),
+                        np.concatenate([s.joints_cam for s in sets]), np.concatenate([s.uv for s in sets]),
+                        [n for s in sets for n in s.source])
+
+
+def find_datasets(root: Path) -> list[Path]:
+    """A studio dataset directory, or a directory of them (``studio generic`` output) -> dataset dirs."""
+    root = Path(root)
+    if (root / "dataset.json").is_file():
+        return [root]
+    found = sorted(p.parent for p in root.glob("*/dataset.json"))
+    if not found:
+        raise InvalidInputError(f"{root} holds no studio dataset (no dataset.json in it or its subfolders)")
+    return found
+
+
+def load_ego_camera(dataset: Path) -> Camera:
+    """The ego camera (intrinsics; identity pose) of a studio dataset."""
+    try:
+        cams = json.loads((Path(dataset) / "cameras.json").read_text())["cameras"]
+    except (OSError, KeyError, json.JSONDecodeError) as exc:
+        raise InvalidInputError(f"{dataset}: cannot read cameras.json ({exc})") from None
+    ego = [c for c in cams if c.get("name") == "ego"]
+    if not ego:
+        raise InvalidInputError(f"{dataset}/cameras.json has no ego camera")
+    return Camera.from_json(ego[0])
+
+
+def load_motion(dataset: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """-> joints_cam [T, 25, 3], ego keypoints [T, 25, 2] (original pixels), head_pose [T, 4, 4]."""
+    try:
+        m = np.load(Path(dataset) / "motion.npz")
+        joints_world, kp2d, c2w = m["joints_world"], m["ego_keypoints_2d"], m["head_pose"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise InvalidInputError(f"{dataset}: cannot read motion.npz ({exc})") from None
+    if joints_world.shape[1:] != (NUM_JOINTS, 3):
+        raise InvalidInputError(f"{dataset}: joints_world is {joints_world.shape}, expected [T, {NUM_JOINTS}, 3]")
+    w2c = np.linalg.inv(c2w)
+    joints_cam = np.einsum("tij,tkj->tki", w2c[:, :3, :3], joints_world) + w2c[:, None, :3, 3]
+    return joints_cam.astype(np.float32), kp2d.astype(np.float32), c2w
+
+
+def body_mask(labels: np.ndarray) -> np.ndarray:
+    """labels [H, W] uint8 -> [H, W] bool body without headset."""
+    return (labels >= BODY_LABELS[0]) & (labels <= BODY_LABELS[1])
+
+
+def load_frames(dataset: Path, size: int, crop_fraction: float = CROP_FRACTION, every: int = 1,
+                limit: int | None = None) -> tuple[FrameSet, CropSpec, Camera]:
+    """Every ``every``-th frame (at most ``limit``) of a studio dataset as network-ready arrays."""
+    dataset = Path(dataset)
+    cam = load_ego_camera(dataset)
+    spec = CropSpec.for_camera(cam, size, crop_fraction)
+    joints_cam, kp2d, _ = load_motion(dataset)
+    frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
+    half = size // SILHOUETTE_STRIDE
+    images = np.empty((len(frames), size, size, 3), dtype=np.uint8)
+    sils = np.empty((len(frames), half, half), dtype=np.uint8)
+    for k, i in enumerate(frames):
+        bgr = cv2.imread(str(dataset / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
+        lab = cv2.imread(str(dataset / "labels" / "ego" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        if bgr is None or lab is None:
+            raise InvalidInputError(f"{dataset}: frame {i} image or label is missing or unreadable")
+        images[k] = spec.crop(bgr[:, :, ::-1])
+        body = spec.crop(body_mask(lab).astype(np.float32), cv2.INTER_AREA)
+        sils[k] = np.round(255 * cv2.resize(body, (half, half), interpolation=cv2.INTER_AREA)).astype(np.uint8)
+    uv = spec.to_crop(kp2d[frames]).astype(np.float32)
+    return FrameSet(images, sils, joints_cam[frames], uv, [f"{dataset}:{i}" for i in frames]), spec, cam
+
+
+def load_many(datasets: list[Path], size: int, crop_fraction: float = CROP_FRACTION, every: int = 1,
+              limit: int | None = None) -> tuple[FrameSet, Camera]:
+    """Several datasets of the same ego rig -> one FrameSet and the crop camera."""
+    sets, crop_cam = [], None
+    for d in datasets:
+        fs, spec, cam = load_frames(d, size, crop_fraction, every, limit)
+        cc = spec.crop_camera(cam)
+        if crop_cam is not None and not (np.allclose(cc.K, crop_cam.K, atol=1e-3) and np.allclose(cc.D, crop_cam.D)):
+            raise InvalidInputError(f"{d}: its ego camera differs from the other datasets' (crop K {cc.K.tolist()})")
+        crop_cam = crop_cam or cc
+        sets.append(fs)
+    if crop_cam is None:
+        raise InvalidInputError("no datasets given")
+    return FrameSet.concat(sets), replace_pose(crop_cam)
+
+
+def replace_pose(cam: Camera) -> Camera:
+    """The same camera at the identity pose."""
+    return Camera(cam.name, cam.model, cam.width, cam.height, cam.K, np.eye(4), cam.D, cam.fov_deg)
+
+
+def to_batch(fs: FrameSet, idx: np.ndarray) -> dict[str, Tensor]:
+    """Frames idx -> tensors: image [B,3,S,S] in [0,1], silhouette [B,1,S/2,S/2], joints [B,J,3], uv [B,J,2]."""
+    return {"image": torch.from_numpy(fs.images[idx]).permute(0, 3, 1, 2).float() / 255.0,
+            "silhouette": torch.from_numpy(fs.silhouettes[idx]).unsqueeze(1).float() / 255.0,
+            "joints": torch.from_numpy(fs.joints_cam[idx]).float(), "uv": torch.from_numpy(fs.uv[idx]).float()}
+
+
+def augment(batch: dict[str, Tensor], gen: torch.Generator, rotate_deg: float, size: int) -> dict[str, Tensor]:
+    """Colour jitter and noise; an in-plane rotation about the principal point (exact for fx = fy, centred c)."""
+    img = batch["image"]
+    B = img.shape[0]
+
+    def u(lo: float, hi: float, *shape: int) -> Tensor:
+        return lo + (hi - lo) * torch.rand(B, *shape, generator=gen)
+
+    gray = img.mean(dim=1, keepdim=True)
+    img = gray + (img - gray) * u(0.6, 1.4, 1, 1, 1)  # saturation
+    img = (img - 0.5) * u(0.7, 1.3, 1, 1, 1) + 0.5 + u(-0.15, 0.15, 1, 1, 1)  # contrast, brightness
+    img = img * u(0.9, 1.1, 3, 1, 1) + 0.02 * u(0, 1, 1, 1, 1) * torch.randn(img.shape, generator=gen)
+    out = dict(batch, image=img.clamp(0, 1))
+    if rotate_deg > 0:
+        a = torch.deg2rad(u(-rotate_deg, rotate_deg))
+        c, s = torch.cos(a), torch.sin(a)
+        R = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)  # [B, 2, 2]
+        theta = torch.cat([R.transpose(1, 2), torch.zeros(B, 2, 1)], dim=2)  # output -> input sampling
+        for key in ("image", "silhouette"):
+            x = out[key]
+            grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+            out[key] = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        centre = (size - 1) / 2
+        out["uv"] = (batch["uv"] - centre) @ R.transpose(1, 2) + centre
+        j = batch["joints"]
+        out["joints"] = torch.cat([j[..., :2] @ R.transpose(1, 2), j[..., 2:]], dim=-1)
+    return out
+
+
+# ----------------------------------------------------------------------------- losses
+@dataclass(frozen=True)
+class LossWeights:
+    heatmap: float = 1.0
+    soft_argmax: float = 0.1  # per heatmap pixel
+    depth: float = 10.0  # per metre
+    joints: float = 10.0  # per metre
+    silhouette: float = 1.0
+    sigma_px: float = 1.5  # Gaussian target, heatmap pixels
+
+
+def gaussian_targets(
+    xy: Tensor, H: int, W: int, sigma: float,  # [B, J, 2] heatmap pixels
+) -> Tensor:  # [B, J, H, W] normalised to sum 1
+    """Normalised Gaussian heatmaps at sub-pixel positions."""
+    xs = torch.arange(W, dtype=xy.dtype)
+    ys = torch.arange(H, dtype=xy.dtype)
+    gx = torch.exp(-0.5 * ((xs - xy[..., 0:1]) / sigma) ** 2)  # [B, J, W]
+    gy = torch.exp(-0.5 * ((ys - xy[..., 1:2]) / sigma) ** 2)  # [B, J, H]
+    g = gy.unsqueeze(-1) * gx.unsqueeze(-2)
+    return g / g.flatten(2).sum(-1).clamp_min(1e-12)[..., None, None]
+
+
+def pose_loss(net: PoseNet, batch: dict[str, Tensor], w: LossWeights = LossWeights()) -> tuple[Tensor, dict[str, float]]:
+    """Weighted training loss and its parts (floats; ``mpjpe_cm`` for monitoring)."""
+    hm, dist_map, sil = net.features(batch["image"])
+    joints, _conf, uv, distance = net.decode(hm, dist_map)
+    H, W = hm.shape[-2:]
+    xy_t = (batch["uv"] + 0.5) / HEATMAP_STRIDE - 0.5
+    inside = ((xy_t[..., 0] >= 0) & (xy_t[..., 0] <= W - 1) & (xy_t[..., 1] >= 0) & (xy_t[..., 1] <= H - 1)).float()
+    n_in = inside.sum().clamp_min(1.0)
+    target = gaussian_targets(xy_t.clamp(0, W - 1), H, W, w.sigma_px)
+    logp = torch.log_softmax(hm.flatten(2), dim=-1)
+    t = target.flatten(2)
+    kl = (t * (torch.log(t.clamp_min(1e-12)) - logp)).sum(-1)
+    l_hm = (kl * inside).sum() / n_in
+    xy = (uv + 0.5) / HEATMAP_STRIDE - 0.5
+    l_2d = ((xy - xy_t).abs().sum(-1) * inside).sum() / n_in
+    l_depth = (distance - batch["joints"].norm(dim=-1)).abs().mean()
+    err = (joints - batch["joints"]).norm(dim=-1)
+    l_3d = err.mean()
+    st = batch["silhouette"]
+    l_bce = F.binary_cross_entropy_with_logits(sil, st)
+    p = torch.sigmoid(sil)
+    l_dice = 1.0 - (2 * (p * st).sum((1, 2, 3)) + 1.0) / (p.sum((1, 2, 3)) + st.sum((1, 2, 3)) + 1.0)
+    l_sil = l_bce + l_dice.mean()
+    total = w.heatmap * l_hm + w.soft_argmax * l_2d + w.depth * l_depth + w.joints * l_3d + w.silhouette * l_sil
+    parts = {k: float(v.detach()) for k, v in (("loss", total), ("heatmap", l_hm), ("soft_argmax_px", l_2d),
+                                               ("depth_m", l_depth), ("joints_m", l_3d), ("silhouette", l_sil))}
+    parts["mpjpe_cm"] = parts["joints_m"] * 100.0
+    return total, parts
+
+
+def train_step(net: PoseNet, opt: torch.optim.Optimizer, batch: dict[str, Tensor],
+               w: LossWeights = LossWeights()) -> dict[str, float]:
+    """One optimiser step on one batch."""
+    net.train()
+    loss, parts = pose_loss(net, batch, w)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+    opt.step()
+    return parts
+
+
+# ----------------------------------------------------------------------------- training runs
+@dataclass
+class TrainConfig:
+    """One training run (pretraining or personalisation)."""
+
+    epochs: int = 30
+    batch: int = 32
+    lr: float = 1e-3
+    min_lr_fraction: float = 0.05  # cosine decay to lr × this
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    size: int = 256
+    crop_fraction: float = CROP_FRACTION
+    every: int = 1  # use every n-th frame of each dataset
+    limit: int | None = None  # at most this many frames per dataset
+    val_fraction: float = 0.1  # generic: this share of the datasets (≥ 1); one dataset: its last frames
+    val_max_frames: int = 256
+    augment: bool = True
+    rotate_deg: float = 10.0
+    max_minutes: float | None = None  # training-time budget over all resumes
+    seed: int = 0
+    threads: int = 2
+    net: NetConfig = field(default_factory=NetConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+
+
+PRESETS: dict[str, dict[str, TrainConfig]] = {
+    # proves code, export and evaluation in a few minutes; numbers are meaningless
+    "tiny": {"pretrain": TrainConfig(epochs=3, batch=8, lr=1e-3, warmup_steps=5, limit=24, val_max_frames=16),
+             "personalize": TrainConfig(epochs=2, batch=8, lr=3e-4, warmup_steps=0, limit=48, rotate_deg=0.0,
+                                        val_max_frames=16)},
+    # ≤ 90 min / ≤ 20 min of training on 2 CPU cores
+    "default": {"pretrain": TrainConfig(epochs=40, batch=16, lr=1e-3, warmup_steps=50, max_minutes=88.0),
+                "personalize": TrainConfig(epochs=20, batch=16, lr=2e-4, warmup_steps=0, rotate_deg=0.0,
+                                           min_lr_fraction=0.1, max_minutes=19.0)},
+}
+
+
+def preset(name: str, stage: str, **overrides) -> TrainConfig:
+    """A preset's config for ``stage`` (pretrain | personalize) with overrides (None = keep)."""
+    try:
+        cfg = PRESETS[name][stage]
+    except KeyError:
+        raise InvalidInputError(f"unknown preset/stage {name}/{stage}; presets: {', '.join(PRESETS)}") from None
+    return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def split_train_val(datasets: list[Path], fs_loader: Callable[[list[Path]], tuple[FrameSet, Camera]],
+                    cfg: TrainConfig) -> tuple[FrameSet, FrameSet, Camera]:
+    """Several datasets: hold out whole datasets; one dataset: hold out its last frames."""
+    if len(datasets) > 1:
+        n_val = max(1, round(cfg.val_fraction * len(datasets)))
+        train, cam = fs_loader(datasets[:-n_val])
+        val, _ = fs_loader(datasets[-n_val:])
+    else:
+        allf, cam = fs_loader(datasets)
+        n_val = max(1, round(cfg.val_fraction * len(allf)))
+        train, val = allf.take(np.arange(len(allf) - n_val)), allf.take(np.arange(len(allf) - n_val, len(allf)))
+    if len(val) > cfg.val_max_frames:
+        val = val.take(np.linspace(0, len(val) - 1, cfg.val_max_frames).round().astype(int))
+    return train, val, cam
+
+
+def build_net(crop_camera: Camera, cfg: NetConfig, seed: int) -> PoseNet:
+    torch.manual_seed(seed)
+    return PoseNet(crop_camera, cfg)
+
+
+def _lr(cfg: TrainConfig, step: int, total: int, time_fraction: float = 0.0) -> float:
+    """Linear warm-up, then cosine decay over the steps or, when larger, the spent share of the time budget."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = max((step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps), time_fraction)
+    return cfg.lr * (cfg.min_lr_fraction + (1 - cfg.min_lr_fraction) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
+
+
+@torch.no_grad()
+def validate(net: PoseNet, val: FrameSet, w: LossWeights, batch: int = 32) -> dict[str, float]:
+    """Mean loss parts over a frame set (eval mode)."""
+    net.eval()
+    acc: dict[str, float] = {}
+    for s in range(0, len(val), batch):
+        idx = np.arange(s, min(s + batch, len(val)))
+        _, parts = pose_loss(net, to_batch(val, idx), w)
+        for k, v in parts.items():
+            acc[k] = acc.get(k, 0.0) + v * len(idx)
+    return {k: v / len(val) for k, v in acc.items()}
+
+
+def _net_from_dict(d: dict) -> NetConfig:
+    return NetConfig(size=int(d["size"]), widths=tuple(d["widths"]), blocks=tuple(d["blocks"]),
+                     transformer_layers=int(d["transformer_layers"]), heads=int(d["heads"]), decoder=int(d["decoder"]))
+
+
+def load_weights(path: Path) -> tuple[dict[str, Tensor], NetConfig, dict]:
+    """A checkpoint (.pt) or exported weights (.safetensors) -> state dict, net config, metadata."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"pose detector weights {path} do not exist")
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors import safe_open
+
+            with safe_open(str(path), "pt") as fh:
+                meta = json.loads(fh.metadata()[META_KEY])
+                state = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open has no __iter__)
+        else:
+            ck = torch.load(path, map_location="cpu", weights_only=False)
+            state, meta = ck["model"], ck["meta"]
+    except (OSError, KeyError, RuntimeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"cannot read pose detector weights {path}: {exc}") from None
+    return state, _net_from_dict({"size": meta["size"], **meta["net"]}), meta
+
+
+def train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | None = None, resume: bool = True,
+          log: Log = print, stage: str = "pretrain") -> Path:
+    """Train (or resume) into ``out_dir``; returns the best checkpoint's path."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _train(cfg, datasets, Path(out_dir), init, resume, log, stage)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | None, resume: bool, log: Log,
+           stage: str) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_load = time.perf_counter()
+    train_fs, val_fs, crop_cam = split_train_val(
+        datasets, lambda ds: load_many(ds, cfg.size, cfg.crop_fraction, cfg.every, cfg.limit), cfg)
+    log(f"{stage}: {len(train_fs)} train / {len(val_fs)} val frames from {len(datasets)} dataset(s) "
+        f"in {time.perf_counter() - t_load:.0f} s")
+    net_cfg = replace(cfg.net, size=cfg.size)
+    if init is not None:
+        state, init_cfg, _ = load_weights(init)
+        if init_cfg != net_cfg:
+            log(f"using the initial weights' network config {init_cfg}")
+            net_cfg = init_cfg
+    net = build_net(crop_cam, net_cfg, cfg.seed)
+    if init is not None:
+        net.load_state_dict(state)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    meta = model_metadata(crop_cam, net_cfg, cfg.crop_fraction, {"stage": stage})
+    steps_per_epoch = max(1, len(train_fs) // cfg.batch)
+    total = steps_per_epoch * cfg.epochs
+    state = {"epoch": 0, "step": 0, "seconds": 0.0, "history": [], "best": math.inf}
+    last, best = out_dir / "last.pt", out_dir / "best.pt"
+    if resume and last.is_file():
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        state = ck["state"]
+        log(f"resumed {last} at epoch {state['epoch']} step {state['step']} ({state['seconds'] / 60:.1f} min)")
+
+    def save(path: Path) -> None:
+        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "state": state, "meta": meta,
+                    "config": asdict(cfg)}, path)
+
+    budget_s = cfg.max_minutes * 60 if cfg.max_minutes else math.inf
+    stopped = False
+    while state["epoch"] < cfg.epochs and not stopped:
+        epoch = state["epoch"]
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train_fs))
+        start = state["step"] - epoch * steps_per_epoch  # > 0 when resuming mid-epoch
+        sums: dict[str, float] = {}
+        n = 0
+        t_epoch = time.perf_counter()
+        for k in range(start, steps_per_epoch):
+            t0 = time.perf_counter()
+            idx = np.sort(order[k * cfg.batch:(k + 1) * cfg.batch])
+            batch = to_batch(train_fs, idx)
+            if cfg.augment:
+                gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + state["step"])
+                batch = augment(batch, gen, cfg.rotate_deg, cfg.size)
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg, state["step"], total, state["seconds"] / budget_s)
+            parts = train_step(net, opt, batch, cfg.weights)
+            if not math.isfinite(parts["loss"]):
+                raise InvalidInputError(f"training diverged at step {state['step']} (loss {parts['loss']})")
+            for key, v in parts.items():
+                sums[key] = sums.get(key, 0.0) + v
+            n += 1
+            state["step"] += 1
+            state["seconds"] += time.perf_counter() - t0
+            if state["seconds"] > budget_s:
+                stopped = True
+                break
+        if n == 0:
+            break
+        finished = not stopped or state["step"] % steps_per_epoch == 0
+        if finished:
+            state["epoch"] += 1
+        val = validate(net, val_fs, cfg.weights)
+        row = {"epoch": epoch + 1, "step": state["step"], "minutes": state["seconds"] / 60,
+               "lr": opt.param_groups[0]["lr"], "train": {k: v / n for k, v in sums.items()}, "val": val,
+               "epoch_s": time.perf_counter() - t_epoch}
+        state["history"].append(row)
+        with open(out_dir / "log.jsonl", "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        log(f"epoch {epoch + 1}/{cfg.epochs} step {state['step']}: train loss {row['train']['loss']:.4f} "
+            f"({row['train']['mpjpe_cm']:.1f} cm), val loss {val['loss']:.4f} ({val['mpjpe_cm']:.1f} cm), "
+            f"{state['seconds'] / 60:.1f} min")
+        if val["loss"] < state["best"]:
+            state["best"] = val["loss"]
+            save(best)
+        save(last)
+        plot_curves(state["history"], out_dir / "curves.png", f"{stage}: {out_dir.name}")
+    if stopped:
+        log(f"stopped by the {cfg.max_minutes} min budget at step {state['step']}/{total}")
+    if not best.is_file():
+        save(best)
+    return best
+
+
+# ----------------------------------------------------------------------------- curves (OpenCV; no matplotlib)
+def plot_curves(history: list[dict], path: Path, title: str = "") -> None:
+    """Train/val loss (log scale) and validation MPJPE per epoch, as a PNG."""
+    W, H, pad = 520, 360, 50
+    panels = [("loss (log)", [("train", [r["train"]["loss"] for r in history], (200, 90, 30)),
+                              ("val", [r["val"]["loss"] for r in history], (30, 30, 220))], True),
+              ("MPJPE cm", [("train", [r["train"]["mpjpe_cm"] for r in history], (200, 90, 30)),
+                            ("val", [r["val"]["mpjpe_cm"] for r in history], (30, 30, 220))], False)]
+    canvas = np.full((H, 2 * W, 3), 255, np.uint8)
+    for p, (name, series, logy) in enumerate(panels):
+        ox = p * W
+        vals = np.array([v for _, s, _ in series for v in s], dtype=np.float64)
+        vals = vals[np.isfinite(vals) & ((vals > 0) if logy else True)]
+        if len(vals) == 0:
+            continue
+        f = np.log10 if logy else (lambda x: np.asarray(x, dtype=np.float64))
+        lo, hi = float(f(vals.min())), float(f(vals.max()))
+        if hi - lo < 1e-9:
+            lo, hi = lo - 0.5, hi + 0.5
+        x0, x1, y0, y1 = ox + pad, ox + W - 15, H - pad, 30
+        cv2.rectangle(canvas, (x0, y1), (x1, y0), (0, 0, 0), 1)
+        n = max(1, len(history) - 1)
+        for frac in (0.0, 0.5, 1.0):
+            y = int(y0 + (y1 - y0) * frac)
+            v = lo + (hi - lo) * frac
+            cv2.putText(canvas, f"{10 ** v if logy else v:.3g}", (ox + 2, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                        (0, 0, 0), 1, cv2.LINE_AA)
+        for li, (label, s, color) in enumerate(series):
+            pts = [(int(x0 + (x1 - x0) * i / n), int(y0 + (y1 - y0) * (float(f(v)) - lo) / (hi - lo)))
+                   for i, v in enumerate(s) if np.isfinite(v) and (v > 0 or not logy)]
+            if len(pts) > 1:
+                cv2.polylines(canvas, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
+            for q in pts:
+                cv2.circle(canvas, q, 2, color, -1)
+            cv2.putText(canvas, label, (x1 - 60, y1 + 18 + 16 * li), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1,
+                        cv2.LINE_AA)
+        cv2.putText(canvas, f"{name} vs epoch (1..{len(history)})", (x0, y0 + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, title, (pad, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), canvas)
+
+
+# ----------------------------------------------------------------------------- export
+def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = None, opset: int = 17) -> Path:
+    """A checkpoint -> ONNX (dynamic batch, metadata for EgoPoseDetector) and optionally .safetensors weights."""
+    import onnx
+
+    state, net_cfg, meta = load_weights(checkpoint)
+    K = np.array(meta["K_crop"])
+    crop_cam = Camera("ego_crop", "opencv_fisheye", net_cfg.size, net_cfg.size, K, np.eye(4), np.array(meta["D"]),
+                      meta.get("fov_deg"))
+    net = PoseNet(crop_cam, net_cfg)
+    net.load_state_dict(state)
+    net.eval()
+    onnx_path = Path(onnx_path)
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+    x = torch.rand(1, 3, net_cfg.size, net_cfg.size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (x,), str(onnx_path), opset_version=opset, input_names=["image"],
+                          output_names=list(OUTPUT_NAMES), dynamic_axes={"image": {0: "batch"}}, dynamo=False)
+    model = onnx.load(str(onnx_path))
+    entry = model.metadata_props.add()
+    entry.key, entry.value = META_KEY, json.dumps(meta)
+    model.doc_string = "egoavatar EgoPoseDetector: image [B,3,S,S] RGB in [0,1] -> " + ", ".join(OUTPUT_NAMES)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(onnx_path))
+    if weights_path is not None:
+        from safetensors.torch import save_file
+
+        save_file({k: v.contiguous() for k, v in state.items()}, str(weights_path), metadata={META_KEY: json.dumps(meta)})
+        Path(weights_path).chmod(0o644)  # safetensors writes 0600
+    return onnx_path
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
+                   limit: int | None = None) -> dict[str, float]:
+    """Run an exported detector over a studio dataset: MPJPE / PA-MPJPE (camera frame, cm), silhouette IoU, ms."""
+    from egoavatar.metrics import mpjpe, pa_mpjpe
+
+    det = EgoPoseDetector(model, threads=threads, providers=["CPUExecutionProvider"])
+    dataset = Path(dataset)
+    cam = load_ego_camera(dataset)
+    joints_cam, _, c2w = load_motion(dataset)
+    frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
+    pred = np.empty((len(frames), NUM_JOINTS, 3))
+    world_err, inter, union, ms = [], 0, 0, []
+    for k, i in enumerate(frames):
+        bgr = cv2.imread(str(dataset / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
+        lab = cv2.imread(str(dataset / "labels" / "ego" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        if bgr is None or lab is None:
+            raise InvalidInputError(f"{dataset}: frame {i} image or label is missing or unreadable")
+        d = det.detect(np.ascontiguousarray(bgr[:, :, ::-1]), cam, c2w[i])
+        pred[k] = d.joints_cam
+        ms.append(d.ms)
+        gt_world = (c2w[i, :3, :3] @ joints_cam[i].T).T + c2w[i, :3, 3]
+        world_err.append(np.linalg.norm(d.joints_world - gt_world, axis=-1).mean())
+        sil, gt = d.silhouette >= 0.5, body_mask(lab)
+        inter += int((sil & gt).sum())
+        union += int((sil | gt).sum())
+    gt = joints_cam[frames].astype(np.float64)
+    timed = ms[min(5, len(ms) - 1):]  # the first runs warm the session up
+    return {"mpjpe_cm": float(np.mean(mpjpe(pred, gt)) * 100), "pa_mpjpe_cm": float(np.mean(pa_mpjpe(pred, gt)) * 100),
+            "mpjpe_world_cm": float(np.mean(world_err) * 100), "silhouette_iou": inter / max(union, 1),
+            "frames": len(frames), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads}
+
+
+def generic_model_path(kind: str = ".onnx") -> Path:
+    from egoavatar.paths import assets_dir
+
+    return assets_dir() / "models" / f"{GENERIC_MODEL}{kind}"
+
+
+def eval_pose(avatar: str | Path, dataset: str | Path, json_out: str | Path | None = None,
+              generic: str | Path | None = None, threads: int = 1, every: int = 1) -> dict:
+    """Generic vs personalised detector on a test_hmd dataset -> the metrics dict (also written as JSON)."""
+    from egoavatar.bundle import AvatarBundle
+
+    bundle = AvatarBundle.open(avatar)
+    personal = evaluate_model(bundle.path("pose_detector"), Path(dataset), threads, every)
+    gen = evaluate_model(Path(generic) if generic else generic_model_path(), Path(dataset), threads, every)
+    result = {"avatar": bundle.subject, "dataset": str(dataset),
+              "mpjpe_cm_generic": gen["mpjpe_cm"], "mpjpe_cm_personalized": personal["mpjpe_cm"],
+              "pa_mpjpe_cm_generic": gen["pa_mpjpe_cm"], "pa_mpjpe_cm_personalized": personal["pa_mpjpe_cm"],
+              "mpjpe_world_cm_personalized": personal["mpjpe_world_cm"],
+              "silhouette_iou": personal["silhouette_iou"], "silhouette_iou_generic": gen["silhouette_iou"],
+              "frames": personal["frames"], "ms_per_frame_onnx": personal["ms_per_frame_onnx"], "threads": threads}
+    if json_out:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(json.dumps(result, indent=1) + "\n")
+    return result

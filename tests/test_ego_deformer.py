@@ -1,0 +1,201 @@
+"""The soft silhouette rasteriser and the EgoDeformer (ARAP, low-pass filter, per-frame refinement)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import roma
+import torch
+import trimesh
+
+from egoavatar.cameras import Camera, look_at
+from egoavatar.character import skeleton as S
+from egoavatar.ego_deformer import (
+    EgoDeformerSession,
+    LowPassFilter,
+    arap_energy_cm,
+    lowpass_alpha,
+    preset,
+    rigid_fit,
+)
+from egoavatar.errors import InvalidInputError
+from egoavatar.silhouette import (
+    RenderCameras,
+    SoftRasterSettings,
+    iou,
+    project_vertices,
+    render_silhouettes,
+    silhouette_loss,
+    soft_silhouette,
+    soft_silhouette_torch,
+)
+from egoavatar.studio.rig import dome_cameras, ego_camera, head_poses
+
+
+def _sphere(radius: float = 0.3, centre=(0.0, 1.0, 0.0)) -> tuple[torch.Tensor, torch.Tensor]:
+    m = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    return torch.tensor(m.vertices + np.asarray(centre), dtype=torch.float32), torch.tensor(m.faces, dtype=torch.long)
+
+
+def _pinhole(size: int = 64) -> RenderCameras:
+    f = size * 1.2
+    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
+    cam = Camera("c", "pinhole", size, size, K, look_at(np.array([0.0, 1.0, 2.5]), np.array([0.0, 1.0, 0.0])))
+    return RenderCameras.from_cameras([cam])
+
+
+def _fisheye(size: int = 64) -> RenderCameras:
+    K = np.array([[size / 3.2, 0, (size - 1) / 2], [0, size / 3.2, (size - 1) / 2], [0, 0, 1.0]])
+    cam = Camera("f", "opencv_fisheye", size, size, K, look_at(np.array([0.0, 1.0, 0.9]), np.array([0.0, 1.0, 0.0])),
+                 np.array([0.018, -0.0045, 0.0011, -0.00012]), 190.0)
+    return RenderCameras.from_cameras([cam])
+
+
+# ----------------------------------------------------------------------------- rasteriser
+@pytest.mark.parametrize("make", [_pinhole, _fisheye])
+def test_numba_rasteriser_matches_torch_oracle(make):
+    v, f = _sphere()
+    cams = make()
+    gen = torch.Generator().manual_seed(0)
+    verts = torch.stack([v, v + torch.tensor([0.05, -0.02, 0.0])])
+    cams2 = cams.select([0, 0])
+    pix, valid = project_vertices(verts, cams2)
+    target = torch.rand(2, cams.height, cams.width, generator=gen)
+    out = []
+    for fn in (soft_silhouette_torch, soft_silhouette):
+        p = pix.detach().clone().requires_grad_(True)
+        s = fn(p, valid, f, cams.height, cams.width)
+        ((s - target) ** 2).sum().backward()
+        out.append((s.detach(), p.grad))
+    torch.testing.assert_close(out[1][0], out[0][0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out[1][1], out[0][1], atol=1e-4, rtol=1e-4)
+    assert out[0][1].abs().sum() > 0  # the boundary has gradients at all
+
+
+def test_silhouette_gradient_moves_mesh_towards_target():
+    v, f = _sphere(0.25)
+    cams = _pinhole(64)
+    target = (render_silhouettes(v, f, cams) >= 0.5).float()  # the sphere where it should be
+    shift = torch.tensor([0.12, 0.06], requires_grad=True)  # in the image plane (the camera looks along −z)
+    opt = torch.optim.Adam([shift], lr=0.01)
+    settings = SoftRasterSettings(sigma_px=1.0, reach_px=4.0)
+
+    def moved(s: torch.Tensor) -> torch.Tensor:
+        return v + torch.cat([s, torch.zeros(1)])
+
+    iou0 = iou(render_silhouettes(moved(shift.detach()), f, cams).numpy() >= 0.5, target.numpy() >= 0.5)
+    for _ in range(60):
+        loss = silhouette_loss(render_silhouettes(moved(shift), f, cams, settings), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    iou1 = iou(render_silhouettes(moved(shift.detach()), f, cams).numpy() >= 0.5, target.numpy() >= 0.5)
+    assert shift.detach().norm() < 0.01, shift
+    assert iou1 > 0.95 > iou0
+
+
+def test_soft_silhouette_is_one_inside_and_decays_outside():
+    v, f = _sphere(0.25)
+    cams = _pinhole(64)
+    s = render_silhouettes(v, f, cams)[0]
+    assert s[32, 32] == 1.0 and s[0, 0] == 0.0
+    assert ((s > 0) & (s < 0.5)).sum() > 0  # a soft band outside the edge
+    with pytest.raises(InvalidInputError):
+        render_silhouettes(v[None].expand(3, -1, -1), f, cams)
+
+
+def test_renderer_matches_ray_cast_masks(s1):
+    """Our render of a posed template vs the studio's Embree ray casting of the same posed body."""
+    pytest.importorskip("embreex", reason="ray casting needs the [studio] extra")
+    from egoavatar.studio.appearance import STUDIO, Appearance
+    from egoavatar.studio.render import Raycaster
+    from egoavatar.studio.scene import build_scene
+
+    theta = s1.named_pose("apose")[None].clone()
+    theta[0, 0:3] = torch.tensor([0.0, 0.0, 0.0])
+    theta[0, S.DOF_NAMES.index("left_elbow_x")] = 1.0
+    with torch.no_grad():
+        body = s1.pose_body(theta)[0].numpy()
+    template = torch.from_numpy(body[s1.template_body_vertex.numpy()])  # the template on the same surface
+    rc = Raycaster(build_scene(s1, body, None, None), Appearance.for_character(s1), STUDIO)
+    ego = ego_camera(0.25)
+    c2w = head_poses(s1, theta)[0]
+    ego = Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(c2w), ego.D, ego.fov_deg)
+    for cam, min_iou in ((dome_cameras(128)[0], 0.95), (dome_cameras(128)[12], 0.95), (ego, 0.95)):
+        mask = rc.render(cam).alpha > 127
+        ours = render_silhouettes(template, s1.template.faces, RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
+        assert mask.sum() > 100
+        assert iou(ours, mask) > min_iou, (cam.name, iou(ours, mask))
+
+
+# ----------------------------------------------------------------------------- EgoDeformer pieces
+def test_rigid_fit_recovers_a_rigid_motion():
+    gen = torch.Generator().manual_seed(1)
+    src = torch.randn(50, 3, generator=gen, dtype=torch.float64)
+    R = roma.rotvec_to_rotmat(torch.tensor([0.3, -0.5, 0.2], dtype=torch.float64))
+    t = torch.tensor([0.1, 0.2, -0.3], dtype=torch.float64)
+    R_fit, t_fit = rigid_fit(src, src @ R.T + t)
+    torch.testing.assert_close(R_fit, R)
+    torch.testing.assert_close(t_fit, t)
+
+
+def test_arap_is_zero_for_rigid_part_motion_and_positive_otherwise(s1):
+    v = s1.template.vertices.clone()
+    parts = [torch.nonzero(s1.template.parts == S.PARTS.index(p)).squeeze(1) for p in S.ARAP_PARTS]
+    moved = v.clone()
+    for k, idx in enumerate(parts):  # every part its own rotation and translation
+        R = roma.rotvec_to_rotmat(torch.tensor([0.2 * k, 0.1, -0.3]))
+        moved[idx] = v[idx] @ R.T + torch.tensor([0.05 * k, -0.02, 0.1])
+    assert float(arap_energy_cm(v, moved, parts)) < 1e-3
+    bent = moved.clone()
+    bent[parts[1]] += 0.01 * torch.randn(len(parts[1]), 3, generator=torch.Generator().manual_seed(0))
+    assert float(arap_energy_cm(v, bent, parts)) > 0.1
+
+
+def test_lowpass_passes_constants_and_smooths_noise():
+    lp = LowPassFilter(lowpass_alpha(4.0, 25.0))
+    x = np.full((10, 3), 0.7)
+    for _ in range(20):
+        np.testing.assert_allclose(lp(x), x, atol=0)
+    lp.reset()
+    rng = np.random.default_rng(0)
+    noisy = [rng.normal(size=(100, 3)) for _ in range(200)]
+    out = np.stack([lp(n) for n in noisy])
+    assert out[50:].std() < 0.8 * np.stack(noisy)[50:].std()
+    assert lowpass_alpha(0.0, 25.0) == 1.0
+    with pytest.raises(InvalidInputError):
+        LowPassFilter(0.0)
+
+
+def test_ego_deformer_session_improves_silhouette(s1):
+    """A surface 1.5 cm off the silhouette moves towards it in a few realtime steps."""
+    theta = s1.named_pose("apose")[None].clone()
+    theta[0, S.DOF_NAMES.index("left_shoulder_x")] = 0.6
+    theta[0, S.DOF_NAMES.index("right_elbow_x")] = 1.2
+    with torch.no_grad():
+        truth = s1.pose(theta)[0]
+    ego = ego_camera(0.25)
+    c2w = head_poses(s1, theta)[0]
+    cam = Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(c2w), ego.D, ego.fov_deg)
+    rc = RenderCameras.from_cameras([cam])
+    mask = render_silhouettes(truth, s1.template.faces, rc)[0].numpy() >= 0.5
+    arms = torch.isin(s1.template.parts, torch.tensor([S.PARTS.index("left_arm"), S.PARTS.index("right_arm")]))
+    start = truth.clone()
+    start[arms] += torch.tensor([0.015, 0.0, 0.015])  # sleeves off by 2 cm
+    sess = EgoDeformerSession(s1, preset("quality", iterations=40, filter_cutoff_hz=0.0))
+
+    def err(v):
+        return float(np.linalg.norm(np.asarray(v) - truth.numpy(), axis=1)[arms.numpy()].mean())
+
+    def score(v):
+        return iou(render_silhouettes(torch.as_tensor(v), s1.template.faces, rc)[0].numpy() >= 0.5, mask)
+
+    r = sess.step(start.numpy(), mask, cam)
+    v = r.vertices
+    assert score(v) > score(start) + 0.005
+    assert err(v) < err(start) - 0.001
+    assert r.iterations == 40 and set(r.energy) >= {"sil", "lap", "arap", "anchor"}
+    with pytest.raises(InvalidInputError):
+        sess.step(v[:10], mask, cam)
+    with pytest.raises(InvalidInputError):
+        sess.step(v, mask[:10], cam)

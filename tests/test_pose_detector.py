@@ -1,0 +1,322 @@
+"""EgoPoseDetector: soft-argmax, crop/ray geometry, camera->world, ONNX parity, training, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from egoavatar.cameras import Camera, project_fisheye_np
+from egoavatar.errors import ArtifactError, InvalidInputError
+from egoavatar.pose_detector import (
+    HEATMAP_STRIDE,
+    NUM_JOINTS,
+    CropSpec,
+    EgoPoseDetector,
+    NetConfig,
+    PoseNet,
+    camera_to_world_points,
+    model_metadata,
+    peak_mass,
+    ray_map,
+    sample_rays,
+    soft_argmax_2d,
+)
+from egoavatar.studio.rig import ego_camera
+from egoavatar.training import pose_detector as T
+
+SMALL = NetConfig(size=64, widths=(8, 16, 32), blocks=(1, 1), transformer_layers=1, heads=2, decoder=16)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: one intra-op thread (OpenMP spinning on a busy 2-core machine costs 30×)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _crop_camera(size: int) -> Camera:
+    cam = ego_camera(0.25)
+    return CropSpec.for_camera(cam, size).crop_camera(cam)
+
+
+def _points_in_view(n: int, rng: np.random.Generator) -> np.ndarray:  # [n, 3] in front of the ego camera
+    return np.stack([rng.uniform(-0.4, 0.4, n), rng.uniform(-0.4, 0.4, n), rng.uniform(0.3, 1.2, n)], -1)
+
+
+# ----------------------------------------------------------------------------- differentiable pieces
+@pytest.mark.parametrize("shape", [(1, 1, 16, 16), (2, 3, 24, 20)])
+def test_soft_argmax_recovers_a_planted_peak(shape):
+    B, J, H, W = shape
+    rng = np.random.default_rng(0)
+    centres = np.stack([rng.uniform(3, W - 4, (B, J)), rng.uniform(3, H - 4, (B, J))], -1)
+    ys, xs = np.mgrid[0:H, 0:W]
+    d2 = (xs - centres[..., 0, None, None]) ** 2 + (ys - centres[..., 1, None, None]) ** 2
+    logits = torch.tensor(-d2 / (2 * 0.8**2))  # log of a Gaussian: its mean is the planted sub-pixel centre
+    xy, prob = soft_argmax_2d(logits)
+    torch.testing.assert_close(xy, torch.tensor(centres), atol=1e-3, rtol=0)
+    torch.testing.assert_close(prob.sum((-1, -2)), torch.ones(B, J, dtype=prob.dtype))
+    # an integer peak: exact, and its 3×3 window holds nearly all the mass
+    one = torch.full((1, 1, H, W), -50.0, dtype=torch.float64)
+    one[0, 0, 5, 7] = 50.0
+    xy1, p1 = soft_argmax_2d(one)
+    torch.testing.assert_close(xy1[0, 0], torch.tensor([7.0, 5.0], dtype=torch.float64))
+    assert float(peak_mass(p1)) == pytest.approx(1.0)
+    assert float(peak_mass(torch.full((1, 1, H, W), 1.0 / (H * W)))) == pytest.approx(9.0 / (H * W))
+
+
+def test_soft_argmax_is_differentiable():
+    logits = torch.randn(1, 2, 8, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: soft_argmax_2d(x)[0], (logits,))
+
+
+# ----------------------------------------------------------------------------- crop and ray geometry
+@pytest.mark.parametrize("scale,size", [(0.25, 256), (0.5, 256), (0.25, 128)])
+def test_crop_keeps_the_fisheye_projection_consistent(scale, size):
+    cam = ego_camera(scale)
+    spec = CropSpec.for_camera(cam, size)
+    crop_cam = spec.crop_camera(cam)
+    X = _points_in_view(50, np.random.default_rng(1))
+    uv = project_fisheye_np(X, cam.K, cam.D)
+    np.testing.assert_allclose(spec.to_crop(uv), project_fisheye_np(X, crop_cam.K, crop_cam.D), atol=1e-9)
+    np.testing.assert_allclose(spec.to_original(spec.to_crop(uv)), uv, atol=1e-9)
+    np.testing.assert_allclose(crop_cam.K[:2, 2], [(size - 1) / 2] * 2)  # principal point in the crop's centre
+    # a bright square in the image lands where to_crop says
+    img = np.zeros((cam.height, cam.width, 3), np.uint8)
+    u, v = round(cam.K[0, 2]) + 20, round(cam.K[1, 2]) - 12
+    img[v - 4:v + 4, u - 4:u + 4] = 255
+    crop = spec.crop(img).astype(np.float64).mean(-1)
+    ys, xs = np.nonzero(crop > 0)
+    w = crop[ys, xs]
+    centre = np.array([(xs * w).sum(), (ys * w).sum()]) / w.sum()
+    np.testing.assert_allclose(centre, spec.to_crop(np.array([u - 0.5, v - 0.5])), atol=0.05)
+    # a map over the crop goes back onto the original image at the same place
+    back = spec.uncrop(crop / 255.0, cam.width, cam.height)
+    assert back.shape == (cam.height, cam.width)
+    ys, xs = np.nonzero(back > 0.5)
+    assert abs(xs.mean() - (u - 0.5)) < 1.0 and abs(ys.mean() - (v - 0.5)) < 1.0
+
+
+def test_ray_map_lifts_pixels_back_to_3d():
+    crop_cam = _crop_camera(256)
+    rays = torch.from_numpy(ray_map(crop_cam))
+    assert rays.shape == (3, 256 // HEATMAP_STRIDE, 256 // HEATMAP_STRIDE)
+    X = _points_in_view(200, np.random.default_rng(2))
+    uv = project_fisheye_np(X, crop_cam.K, crop_cam.D)
+    xy = torch.tensor((uv + 0.5) / HEATMAP_STRIDE - 0.5, dtype=torch.float32)[None]
+    lifted = sample_rays(rays, xy)[0].double().numpy() * np.linalg.norm(X, axis=-1, keepdims=True)
+    err = np.linalg.norm(lifted - X, axis=-1)
+    assert err.max() < 0.004  # bilinear interpolation of the 64² ray map: < 4 mm up to 1.3 m
+    assert err.mean() < 0.001
+
+
+def test_camera_to_world_points():
+    a = np.deg2rad(90.0)
+    c2w = np.eye(4)
+    c2w[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    c2w[:3, 3] = [1.0, 2.0, 3.0]
+    p = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(camera_to_world_points(p, c2w), [[2.0, 2.0, 3.0], [1.0, 2.0, 2.0]], atol=1e-12)
+    batch = np.random.default_rng(3).normal(size=(4, NUM_JOINTS, 3))
+    poses = np.stack([c2w] * 4)
+    back = camera_to_world_points(camera_to_world_points(batch, poses), np.linalg.inv(c2w))
+    np.testing.assert_allclose(back, batch, atol=1e-12)
+    with pytest.raises(InvalidInputError):
+        camera_to_world_points(p, np.eye(3))
+    bad = c2w.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(InvalidInputError):
+        camera_to_world_points(p, bad)
+
+
+# ----------------------------------------------------------------------------- export and inference
+def _save_checkpoint(path, net: PoseNet, crop_cam: Camera) -> None:
+    torch.save({"model": net.state_dict(), "meta": model_metadata(crop_cam, net.cfg, 1.0)}, path)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A randomly initialised 128² detector, exported to ONNX."""
+    d = tmp_path_factory.mktemp("pose")
+    crop_cam = _crop_camera(128)
+    torch.manual_seed(0)
+    net = PoseNet(crop_cam, NetConfig(size=128)).eval()
+    with torch.no_grad():  # non-trivial batch-norm statistics
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+    _save_checkpoint(d / "net.pt", net, crop_cam)
+    onnx_path = T.export_onnx(d / "net.pt", d / "net.onnx", d / "net.safetensors")
+    return net, onnx_path, d
+
+
+def test_torch_and_onnx_outputs_agree(exported):
+    net, onnx_path, _ = exported
+    x = torch.rand(2, 3, 128, 128, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        ref = [t.numpy() for t in net(x)]
+    det = EgoPoseDetector(onnx_path, threads=1)
+    got = det.run(x.numpy())
+    for name, r in zip(("joints_cam", "confidence", "silhouette", "uv", "distance"), ref, strict=True):
+        assert got[name].shape == r.shape, name
+        scale = 256.0 if name == "uv" else 1.0  # pixels: float32 resolution at ~100 px
+        np.testing.assert_allclose(got[name], r, atol=1e-4 * scale, rtol=0, err_msg=name)
+    assert onnx_path.stat().st_size < 4e6
+    state, cfg, _ = T.load_weights(onnx_path.with_suffix(".safetensors"))
+    assert cfg == net.cfg and all(torch.equal(state[k], v) for k, v in net.state_dict().items())
+
+
+def test_detect_on_an_ego_frame(exported):
+    _, onnx_path, _ = exported
+    det = EgoPoseDetector(onnx_path, threads=1)
+    for scale in (0.25, 0.5):  # the same rig at two image sizes crops to the same camera
+        cam = ego_camera(scale)
+        img = np.random.default_rng(5).integers(0, 255, (cam.height, cam.width, 3), dtype=np.uint8)
+        c2w = np.eye(4)
+        c2w[:3, 3] = [0.1, 1.6, -0.2]
+        d = det.detect(img, cam, c2w)
+        assert d.joints_cam.shape == (NUM_JOINTS, 3) and d.confidence.shape == (NUM_JOINTS,)
+        assert d.silhouette.shape == (cam.height, cam.width) and d.silhouette.dtype == np.float32
+        assert d.silhouette.min() >= 0.0 and d.silhouette.max() <= 1.0
+        assert ((d.confidence >= 0) & (d.confidence <= 1)).all()
+        np.testing.assert_allclose(d.joints_world, d.joints_cam + c2w[:3, 3], atol=1e-9)
+        assert d.uv.shape == (NUM_JOINTS, 2)
+
+
+def test_detect_rejects_bad_input(exported, tmp_path):
+    _, onnx_path, _ = exported
+    det = EgoPoseDetector(onnx_path)
+    cam = ego_camera(0.25)
+    img = np.zeros((cam.height, cam.width, 3), np.uint8)
+    with pytest.raises(InvalidInputError, match="uint8"):
+        det.detect(img.astype(np.float32), cam)
+    with pytest.raises(InvalidInputError, match="uint8"):
+        det.detect(np.full(img.shape, np.nan, np.float64), cam)
+    with pytest.raises(InvalidInputError, match="RGB"):
+        det.detect(img[..., 0], cam)
+    with pytest.raises(InvalidInputError, match="ego camera"):
+        det.detect(img[:, :-2], cam)
+    nan_pose = np.eye(4)
+    nan_pose[1, 3] = np.nan
+    with pytest.raises(InvalidInputError):
+        det.detect(img, cam, nan_pose)
+    other = Camera("ego", cam.model, cam.width, cam.height, cam.K * [[1.2], [1.2], [1]], np.eye(4), cam.D, cam.fov_deg)
+    with pytest.raises(InvalidInputError, match="intrinsics"):
+        det.detect(img, other)
+    with pytest.raises(ArtifactError):
+        EgoPoseDetector(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(ArtifactError):
+        EgoPoseDetector(tmp_path / "junk.onnx")
+
+
+# ----------------------------------------------------------------------------- training
+def _synthetic_batch(n: int, size: int, seed: int) -> dict[str, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    crop_cam = _crop_camera(size)
+    X = _points_in_view(n * NUM_JOINTS, rng).reshape(n, NUM_JOINTS, 3)
+    uv = project_fisheye_np(X, crop_cam.K, crop_cam.D)
+    img = np.zeros((n, size, size, 3), np.float32)
+    sil = np.zeros((n, size // 2, size // 2), np.float32)
+    for i in range(n):
+        for j, (u, v) in enumerate(uv[i]):
+            cv2.circle(img[i], (round(u), round(v)), 2, (j / NUM_JOINTS, 1 - j / NUM_JOINTS, X[i, j, 2]), -1)
+        cv2.circle(sil[i], (size // 4, size // 4), size // 8 + 2 * i, 1.0, -1)
+    return {"image": torch.from_numpy(img).permute(0, 3, 1, 2), "silhouette": torch.from_numpy(sil)[:, None],
+            "joints": torch.tensor(X, dtype=torch.float32), "uv": torch.tensor(uv, dtype=torch.float32)}
+
+
+def test_a_tiny_training_run_lowers_the_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    net = PoseNet(_crop_camera(64), SMALL)
+    batch = _synthetic_batch(4, 64, seed=6)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    net.eval()
+    with torch.no_grad():
+        before, parts0 = T.pose_loss(net, batch)
+    for _ in range(40):
+        T.train_step(net, opt, batch)
+    net.eval()
+    with torch.no_grad():
+        after, parts1 = T.pose_loss(net, batch)
+    assert float(after) < 0.6 * float(before), (parts0, parts1)
+    assert parts1["joints_m"] < parts0["joints_m"]
+
+
+def test_augmentation_rotation_keeps_projection_consistent():
+    size = 64
+    batch = _synthetic_batch(3, size, seed=7)
+    out = T.augment(batch, torch.Generator().manual_seed(0), 25.0, size)
+    crop_cam = _crop_camera(size)
+    uv = project_fisheye_np(out["joints"].double().numpy(), crop_cam.K, crop_cam.D)
+    np.testing.assert_allclose(uv, out["uv"].numpy(), atol=1e-3)
+
+
+def _fake_dataset(root, frames: int, seed: int):
+    """A minimal studio dataset on disk (ego only) with blobs at the joints."""
+    rng = np.random.default_rng(seed)
+    cam = ego_camera(0.25)
+    for sub in ("images/ego", "labels/ego", "masks/ego"):
+        (root / sub).mkdir(parents=True)
+    X = _points_in_view(frames * NUM_JOINTS, rng).reshape(frames, NUM_JOINTS, 3)
+    c2w = np.tile(np.eye(4), (frames, 1, 1))
+    c2w[:, :3, 3] = rng.normal(size=(frames, 3))
+    world = X + c2w[:, None, :3, 3]
+    kp = project_fisheye_np(X, cam.K, cam.D)
+    for i in range(frames):
+        img = np.full((cam.height, cam.width, 3), 40, np.uint8)
+        lab = np.zeros((cam.height, cam.width), np.uint8)
+        for u, v in kp[i]:
+            cv2.circle(img, (round(u), round(v)), 3, (255, 200, 0), -1)
+            cv2.circle(lab, (round(u), round(v)), 6, 3, -1)
+        lab[:20, 100:200] = 11  # headset: not body
+        cv2.imwrite(str(root / "images/ego" / f"{i:06d}.jpg"), img[:, :, ::-1])
+        cv2.imwrite(str(root / "labels/ego" / f"{i:06d}.png"), lab)
+    np.savez(root / "motion.npz", joints_world=world, head_pose=c2w, ego_keypoints_2d=kp,
+             ego_keypoints_visible=np.ones((frames, NUM_JOINTS), bool))
+    (root / "cameras.json").write_text(json.dumps({"cameras": [cam.to_json()]}))
+    (root / "dataset.json").write_text(json.dumps({"frames": frames}))
+    return root
+
+
+@pytest.mark.slow
+def test_training_resumes_deterministically_and_evaluates(tmp_path):
+    for i in range(3):
+        _fake_dataset(tmp_path / "generic" / f"person_{i:03d}", 8, seed=i)
+    test_ds = _fake_dataset(tmp_path / "test", 6, seed=9)
+    datasets = T.find_datasets(tmp_path / "generic")
+    assert len(datasets) == 3
+    # a constant learning rate: a run cut after one epoch and resumed must then repeat the two-epoch run
+    cfg = T.TrainConfig(epochs=2, batch=4, lr=2e-3, warmup_steps=0, min_lr_fraction=1.0, size=64, net=SMALL,
+                        threads=1, rotate_deg=5.0)
+    best_a = T.train(cfg, datasets, tmp_path / "a", log=lambda s: None)
+    T.train(T.TrainConfig(**{**cfg.__dict__, "epochs": 1}), datasets, tmp_path / "b", log=lambda s: None)
+    T.train(cfg, datasets, tmp_path / "b", log=lambda s: None)  # resumes at epoch 1
+    rows_a = [json.loads(r) for r in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    rows_b = [json.loads(r) for r in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["train"]["loss"] for r in rows_a] == pytest.approx([r["train"]["loss"] for r in rows_b], rel=1e-5)
+    assert (tmp_path / "a" / "curves.png").is_file() and cv2.imread(str(tmp_path / "a" / "curves.png")) is not None
+    # export, personalise from the exported weights, evaluate through a bundle
+    gen = T.export_onnx(best_a, tmp_path / "models" / "generic.onnx", tmp_path / "models" / "generic.safetensors")
+    pcfg = T.TrainConfig(epochs=1, batch=4, lr=1e-4, warmup_steps=0, size=64, threads=1, augment=False)
+    best_p = T.train(pcfg, [datasets[0]], tmp_path / "p", init=tmp_path / "models" / "generic.safetensors",
+                     log=lambda s: None, stage="personalize")
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    T.export_onnx(best_p, bundle / "pose_detector.onnx")
+    from egoavatar.bundle import register_component
+
+    register_component(bundle, "pose_detector", "pose_detector.onnx", "test", "s1")
+    res = T.eval_pose(bundle, test_ds, tmp_path / "eval.json", generic=gen)
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    for key in ("mpjpe_cm_generic", "mpjpe_cm_personalized", "pa_mpjpe_cm_personalized", "silhouette_iou", "frames",
+                "ms_per_frame_onnx"):
+        assert key in saved and np.isfinite(saved[key]), key
+    assert saved["frames"] == 6 and res == saved
+    assert 0.0 <= saved["silhouette_iou"] <= 1.0
