@@ -6,6 +6,8 @@ BIN := $(VENV)/bin
 PIP := $(BIN)/pip --disable-pip-version-check -q
 SUBJECT ?= s1
 SUBJECTS := s1 s2 s3
+# OpenMP pools (numba, torch) busy-wait by default, which costs 5-15x on a shared 2-core machine
+export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
 .PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik
@@ -76,6 +78,7 @@ clean:
 bench: setup
 	$(BIN)/python benchmarks/bench_character.py
 	$(BIN)/python benchmarks/bench_studio.py
+	$(BIN)/python benchmarks/bench_splatting.py --dense-pixels 0
 	$(BIN)/python benchmarks/bench_gateway.py
 
 # committed studio assets

@@ -29,6 +29,8 @@ x-stage-env: &stage-env
   EGOAVATAR_LOG_LEVEL: ${EGOAVATAR_LOG_LEVEL:-INFO}
   EGOAVATAR_ORT_THREADS: "1"
   EGOAVATAR_TORCH_THREADS: "1"
+  OMP_WAIT_POLICY: PASSIVE
+  NUMBA_CACHE_DIR: /tmp/numba  # the root filesystem is read-only
 
 services:
   redis:

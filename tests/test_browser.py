@@ -3,7 +3,9 @@ result; watch a live headset session and orbit its camera with the mouse. Screen
 
 from __future__ import annotations
 
+import os
 import shutil
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -23,7 +25,8 @@ from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
-MEDIA = ROOT / "docs" / "media"
+# screenshots refresh the committed ones only on request (EGOAVATAR_UPDATE_MEDIA=1); else a temp dir
+MEDIA = ROOT / "docs" / "media" if os.environ.get("EGOAVATAR_UPDATE_MEDIA") == "1" else Path(tempfile.mkdtemp())
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 DRIVER = shutil.which("chromedriver")
 A = "tokA-test-0001"
