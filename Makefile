@@ -79,6 +79,7 @@ bench: setup
 	$(BIN)/python benchmarks/bench_character.py
 	$(BIN)/python benchmarks/bench_studio.py
 	$(BIN)/python benchmarks/bench_splatting.py --dense-pixels 0
+	$(BIN)/python benchmarks/bench_pose_detector.py
 	$(BIN)/python benchmarks/bench_gateway.py
 
 # committed studio assets
@@ -96,3 +97,14 @@ datasets: setup
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --out data/$(SUBJECT)_train_nohmd_geo --force
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out data/$(SUBJECT)_test_hmd --force
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views 0 --out data/$(SUBJECT)_train_hmd --force
+
+# the EgoPoseDetector: data, generic pretraining, personalisation, evaluation
+pose-data: setup
+	$(BIN)/egoavatar studio capture --subject s1 --sequence train_hmd --views 0 --out data/s1_train_hmd
+	$(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views 0 --out data/s1_test_hmd_ego
+	$(BIN)/egoavatar studio generic --out data/generic --people 32 --frames 120 --seed 0
+
+pose-detector: pose-data
+	$(BIN)/egoavatar pose pretrain --data data/generic
+	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1
+	$(BIN)/egoavatar eval pose --dataset data/s1_test_hmd_ego --avatar s1 --json runs/pose/eval_s1.json

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from egoavatar.cli import character, evaluate, gaussians, ik, stack, studio
+from egoavatar.cli import character, evaluate, gaussians, ik, pose, stack, studio
 from egoavatar.cli.run import run
 
 app = typer.Typer(
@@ -16,6 +16,7 @@ app = typer.Typer(
 app.add_typer(character.app, name="character")
 app.add_typer(studio.app, name="studio")
 app.add_typer(ik.app, name="ik")
+app.add_typer(pose.app, name="pose")
 app.add_typer(gaussians.app, name="gaussians")
 app.add_typer(stack.app, name="stack")
 app.add_typer(evaluate.app, name="eval")
