@@ -48,6 +48,7 @@ class EgoDeformerConfig:
     w_arap: float = 2.0
     w_anchor: float = 1.0  # ours: mean ‖F(v)‖² (cm²) keeps what the ego view cannot see where the MotionDeformer put it
     hidden: int = 64
+    mlp_input: str = "posed"  # "posed": v in the ego camera frame (the paper's F(v)); "canonical": the rest template
     output_scale: float = 0.1  # metres per unit of the MLP's output
     init_std: float = 1e-3  # last-layer weights: |F(v)| starts at ~ init_std × √hidden × output_scale (< 1 mm)
     warm_start: bool = False  # keep the MLP (and Adam's state) from the previous frame
@@ -268,7 +269,12 @@ class EgoDeformerSession:
         assert mlp is not None and opt is not None
         full = RenderCameras.from_cameras([ego_camera])
         w2c = full.world_to_camera[0]
-        x = v @ w2c[:3, :3].T + w2c[:3, 3]  # the MLP's input: vertices in the ego camera frame (metres)
+        if cfg.mlp_input == "posed":
+            x = v @ w2c[:3, :3].T + w2c[:3, 3]  # vertices in the ego camera frame (metres)
+        elif cfg.mlp_input == "canonical":
+            x = self.char.template.vertices.float()  # the same point of the body every frame (for warm starts)
+        else:
+            raise InvalidInputError(f"mlp_input must be 'posed' or 'canonical', got {cfg.mlp_input!r}")
         R_cw = w2c[:3, :3].T  # camera -> world rotation of the displacement
         fine = full.scaled(cfg.render_scale) if cfg.render_scale != 1.0 else full
         coarse = full.scaled(cfg.render_scale * 0.5)
