@@ -3,21 +3,25 @@
 A coordinate MLP F (4 layers: three of Linear + BatchNorm + ReLU with 64 channels, then a linear
 layer with 3 outputs) maps each vertex v of the MotionDeformer's surface M to a displacement;
 M' = v + F(v). Per frame, Adam (lr 1e-3, weight decay 1e-4) minimises
-    w_sil E_Sil + w_lap E_Lap + w_ARAP E_ARAP,   w_sil = 800, w_lap = 0.1, w_ARAP = 2  (supp.)
+    w_sil E_Sil + w_lap E_Lap + w_ARAP E_ARAP (+ w_anchor E_anchor),   w_sil = 800, w_lap = 0.1, w_ARAP = 2
 with our normalisations (the paper gives none):
-    E_Sil  mean over pixels of (Π(M') − I_Sil)², Π our soft fisheye rasteriser (``egoavatar.silhouette``);
-           pixels marked "ignore" (the headset, which hides the body but is not part of the mesh) do not count;
-    E_Lap  mean over vertices of ‖(L F)_i‖² in cm², L the uniform 1-ring Laplacian: the displacement is
-           smooth while the MotionDeformer's folds (L v) are kept;
-    E_ARAP Σ_k mean_{i∈C(k)} ‖v_i + F(v_i) − (R_k v_i + t_k)‖₁ in cm over the five exposed parts (head,
-           hands, feet), (R_k, t_k) the rigid fit (Kabsch, by SVD) of each part's vertices before -> after,
-           held fixed within an iteration as in ARAP's local step.
-The MLP works in the ego camera's frame (the headset's: the body hangs below it in much the same
-place every frame), so a realtime session can warm-start from the previous frame's weights; its
-output is scaled by ``output_scale`` (10 cm) and its last layer starts near zero (a "small initial
-deformation"). A causal first-order low-pass filter (``LowPassFilter``) smooths over time; by
-default it filters the refinement M' − M rather than the vertices, which would make the avatar
-lag its skeletal motion (at 1 m/s and a 4 Hz cut-off, by ~1.5 cm).
+    E_Sil    mean over pixels of (Π(M') − I_Sil)², Π our soft fisheye rasteriser (``egoavatar.silhouette``);
+             pixels marked "ignore" (the headset, which hides the body but is not part of the mesh) do not count;
+    E_Lap    mean over vertices of ‖(L F)_i‖² in cm², L the uniform 1-ring Laplacian: the displacement is
+             smooth while the MotionDeformer's folds (L v) are kept;
+    E_ARAP   Σ_k mean_{i∈C(k)} ‖v_i + F(v_i) − (R_k v_i + t_k)‖₁ in cm over the five exposed parts (head,
+             hands, feet), (R_k, t_k) the rigid fit (Kabsch, by SVD) of each part's vertices before -> after,
+             held fixed within an iteration as in ARAP's local step;
+    E_anchor mean ‖F(v)‖² in cm² (ours): a single view constrains only the silhouette's contour, and
+             without it the smooth field drifts what the camera cannot see (feet moved by 13 cm in our
+             first trials) — nothing else in the energy penalises rigid or smooth motion.
+Presets: ``quality`` is the paper's (1000 iterations, a fresh MLP per frame whose input is v in the
+ego camera frame, the last layer started near zero: a "small initial deformation"); ``realtime``
+warm-starts from the previous frame's MLP and Adam state, runs three iterations at half resolution,
+and feeds the MLP the rest-pose template instead of v, so that yesterday's weights still describe
+the same body points when the limbs have moved. A causal first-order low-pass filter
+(``LowPassFilter``) smooths over time; by default it filters the refinement M' − M rather than the
+vertices, which would make the avatar lag its skeletal motion (at 1 m/s and a 4 Hz cut-off, by ~1.5 cm).
 """
 
 from __future__ import annotations
@@ -66,8 +70,10 @@ class EgoDeformerConfig:
 PRESETS: dict[str, EgoDeformerConfig] = {
     # the paper: 1000 iterations per frame from a fresh MLP
     "quality": EgoDeformerConfig(),
-    # the live pipeline: warm-started, a handful of iterations at half resolution
-    "realtime": EgoDeformerConfig(iterations=4, warm_start=True, render_scale=0.5, coarse_fraction=0.0, lr=2e-3),
+    # the live pipeline: warm-started (a field over the body's rest shape, so the previous frame's weights
+    # still describe the same body points), three iterations at half resolution, a stronger anchor
+    "realtime": EgoDeformerConfig(iterations=3, warm_start=True, mlp_input="canonical", render_scale=0.5,
+                                  coarse_fraction=0.0, reach_px=2.0, w_anchor=10.0),
 }
 
 

@@ -329,10 +329,9 @@ def export_onnx(net: MotionDeformerNet, path: Path, opset: int = 17) -> Path:
 
 
 def _small_matmuls_as_reductions(model):
-    """Rewrite batched matrix-vector products [..., m, k] @ [..., k, 1] as Mul + ReduceSum (same values).
-
-    ONNX Runtime runs such MatMuls as one tiny GEMM per batch element (the 3×3 products of the
-    embedded deformation and of skinning: ~20k per frame), several times slower than a reduction."""
+    """Rewrite batched matrix-vector products [..., m, k] @ [..., k, 1] as Mul + ReduceSum (same values)."""
+    # ONNX Runtime runs such MatMuls as one tiny GEMM per batch element (the 3×3 products of the
+    # embedded deformation and of skinning: ~20k per frame), several times slower than a reduction
     import onnx
     from onnx import helper
 
@@ -376,10 +375,10 @@ class MotionDeformer:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            self._ort = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types
             raise ArtifactError(f"cannot load MotionDeformer model {path}: {exc}") from None
-        meta = self.session.get_modelmeta().custom_metadata_map.get(META_KEY)
+        meta = self._ort.get_modelmeta().custom_metadata_map.get(META_KEY)
         self.meta = json.loads(meta) if meta else {}
 
     @classmethod
@@ -394,7 +393,7 @@ class MotionDeformer:
             w = w[None]
         if w.ndim != 3 or w.shape[1:] != (WINDOW, S.NUM_DOF) or not np.isfinite(w).all():
             raise InvalidInputError(f"theta window must be finite [B, 3, 54], got {w.shape}")
-        out = self.session.run(list(OUTPUT_NAMES), {"theta_window": w})
+        out = self._ort.run(list(OUTPUT_NAMES), {"theta_window": w})
         return dict(zip(OUTPUT_NAMES, out, strict=True))
 
     def clip(self, theta: np.ndarray, batch: int = 64) -> np.ndarray:
@@ -402,7 +401,8 @@ class MotionDeformer:
         windows = motion_windows(torch.as_tensor(np.asarray(theta, dtype=np.float32))).numpy()
         return np.concatenate([self(windows[i:i + batch])["vertices"] for i in range(0, len(windows), batch)])
 
-    def session_state(self) -> MotionDeformerSession:
+    def session(self) -> MotionDeformerSession:
+        """A streaming session (θ history) for one user."""
         return MotionDeformerSession(self)
 
 

@@ -100,7 +100,8 @@ def test_onnx_parity(s1, tmp_path):
     for k, v in ref.items():
         np.testing.assert_allclose(out[k], v.numpy(), atol=1e-4, rtol=0, err_msg=k)
     # streaming = batch over causal windows
-    sess = MotionDeformerSession(ort)
+    sess = ort.session()
+    assert isinstance(sess, MotionDeformerSession)
     th = _theta(s1, 5, seed=4).numpy()
     streamed = np.stack([sess.step(x) for x in th])
     np.testing.assert_allclose(streamed, ort.clip(th), atol=1e-5)

@@ -11,7 +11,9 @@ regularisers:
             neighbouring nodes must agree where they overlap, keeping α, t smooth and locally rigid;
   L_lap     ‖d_i − mean_{j∈1-ring} d_j‖² (cm²): offsets carry folds, not noise;
   L_offset  ‖d_i‖² (cm²): the graph explains what it can, DeltaNet only the residual.
-As DDC trains EGNet before DeltaNet, the first ``eg_only_fraction`` of the steps keep d = 0.
+As DDC trains EGNet before DeltaNet, the first ``eg_only_fraction`` of the steps keep d = 0. At test
+time θ comes from the IKSolver, noisier than motion capture: half the training windows get per-frame
+noise on the network's input (not on the skinning θ or the targets), so that jitter is not read as motion.
 The last ``val_fraction`` of the sequence (contiguous, unseen motion) is the validation split.
 A run directory holds ``checkpoint.pt`` (resume), ``log.jsonl`` and ``loss.png``.
 """
@@ -31,6 +33,7 @@ import torch
 from torch import Tensor
 
 from egoavatar.cameras import Camera
+from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.motion_deformer import (
@@ -58,7 +61,7 @@ class LossWeights:
 @dataclass
 class TrainConfig:
     preset: str = "default"
-    steps: int = 6000
+    steps: int = 20000
     batch: int = 8
     views_per_frame: int = 1  # silhouette views rendered per frame and step
     lr: float = 1e-3
@@ -66,13 +69,20 @@ class TrainConfig:
     weight_decay: float = 0.0
     eg_only_fraction: float = 0.3
     val_fraction: float = 0.1
-    eval_every: int = 250
-    checkpoint_every: int = 250
+    eval_every: int = 1000
+    checkpoint_every: int = 500
     chamfer_points: int = 512
     max_minutes: float = 55.0
     seed: int = 0
     threads: int = 2
     max_frames: int | None = None
+    # robustness to the IK's θ at test time: the network's *input* windows get i.i.d. per-frame noise
+    # (half the samples), while skinning and targets keep the clean θ; IK on noisy joints errs by
+    # ~0.1-0.2 rad per DoF, its frame-to-frame jitter is ~3× that of the real motion
+    noise_dof_rad: float = 0.05
+    noise_root_rad: float = 0.03
+    noise_root_m: float = 0.01
+    noise_fraction: float = 0.5
     weights: LossWeights = field(default_factory=LossWeights)
     net: MotionDeformerConfig = field(default_factory=MotionDeformerConfig)
 
@@ -193,6 +203,19 @@ def offset_laplacian_cm2(net: MotionDeformerNet, offsets: Tensor) -> Tensor:  # 
     return (offsets - net.aggregate("vert_nb", offsets)).square().sum(-1).mean() * 1e4
 
 
+def perturb_windows(
+    windows: Tensor,  # [B, 3, 54]
+    cfg: TrainConfig,
+    gen: torch.Generator,
+) -> Tensor:  # [B, 3, 54]
+    """Input augmentation: i.i.d. per-frame noise on a random ``noise_fraction`` of the windows."""
+    B = windows.shape[0]
+    scale = torch.zeros(S.NUM_DOF)
+    scale[0:3], scale[3:6], scale[6:] = cfg.noise_root_m, cfg.noise_root_rad, cfg.noise_dof_rad
+    on = (torch.rand(B, generator=gen) < cfg.noise_fraction).float()[:, None, None]
+    return windows + on * scale * torch.randn(windows.shape, generator=gen)
+
+
 def geometry_losses(
     net: MotionDeformerNet,
     data: GeometryData,
@@ -202,9 +225,10 @@ def geometry_losses(
     gen: torch.Generator,
     chamfer_points: int,
     use_offsets: bool = True,
+    inputs: Tensor | None = None,  # [B, 3, 54] the network's (perturbed) input windows; default clean
 ) -> tuple[Tensor, dict[str, float]]:
-    """The weighted training loss of one batch and its parts."""
-    R, t, h = net.graph_deformation(data.windows[idx])
+    """The weighted training loss of one batch and its parts (skinning always uses the clean θ)."""
+    R, t, h = net.graph_deformation(data.windows[idx] if inputs is None else inputs)
     canonical = net.char.deform(R, t)
     d = net.vertex_offsets(h, canonical) if use_offsets else torch.zeros_like(canonical)
     verts = net.char.skin(canonical + d, net.char.forward_kinematics(data.windows[idx, -1]))
@@ -328,8 +352,9 @@ def _train(cfg: TrainConfig, dataset: Path, out_dir: Path, char: Character, resu
             views = torch.argsort(torch.rand(cfg.batch, C, generator=gen), dim=1)[:, :k]
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step, p)
+        inputs = perturb_windows(data.windows[idx], cfg, gen) if cfg.noise_fraction > 0 else None
         loss, parts = geometry_losses(net, data, idx, views, cfg.weights, gen, cfg.chamfer_points,
-                                      use_offsets=p >= cfg.eg_only_fraction)  # DDC trains EGNet first
+                                      use_offsets=p >= cfg.eg_only_fraction, inputs=inputs)  # DDC: EGNet first
         if not math.isfinite(parts["loss"]):
             raise InvalidInputError(f"training diverged at step {step} (loss {parts['loss']})")
         opt.zero_grad(set_to_none=True)
@@ -483,10 +508,9 @@ class SurfaceDistance:
             self.vertex_faces[i, : len(inc[v])] = inc[v]
 
     def __call__(self, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-        """points [P, 3], this frame's mesh vertices [Vb, 3] -> distances [P] (metres).
-
-        The closest point lies on a face around one of the ``k`` nearest mesh vertices (exact for the
-        studio's dense, regular meshes; see tests)."""
+        """points [P, 3], this frame's mesh vertices [Vb, 3] -> distances [P] (metres)."""
+        # the closest point lies on a face around one of the k nearest mesh vertices (for the studio's
+        # dense, regular meshes; tested against trimesh)
         from scipy.spatial import cKDTree
 
         pts = np.asarray(points, dtype=np.float64)
@@ -552,11 +576,10 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
 
 
 def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None = None, preset_name: str = "both",
-                      theta: str = "gt", every: int = 4, quality_frames: int = 8, seed: int = 0,
+                      theta: str = "gt", every: int = 4, quality_frames: int = 4, seed: int = 0,
                       log: Log = lambda m: None) -> dict:
     """P2SD (cm, head excluded, to the full-resolution ground truth) and ego IoU of each geometry stage."""
     from egoavatar.bundle import AvatarBundle
-    from egoavatar.character import skeleton as S
     from egoavatar.ego_deformer import EgoDeformerSession, body_target, ego_camera_at
     from egoavatar.ego_deformer import preset as ego_preset
     from egoavatar.motion_deformer import MotionDeformer
