@@ -5,8 +5,13 @@ gives every texel an initial position x̂, rotation φ̂ (its triangle's tangent
 barycentric interpolation; a UNet in UV space takes the normal map and the skeleton root position
 and predicts per texel Δx (3), Δφ (quaternion, 4), SH colour of degree 3 (48), scale (3) and
 opacity (1) — 59 channels. The Gaussian is (x̂ + Δx, φ̂ ⊗ Δφ, SH, scale, opacity), splatted by
-``egoavatar.splatting.rasterization``. Head and body Gaussians are separate sets (texels of head
-triangles vs the rest): all are trained on ``train_nohmd``, the body ones fine-tuned on ``train_hmd``.
+``egoavatar.splatting.rasterization``.
+
+Ours, for training speed on CPU: a learned UV-space base map (one 59-vector per texel, zero at start)
+is added to the UNet's output. It holds what does not depend on the pose (the texture, mostly) and
+converges in a few hundred steps, leaving the UNet the pose-dependent residual (wrinkles, shading);
+in the exported ONNX it is a constant. ``TexelTable.is_head`` marks the head texels, which the
+evaluation excludes (the paper's protocol: the headset hides the face at test time).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ class GaussianConfig:
     width: float = 0.25  # channel multiplier of the supplementary's UNet (1.0 = 64/128/256/512/512)
     max_offset_m: float = 0.015
     sh_degree: int = SH_DEGREE
+    base_map: bool = True  # a learned per-texel constant added to the UNet output (ours)
 
     @classmethod
     def from_dict(cls, d: dict) -> GaussianConfig:
@@ -57,17 +63,22 @@ class TexelTable:
 
     @classmethod
     def build(cls, char: Character, resolution: int) -> TexelTable:
-        uv = char.template.uv.numpy()
+        f = char.template.faces.numpy()
+        head = (char.template.parts.numpy()[f] == S.PARTS.index("head")).all(1)
+        return cls.from_mesh(char.template.uv.numpy(), f, char.template.vertices.numpy(), head, resolution)
+
+    @classmethod
+    def from_mesh(cls, uv: np.ndarray, faces: np.ndarray, vertices: np.ndarray, head_faces: np.ndarray,
+                  resolution: int) -> TexelTable:
+        """uv [F, 3, 2] per-corner UVs in [0, 1], faces [F, 3], rest vertices [V, 3], head_faces [F] bool."""
         face_idx, bary = rasterize_uv(uv, resolution)
         rows, cols = np.nonzero(face_idx >= 0)
         face = face_idx[rows, cols]
-        f = char.template.faces.numpy()
-        v = char.template.vertices.numpy()
+        f, v = faces, vertices
         area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
         count = np.bincount(face, minlength=len(f))
-        head = (char.template.parts.numpy()[f] == S.PARTS.index("head")).all(1)
         return cls(resolution, torch.as_tensor(rows), torch.as_tensor(cols), torch.as_tensor(face),
-                   torch.as_tensor(bary[rows, cols]), torch.as_tensor(head[face]),
+                   torch.as_tensor(bary[rows, cols]), torch.as_tensor(head_faces[face]),
                    torch.as_tensor(area[face] / np.maximum(count[face], 1), dtype=torch.float32))
 
 
@@ -155,11 +166,23 @@ class GaussianPredictorNet(nn.Module):
         with torch.no_grad():  # start from small offsets, neutral colour, texel-sized, mostly opaque splats
             self.unet.outc.weight.mul_(0.01)
             self.unet.outc.bias.zero_()
+        R = cfg.uv_resolution
+        self.base = nn.Parameter(torch.zeros(1, OUT_CHANNELS, R, R)) if cfg.base_map else None
 
     def forward(self, normals: Tensor, root: Tensor) -> Tensor:
         R = normals.shape[-1]
         x = torch.cat([normals, root[:, :, None, None].expand(-1, -1, R, R)], dim=1)
-        return self.unet(x)
+        out = self.unet(x)
+        return out if self.base is None else out + self.base
+
+
+def root_position(
+    theta: np.ndarray | Tensor,  # [..., 54]
+    char: Character,
+) -> np.ndarray:  # [..., 3]
+    """The UNet's root input x0: the skeleton root's world position (θ's translation + the rest root)."""
+    t = np.asarray(theta, dtype=np.float32)[..., :3]
+    return t + char.joint_centers[0].numpy().astype(np.float32)
 
 
 def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: GaussianConfig) -> dict[str, Tensor]:

@@ -241,7 +241,7 @@ class RenderStage(Stage):
         self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars)
 
     def process(self, msg: pb.DeformedMesh, state=None):
-        from egoavatar.gaussian_predictor import render_gaussians
+        from egoavatar.gaussian_predictor import render_gaussians, root_position
 
         gp = self.models.get(msg.header.avatar)
         n = msg.num_vertices
@@ -249,7 +249,7 @@ class RenderStage(Stage):
             raise InvalidInputError(f"mesh has {len(msg.vertices)} bytes for {n} vertices")
         verts = np.frombuffer(msg.vertices, dtype="<f4").reshape(n, 3)
         theta = np.asarray(msg.theta, dtype=np.float32)
-        root = theta[:3] + gp.char.joint_centers[0].numpy() if theta.size == S.NUM_DOF else verts.mean(0)
+        root = root_position(theta, gp.char) if theta.size == S.NUM_DOF else verts.mean(0)
         g = gp.predict(verts, root)
         out = pb.RenderedFrame(vertices=msg.vertices, num_vertices=n)
         out.header.CopyFrom(next_header(msg))

@@ -411,50 +411,18 @@ def export_to_bundle(checkpoint: Path, bundle_dir: Path, char: Character, comman
     return path
 
 
-# ----------------------------------------------------------------------------- curves (OpenCV; no matplotlib)
+# ----------------------------------------------------------------------------- curves
 def plot_losses(history: list[dict], path: Path, title: str = "") -> None:
     """Training loss parts (log scale) and validation vertex error vs step, as a PNG."""
-    W, H, pad = 560, 380, 55
-    colours = [(200, 90, 30), (30, 30, 220), (30, 150, 30), (150, 30, 150), (0, 140, 200), (90, 90, 90),
-               (120, 60, 0)]
+    from egoavatar.training.curves import Panel, plot_panels
+
     keys = sorted({k for r in history for k in r["train"]})
-    panels = [("train losses (log)", [(k, [r["train"].get(k, np.nan) for r in history]) for k in keys], True),
-              ("val vertex error cm", [("net", [r["val"]["vertex_cm"] for r in history]),
-                                       ("LBS", [r["val"]["lbs_vertex_cm"] for r in history])], False)]
     steps = [r["step"] for r in history]
-    canvas = np.full((H, 2 * W, 3), 255, np.uint8)
-    for p, (name, series, logy) in enumerate(panels):
-        ox = p * W
-        vals = np.array([v for _, s in series for v in s], dtype=np.float64)
-        vals = vals[np.isfinite(vals) & ((vals > 0) if logy else True)]
-        if len(vals) == 0 or len(steps) == 0:
-            continue
-        f = np.log10 if logy else (lambda x: np.asarray(x, dtype=np.float64))
-        lo, hi = float(f(vals.min())), float(f(vals.max()))
-        if hi - lo < 1e-9:
-            lo, hi = lo - 0.5, hi + 0.5
-        x0, x1, y0, y1 = ox + pad, ox + W - 15, H - pad, 30
-        cv2.rectangle(canvas, (x0, y1), (x1, y0), (0, 0, 0), 1)
-        s_lo, s_hi = min(steps), max(max(steps), min(steps) + 1)
-        for frac in (0.0, 0.5, 1.0):
-            y = int(y0 + (y1 - y0) * frac)
-            v = lo + (hi - lo) * frac
-            cv2.putText(canvas, f"{10 ** v if logy else v:.3g}", (ox + 2, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
-                        (0, 0, 0), 1, cv2.LINE_AA)
-        for li, (label, s) in enumerate(series):
-            colour = colours[li % len(colours)]
-            pts = [(int(x0 + (x1 - x0) * (st - s_lo) / (s_hi - s_lo)), int(y0 + (y1 - y0) * (float(f(v)) - lo) / (hi - lo)))
-                   for st, v in zip(steps, s, strict=True) if np.isfinite(v) and (v > 0 or not logy)]
-            if len(pts) > 1:
-                cv2.polylines(canvas, [np.array(pts, np.int32)], False, colour, 2, cv2.LINE_AA)
-            for q in pts:
-                cv2.circle(canvas, q, 2, colour, -1)
-            cv2.putText(canvas, label, (x1 - 90, y1 + 18 + 16 * li), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1,
-                        cv2.LINE_AA)
-        cv2.putText(canvas, f"{name} vs step ({s_lo}..{max(steps)})", (x0, y0 + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(canvas, title, (pad, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), canvas)
+    plot_panels(path, [
+        Panel("train losses (log)", steps, [(k, [r["train"].get(k, np.nan) for r in history]) for k in keys], True),
+        Panel("val vertex error cm", steps, [("net", [r["val"]["vertex_cm"] for r in history]),
+                                             ("LBS", [r["val"]["lbs_vertex_cm"] for r in history])]),
+    ], title)
 
 
 # ----------------------------------------------------------------------------- point-to-surface distance

@@ -475,43 +475,12 @@ def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | N
 # ----------------------------------------------------------------------------- curves (OpenCV; no matplotlib)
 def plot_curves(history: list[dict], path: Path, title: str = "") -> None:
     """Train/val loss (log scale) and validation MPJPE per epoch, as a PNG."""
-    W, H, pad = 520, 360, 50
-    panels = [("loss (log)", [("train", [r["train"]["loss"] for r in history], (200, 90, 30)),
-                              ("val", [r["val"]["loss"] for r in history], (30, 30, 220))], True),
-              ("MPJPE cm", [("train", [r["train"]["mpjpe_cm"] for r in history], (200, 90, 30)),
-                            ("val", [r["val"]["mpjpe_cm"] for r in history], (30, 30, 220))], False)]
-    canvas = np.full((H, 2 * W, 3), 255, np.uint8)
-    for p, (name, series, logy) in enumerate(panels):
-        ox = p * W
-        vals = np.array([v for _, s, _ in series for v in s], dtype=np.float64)
-        vals = vals[np.isfinite(vals) & ((vals > 0) if logy else True)]
-        if len(vals) == 0:
-            continue
-        f = np.log10 if logy else (lambda x: np.asarray(x, dtype=np.float64))
-        lo, hi = float(f(vals.min())), float(f(vals.max()))
-        if hi - lo < 1e-9:
-            lo, hi = lo - 0.5, hi + 0.5
-        x0, x1, y0, y1 = ox + pad, ox + W - 15, H - pad, 30
-        cv2.rectangle(canvas, (x0, y1), (x1, y0), (0, 0, 0), 1)
-        n = max(1, len(history) - 1)
-        for frac in (0.0, 0.5, 1.0):
-            y = int(y0 + (y1 - y0) * frac)
-            v = lo + (hi - lo) * frac
-            cv2.putText(canvas, f"{10 ** v if logy else v:.3g}", (ox + 2, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
-                        (0, 0, 0), 1, cv2.LINE_AA)
-        for li, (label, s, color) in enumerate(series):
-            pts = [(int(x0 + (x1 - x0) * i / n), int(y0 + (y1 - y0) * (float(f(v)) - lo) / (hi - lo)))
-                   for i, v in enumerate(s) if np.isfinite(v) and (v > 0 or not logy)]
-            if len(pts) > 1:
-                cv2.polylines(canvas, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
-            for q in pts:
-                cv2.circle(canvas, q, 2, color, -1)
-            cv2.putText(canvas, label, (x1 - 60, y1 + 18 + 16 * li), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1,
-                        cv2.LINE_AA)
-        cv2.putText(canvas, f"{name} vs epoch (1..{len(history)})", (x0, y0 + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(canvas, title, (pad, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), canvas)
+    from egoavatar.training.curves import Panel, plot_panels
+
+    ep = list(range(1, len(history) + 1))
+    split = lambda key: [(s, [r[s][key] for r in history]) for s in ("train", "val")]  # noqa: E731
+    plot_panels(path, [Panel("loss (log)", ep, split("loss"), True, "epoch"),
+                       Panel("MPJPE cm", ep, split("mpjpe_cm"), False, "epoch")], title)
 
 
 # ----------------------------------------------------------------------------- export

@@ -1,0 +1,151 @@
+"""GaussianPredictor: UV geometry of a sphere, the UNet's shape contract, training, export parity."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from egoavatar.gaussian_predictor import (
+    OUT_CHANNELS,
+    PRESETS,
+    GaussianConfig,
+    GaussianPredictor,
+    GaussianPredictorNet,
+    TexelTable,
+    assemble,
+    export_onnx,
+    normal_map,
+    root_position,
+    texel_geometry,
+)
+
+
+def uv_sphere(n_lat: int = 24, n_lon: int = 48, radius: float = 0.3):
+    """A latitude-longitude sphere with an equirectangular atlas (seam duplicated), per-corner UVs."""
+    lat = np.linspace(0, np.pi, n_lat + 1)
+    lon = np.linspace(0, 2 * np.pi, n_lon + 1)
+    la, lo = np.meshgrid(lat, lon, indexing="ij")
+    v = radius * np.stack([np.sin(la) * np.cos(lo), np.cos(la), np.sin(la) * np.sin(lo)], -1).reshape(-1, 3)
+    uv = np.stack([lo / (2 * np.pi), 1 - la / np.pi], -1).reshape(-1, 2) * 0.98 + 0.01
+    idx = np.arange(len(v)).reshape(n_lat + 1, n_lon + 1)
+    faces = []
+    for i in range(n_lat):
+        for j in range(n_lon):
+            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]
+            faces += [[a, c, b], [a, d, c]]  # outward winding
+    faces = np.array(faces)
+    area = np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1)
+    faces = faces[area > 1e-12]  # the poles' degenerate triangles
+    return v.astype(np.float32), faces, uv[faces].astype(np.float32)
+
+
+def test_uv_normal_map_of_a_sphere_is_radial():
+    v, faces, uv = uv_sphere()
+    table = TexelTable.from_mesh(uv, faces, v, np.zeros(len(faces), bool), 64)
+    assert len(table.face) > 0.8 * 64 * 64 * 0.96  # the atlas covers nearly the whole square
+    pos, n, q = texel_geometry(torch.from_numpy(v)[None], torch.from_numpy(faces), table)
+    radial = torch.nn.functional.normalize(pos[0], dim=-1)
+    cos = (n[0] * radial).sum(-1)
+    assert cos.min() > 0.97 and cos.mean() > 0.999  # outward, and radial up to the facets
+    # the normal map puts each texel's normal at its (row, col); v = 1 - lat / pi, so the top rows are the north
+    nm = normal_map(n, table)[0]
+    assert nm.shape == (3, 64, 64)
+    r, c = int(table.rows[0]), int(table.cols[0])
+    np.testing.assert_allclose(nm[:, r, c], n[0, 0], atol=1e-7)
+    top, bottom = nm[1, 2:6][nm[1, 2:6] != 0], nm[1, -6:-2][nm[1, -6:-2] != 0]
+    assert top.mean() > 0.95 and bottom.mean() < -0.95
+    # the rotation's third column is the normal
+    import roma
+
+    R = roma.unitquat_to_rotmat(torch.cat([q[0, :, 1:], q[0, :, :1]], -1))
+    np.testing.assert_allclose(R[..., 2], n[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("width", [0.125, 0.25])
+def test_unet_shape_contract_at_every_preset(preset, width):
+    R = PRESETS[preset] if preset != "quality" else 64  # the 512 preset's contract, at a size a CPU test affords
+    net = GaussianPredictorNet(GaussianConfig(uv_resolution=R, width=width)).eval()
+    x = torch.randn(2, 3, R, R)
+    with torch.no_grad():
+        out = net(x, torch.randn(2, 3))
+    assert net.unet.inc[0].in_channels == 3 + 3  # normal map + root position
+    assert out.shape == (2, OUT_CHANNELS, R, R) and OUT_CHANNELS == 3 + 4 + 48 + 3 + 1
+
+
+def test_assembled_gaussians_start_on_the_surface(s1):
+    cfg = GaussianConfig(uv_resolution=64, width=0.125)
+    table = TexelTable.build(s1, 64)
+    v = s1.template.vertices[None]
+    pos, n, q = texel_geometry(v, s1.template.faces, table)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        g = assemble(net(normal_map(n, table), torch.zeros(1, 3)), table, pos, q, cfg)
+    assert (g["means"] - pos).norm(dim=-1).max() < cfg.max_offset_m
+    assert torch.allclose(g["quats"].norm(dim=-1), torch.ones(1, len(table.face)), atol=1e-5)
+    assert (g["opacities"] > 0.9).all() and (g["scales"] > 0).all()
+    assert g["sh"].shape == (1, len(table.face), 16, 3)
+    assert int(table.is_head.sum()) > 0 and not bool(table.is_head.all())
+
+
+def test_root_position_is_the_world_root(s1):
+    theta = np.zeros(54, np.float32)
+    theta[:3] = [0.5, 0.0, -0.2]
+    np.testing.assert_allclose(root_position(theta, s1), s1.joint_centers[0].numpy() + theta[:3], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path_factory.mktemp("gp") / "ds"
+    cmd = [sys.executable, "-m", "egoavatar.cli.main", "studio", "capture", "--subject", "s1", "--sequence",
+           "train_nohmd", "--frames", "4", "--views", "2", "--size", "64", "--out", str(out)]
+    subprocess.run(cmd, check=True, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
+    return out
+
+
+def test_tiny_training_lowers_the_loss_and_resumes(tiny_dataset, tmp_path):
+    from egoavatar.training.gaussian_predictor import TrainConfig, train
+
+    gcfg = GaussianConfig(uv_resolution=64, width=0.125)
+    meta = train("s1", tiny_dataset, tmp_path / "run", gcfg,
+                 TrainConfig(minutes=5, max_steps=30, views_per_step=2, eval_every=10, checkpoint_every=10,
+                             val_fraction=0.25, val_pairs=2))
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    losses = state["losses"]
+    assert meta["steps"] == 30 and len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), (losses[:5], losses[-5:])
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "run" / "train.json").read_text())["steps"] == 30
+    # resume continues from the checkpoint instead of starting over
+    meta2 = train("s1", tiny_dataset, tmp_path / "run", gcfg,
+                  TrainConfig(minutes=5, max_steps=35, views_per_step=2, eval_every=10, checkpoint_every=10,
+                              val_fraction=0.25, val_pairs=2))
+    assert meta2["steps"] == 35
+    with pytest.raises(ValueError, match="trained with"):
+        train("s1", tiny_dataset, tmp_path / "run", GaussianConfig(uv_resolution=32, width=0.125), TrainConfig())
+
+
+def test_onnx_export_parity(s1, tmp_path):
+    cfg = GaussianConfig(uv_resolution=64, width=0.125)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        net.base.normal_()  # a trained-looking base map must survive the export
+    path = export_onnx(net, tmp_path / "gp.onnx")
+    x, r = torch.randn(1, 3, 64, 64), torch.randn(1, 3)
+    with torch.no_grad():
+        ref = net(x, r).numpy()
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"normals": x.numpy(), "root": r.numpy()})[0]
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+    gp = GaussianPredictor(s1, path)
+    assert gp.cfg == cfg
+    g = gp.predict(s1.template.vertices.numpy(), np.zeros(3))
+    assert g["means"].shape == (len(gp.table.face), 3)
