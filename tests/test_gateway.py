@@ -282,6 +282,20 @@ def test_bad_uploads_get_a_clear_4xx(http, media, case, status, message):
     assert message in r.json()["detail"]
 
 
+def test_the_gateway_keeps_serving_after_bad_input(gw, http, media):
+    """Every rejected upload leaves nothing behind, and a good job right after it runs to the end."""
+    before = set(gw.gateway.settings.data_dir.iterdir())
+    for case in ("big", "notvideo", "truncated", "8k"):
+        assert upload(http, media[case]).status_code in (413, 415, 422), case
+    assert upload(http, media["clip"], head_pose=media["nan_csv"]).status_code == 422
+    assert not set(gw.gateway.settings.data_dir.iterdir()) - before  # no half-written job folders
+    assert http.get("/readyz").status_code == 200
+    r = upload(http, media["clip"], head_pose=media["clip_csv"])
+    assert r.status_code == 202 and wait_job(http, r.json()["id"])["state"] == "done"
+    stats = stream(gw.grpc_target, A, media["clip"], max_frames=5, realtime=False, lossless=True)
+    assert stats.delivered == 5, stats.summary()
+
+
 def test_upload_limits_while_streaming(http, media):
     def chunks():  # no Content-Length: the limit is enforced as the body arrives
         yield b"--xyz\r\nContent-Disposition: form-data; name=\"video\"; filename=\"a.mp4\"\r\n\r\n"
@@ -352,6 +366,26 @@ def test_headset_backpressure_drops_instead_of_queueing(gw):
     assert stats.sent == stats.received == 80 and sorted(answered) == list(range(80))  # one response per frame
     assert stats.dropped > 0 and stats.delivered > 0, stats.summary()
     assert stats.percentiles()["p99_ms"] < 1000
+
+
+def test_live_window_halves_when_late_and_grows_back():
+    from services.gateway.headset import LiveWindow
+
+    w = LiveWindow(maximum=4, target_s=0.5)
+    assert w.limit == 4
+    w.on_result(0.8, False, now=10.0)  # late: halve
+    assert w.limit == 2
+    w.on_result(0.9, False, now=10.2)  # within target_s of the last cut: one cut per round trip
+    assert w.limit == 2
+    w.on_result(None, True, now=10.6)  # a stage dropped a stale frame
+    assert w.limit == 1
+    w.on_result(None, True, now=11.2)
+    assert w.limit == 1  # never below one
+    for _ in range(12):  # timely results: +1 frame per window's worth
+        w.on_result(0.1, False, now=12.0)
+    assert w.limit == 4 and w.size == 4.0  # up to the maximum, not past it
+    w.on_result(None, False, now=13.0)  # other errors (invalid input) say nothing about congestion
+    assert w.size == 4.0
 
 
 def _raw_stream(target: str, requests: list[pb.HeadsetRequest], token: str | None = A):

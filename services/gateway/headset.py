@@ -3,10 +3,12 @@
 The first request configures the session (avatar, views, preset, flow); then frames go in and results
 come out as they are ready, exactly one response per frame. The gateway numbers the frames it passes
 to the pipeline contiguously (so the stateful stages never wait for a frame it dropped) and maps the
-results back to the client's sequence numbers and capture times. LIVE flow: at most
-``live_max_inflight`` frames per session are in the pipeline; a newer frame arriving beyond that is
-dropped at once (a ``dropped`` FrameError); the stages drop stale ones too. LOSSLESS flow instead
-stops reading the stream (gRPC flow control pushes back on the client).
+results back to the client's sequence numbers and capture times. LIVE flow: a session has an in-flight
+window (``LiveWindow``, at most ``live_max_inflight`` frames in the pipeline); a newer frame arriving
+beyond it is dropped at once (a ``dropped`` FrameError), and the stages drop stale ones too. The
+window adapts (AIMD) so that sessions sharing a slow pipeline queue few frames instead of many that
+would all go stale. LOSSLESS flow instead stops reading the stream (gRPC flow control pushes back on
+the client).
 """
 
 from __future__ import annotations
@@ -109,6 +111,30 @@ class SessionRegistry:
         return Orbit(az, el, dist)
 
 
+class LiveWindow:
+    """A LIVE session's in-flight limit, additive increase / multiplicative decrease: it halves (at most once
+    per ``target_s``) when a result comes back later than ``target_s`` after the gateway submitted it or a
+    stage dropped the frame as stale, and grows by one frame per window of timely results, up to ``maximum``."""
+
+    def __init__(self, maximum: int, target_s: float):
+        self.maximum, self.target_s = max(1, maximum), target_s
+        self.size = float(self.maximum)
+        self._cut_at = float("-inf")
+
+    @property
+    def limit(self) -> int:
+        return max(1, int(self.size))
+
+    def on_result(self, latency_s: float | None, stale: bool, now: float) -> None:
+        """One result: ``latency_s`` submit-to-result on the gateway's clock (None for an error), ``stale`` when
+        a stage dropped it; ``now`` a monotonic time."""
+        if stale or (latency_s is not None and latency_s > self.target_s):
+            if now - self._cut_at > self.target_s:
+                self.size, self._cut_at = max(1.0, self.size / 2), now
+        elif latency_s is not None:
+            self.size = min(float(self.maximum), self.size + 1.0 / self.size)
+
+
 def frame_error(session: str, seq: int, capture_time: float, code: str, message: str) -> pb.HeadsetResponse:
     res = pb.FrameResult()
     res.error.header.session_id, res.error.header.seq, res.error.header.capture_time = session, seq, capture_time
@@ -132,7 +158,8 @@ class LiveSession:
         self.root = root_hint_from_theta(np.zeros(3))  # from the latest result's θ, for frames without a pose
         self.id = uuid.uuid4().hex
         self.started = time.time()
-        self.pending: dict[int, tuple[int, float]] = {}  # pipeline seq -> (client seq, client capture time)
+        self.pending: dict[int, tuple[int, float, float]] = {}  # pipeline seq -> (client seq, capture, submit time)
+        self.window = LiveWindow(s.live_max_inflight, s.live_target_latency_s)
         self.outbox: queue.SimpleQueue[pb.HeadsetResponse] = queue.SimpleQueue()
         self.submitted = self.answered = self.frames_in = self.dropped = self.delivered = 0
         self.latencies: list[float] = []
@@ -200,16 +227,16 @@ class LiveSession:
             self.outbox.put(frame_error(self.id, cseq, cct, "invalid_input", str(exc)))
             return
         with self.cond:
-            if self.flow == pb.LIVE and self.submitted - self.answered >= self.s.live_max_inflight:
+            if self.flow == pb.LIVE and self.submitted - self.answered >= self.window.limit:
                 self.dropped += 1
                 LIVE_FRAMES.labels("dropped_gateway").inc()
                 self.outbox.put(frame_error(self.id, cseq, cct, "dropped",
-                                            f"pipeline busy: {self.s.live_max_inflight} frames in flight"))
+                                            f"pipeline busy: {self.window.limit} frames in flight"))
                 return
             while self.submitted - self.answered >= self.s.live_max_inflight and not self.stop.is_set():
                 self.cond.wait(0.5)
             pseq = self.submitted
-            self.pending[pseq] = (cseq, cct)
+            self.pending[pseq] = (cseq, cct, time.monotonic())
             self.submitted += 1
         out = pb.EgoFrame(image=f.image, encoding=f.encoding or "jpeg", width=f.width, height=f.height,
                           camera_to_world=c2w.ravel().tolist())
@@ -266,10 +293,14 @@ class LiveSession:
             if meta is None:
                 return None
             self.answered += 1
+            is_frame = res.WhichOneof("result") == "frame"
+            now = time.monotonic()
+            self.window.on_result(now - meta[2] if is_frame else None,
+                                  not is_frame and res.error.code == "dropped", now)
             self.cond.notify_all()
-        header.seq, header.capture_time = meta
+        header.seq, header.capture_time = meta[0], meta[1]
         add_span(header, "gateway", t)
-        if res.WhichOneof("result") == "frame":
+        if is_frame:
             self.delivered += 1
             if len(res.frame.theta) == 54:
                 self.root = root_hint_from_theta(res.frame.theta)
@@ -285,7 +316,7 @@ class LiveSession:
     def counters(self) -> dict[str, Any]:
         lat = self.latencies[-500:]
         return {"frames_in": self.frames_in, "frames_out": self.delivered, "dropped": self.dropped,
-                "latency_p50_ms": round(1000 * float(np.median(lat)), 1) if lat else 0}
+                "inflight_limit": self.window.limit, "latency_p50_ms": round(1000 * float(np.median(lat)), 1) if lat else 0}
 
     def close(self) -> None:
         self.gw.sessions.close(self.id, self.tenant, **self.counters())
