@@ -76,7 +76,11 @@ def test_rest_command_line(gw, clip, tmp_path, capsys):
     assert (out / "motion.bvh").read_text().startswith("HIERARCHY")
     for name in ("mesh_000000.glb", "mesh_000014.glb", "gaussians_000000.ply", "gaussians_000014.ply"):
         assert (out / name).stat().st_size > 1000, name
-    assert json.loads((out / "job.json").read_text())["id"] == job_id
+    job = json.loads((out / "job.json").read_text())
+    assert job["id"] == job_id and job["downloads"]["motion.bvh"]["motion"] == "pipeline"
+    # pass-through stages return no Gaussians: the PLY is made from the mesh, and the client says so
+    assert job["downloads"]["gaussians_000000.ply"]["source"].startswith("from-mesh")
+    assert f"wrote {out / 'gaussians_000000.ply'} (from-mesh" in printed
     assert rest_main(["--url", gw.url, "--token", A, "status", job_id]) == 0
     assert json.loads(capsys.readouterr().out)["state"] == "done"
     assert rest_main(["--url", gw.url, "--token", A, "download", job_id, "--out", str(tmp_path / "again")]) == 0

@@ -1,6 +1,7 @@
 """`python -m clients.rest` (console script egoavatar-rest): upload, poll, download.
 
   egoavatar-rest --url http://127.0.0.1:8000 --token TOKEN run ego.mp4 --head-pose head_pose.csv --out results/
+      [--views front,orbit] [--frame 0 --outputs gaussians]
   egoavatar-rest status JOB | download JOB --out results/ | delete JOB | avatars
 The token may also come from EGOAVATAR_TOKEN.
 """
@@ -19,18 +20,25 @@ from tqdm import tqdm
 from clients.rest.client import ApiError, EgoAvatarClient
 
 
-def _download_all(client: EgoAvatarClient, job_id: str, out: Path, seqs: list[int]) -> list[Path]:
-    files = [client.download(job_id, "video", out / "video.mp4"), client.download(job_id, "motion.bvh", out / "motion.bvh")]
+def _download_all(client: EgoAvatarClient, job_id: str, out: Path, seqs: list[int]) -> list[tuple[Path, dict[str, str]]]:
+    """The MP4, the BVH and each asked frame's GLB and PLY; -> [(file, provenance headers)]."""
+    wanted = [("video", "video.mp4"), ("motion.bvh", "motion.bvh")]
     for seq in seqs:
-        files.append(client.download(job_id, f"mesh/{seq}.glb", out / f"mesh_{seq:06d}.glb"))
-        files.append(client.download(job_id, f"gaussians/{seq}.ply", out / f"gaussians_{seq:06d}.ply"))
-    return files
+        wanted += [(f"mesh/{seq}.glb", f"mesh_{seq:06d}.glb"), (f"gaussians/{seq}.ply", f"gaussians_{seq:06d}.ply")]
+    return [client.download_file(job_id, path, out / name) for path, name in wanted]
+
+
+def _report(files: list[tuple[Path, dict[str, str]]]) -> None:
+    for f, provenance in files:
+        source = provenance.get("source")
+        print(f"wrote {f}" + (f" ({source})" if source else ""))
 
 
 def _run(client: EgoAvatarClient, a: argparse.Namespace) -> int:
     size = Path(a.video).stat().st_size
     with tqdm(total=size, unit="B", unit_scale=True, desc="upload", file=sys.stderr, disable=a.quiet) as bar:
-        job_id = client.upload(a.video, a.head_pose, a.avatar, a.views, a.preset, progress=bar.update)
+        job_id = client.upload(a.video, a.head_pose, a.avatar, a.views, a.preset, progress=bar.update,
+                               outputs=a.outputs)
     print(f"job: {job_id}", flush=True)
     if a.no_wait:
         return 0
@@ -47,12 +55,12 @@ def _run(client: EgoAvatarClient, a: argparse.Namespace) -> int:
         return 1
     out = Path(a.out)
     files = _download_all(client, job_id, out, a.frame)
+    job["downloads"] = {f.name: provenance for f, provenance in files}
     (out / "job.json").write_text(json.dumps(job, indent=1))
     e2e = job.get("timings", {}).get("end_to_end", {})
     print(f"done: {job['frames_done']} frames, pipeline latency mean {e2e.get('mean_ms', float('nan')):.1f} ms; "
           f"motion: {job.get('motion')}")
-    for f in files:
-        print(f"wrote {f}")
+    _report(files)
     return 0
 
 
@@ -70,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--preset", default="realtime", choices=["realtime", "quality"])
     run.add_argument("--out", type=Path, default=Path("egoavatar-results"))
     run.add_argument("--frame", type=int, action="append", default=[], help="also download this frame's GLB and PLY")
+    run.add_argument("--outputs", default="", choices=["", "gaussians"],
+                     help="gaussians: keep every frame's predicted 3D Gaussians (else the PLY is made from the mesh)")
     run.add_argument("--timeout", type=float, default=1800.0)
     run.add_argument("--no-wait", action="store_true", help="print the job id and exit")
     st = sub.add_parser("status", help="print a job's state")
@@ -96,8 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             if a.cmd == "status":
                 print(json.dumps(client.job(a.job), indent=1))
             elif a.cmd == "download":
-                for f in _download_all(client, a.job, a.out, a.frame):
-                    print(f"wrote {f}")
+                _report(_download_all(client, a.job, a.out, a.frame))
             elif a.cmd == "delete":
                 client.delete(a.job)
                 print(f"deleted {a.job}")

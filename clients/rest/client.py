@@ -63,8 +63,9 @@ class EgoAvatarClient:
         return self._call("GET", "/v1/avatars").json()
 
     def upload(self, video: Path, head_pose: Path | None = None, avatar: str = "s1", views: str = "front",
-               preset: str = "realtime", progress: Callable[[int], None] | None = None) -> str:
-        """POST /v1/jobs (the file is streamed, not read into memory); -> the job id."""
+               preset: str = "realtime", progress: Callable[[int], None] | None = None, outputs: str = "") -> str:
+        """POST /v1/jobs (the file is streamed, not read into memory); -> the job id. ``outputs="gaussians"``
+        keeps every frame's predicted Gaussians for /gaussians/{seq}.ply (else they are made from the mesh)."""
         video = Path(video)
         with contextlib.ExitStack() as stack:
             fv = stack.enter_context(video.open("rb"))
@@ -74,7 +75,8 @@ class EgoAvatarClient:
                 hp = stack.enter_context(Path(head_pose).open("rb"))
                 files["head_pose"] = (Path(head_pose).name, hp, "application/json" if Path(head_pose).suffix == ".json"
                                       else "text/csv")
-            resp = self._call("POST", "/v1/jobs", files=files, data={"avatar": avatar, "views": views, "preset": preset})
+            data = {"avatar": avatar, "views": views, "preset": preset, **({"outputs": outputs} if outputs else {})}
+            resp = self._call("POST", "/v1/jobs", files=files, data=data)
         return resp.json()["id"]
 
     def job(self, job_id: str) -> dict[str, Any]:
@@ -99,6 +101,11 @@ class EgoAvatarClient:
 
     def download(self, job_id: str, path: str, out: Path) -> Path:
         """GET /v1/jobs/{id}/{path} (video, motion.bvh, frames/3, mesh/3.glb, gaussians/3.ply) streamed to ``out``."""
+        return self.download_file(job_id, path, out)[0]
+
+    def download_file(self, job_id: str, path: str, out: Path) -> tuple[Path, dict[str, str]]:
+        """As download; also -> where the file came from: the ``X-Egoavatar-*`` response headers without the
+        prefix (``motion``: pipeline | partial | rest-pose; ``source``: pipeline | posed-template | from-mesh ...)."""
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         with self.http.stream("GET", f"/v1/jobs/{job_id}/{path}") as resp:
@@ -112,7 +119,9 @@ class EgoAvatarClient:
             with out.open("wb") as fh:
                 for chunk in resp.iter_bytes():
                     fh.write(chunk)
-        return out
+            prefix = "x-egoavatar-"
+            provenance = {k[len(prefix):]: v for k, v in resp.headers.items() if k.lower().startswith(prefix)}
+        return out, provenance
 
     def delete(self, job_id: str) -> None:
         self._call("DELETE", f"/v1/jobs/{job_id}")
