@@ -1,6 +1,7 @@
-"""End to end with processes: `egoavatar stack up --passthrough` (redis, the four stage services and the
-gateway as child processes), the sample through clients/rest and clients/headset, crash restart,
-Redis auth, and a clean SIGTERM."""
+"""End to end with processes: `egoavatar stack up` (redis, the four stage services and the gateway as child
+processes). With the real stages (the committed S1 models): a short clip of the sample through
+clients/rest (MP4, BVH, GLB, predicted Gaussians) and clients/headset in live mode. With
+`--passthrough`: the whole sample through both clients, crash restart, Redis auth, a clean SIGTERM."""
 
 from __future__ import annotations
 
@@ -13,14 +14,17 @@ import time
 from pathlib import Path
 
 import av
+import cv2
+import numpy as np
 import pytest
 import redis
 
-from egoavatar.pipeline.topology import free_port
+from services.gateway.testing import stack_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
 TOKEN = "tokA-e2e-0001"
+N_SHORT = 40
 
 
 def children(pid: int) -> dict[int, str]:
@@ -39,22 +43,50 @@ def children(pid: int) -> dict[int, str]:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    logs = tmp_path_factory.mktemp("logs")
-    port, grpc_port = free_port(), free_port()
-    err = open(logs / "stack.err", "w+")  # noqa: SIM115 - read after the process ends
-    proc = subprocess.Popen([sys.executable, "-m", "egoavatar.cli.stack", "up", "--port", str(port), "--grpc-port",
-                             str(grpc_port), "--token", f"tenantA:{TOKEN}", "--token", "tenantB:tokB-e2e-0002",
-                             "--passthrough", "--log-dir", str(logs)], cwd=ROOT, stdout=subprocess.PIPE, stderr=err,
-                            text=True)
-    line = proc.stdout.readline()  # blocks until ready (or the process dies)
-    assert line == f"gateway: http://127.0.0.1:{port}\n", (line, (logs / "stack.err").read_text())
-    err.seek(0)
-    redis_port = int(re.search(r"redis: 127\.0\.0\.1:(\d+)", err.read()).group(1))
-    yield {"proc": proc, "url": f"http://127.0.0.1:{port}", "grpc": f"127.0.0.1:{grpc_port}", "redis_port": redis_port,
-           "logs": logs}
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait(10)
+    with stack_process(tmp_path_factory.mktemp("logs"), {"tenantA": TOKEN, "tenantB": "tokB-e2e-0002"},
+                       passthrough=True) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def real_stack(tmp_path_factory):
+    """The real stage services; a generous drain so that a loaded machine still answers every live frame."""
+    with stack_process(tmp_path_factory.mktemp("real-logs"), {"tenantA": TOKEN},
+                       env={"EGOAVATAR_LIVE_DRAIN_S": "60"}) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def short_clip(tmp_path_factory) -> tuple[Path, Path]:
+    """The sample's first N_SHORT frames as a new MP4 (PyAV) and the matching head-pose rows."""
+    d = tmp_path_factory.mktemp("short")
+    with av.open(str(SAMPLE / "ego.mp4")) as src, av.open(str(d / "ego.mp4"), "w") as dst:
+        out = dst.add_stream("libx264", rate=25)
+        out.width, out.height, out.pix_fmt = 320, 256, "yuv420p"
+        for i, frame in enumerate(src.decode(video=0)):
+            if i == N_SHORT:
+                break
+            dst.mux(out.encode(av.VideoFrame.from_ndarray(frame.to_ndarray(format="rgb24"), format="rgb24")))
+        dst.mux(out.encode())
+    rows = (SAMPLE / "head_pose.csv").read_text().splitlines()
+    (d / "head_pose.csv").write_text("\n".join(rows[: N_SHORT + 1]) + "\n")
+    return d / "ego.mp4", d / "head_pose.csv"
+
+
+def small_camera(head_pose_csv: Path, size: int = 96) -> dict:
+    """A fixed 96x96 virtual camera 3.5 m in front of where the wearer starts, wide enough for the first seconds."""
+    from egoavatar.cameras import look_at
+    from egoavatar.studio.capture import read_head_pose_csv
+
+    head = read_head_pose_csv(head_pose_csv)[0][:3, 3]
+    target = np.array([head[0], 0.9, head[2]])
+    return {"name": "small", "width": size, "height": size, "fov_deg": 60.0,
+            "world_to_camera": look_at(target + np.array([0.0, 0.3, 3.5]), target).tolist()}
+
+
+def avatar_pixels(rgb: np.ndarray) -> float:
+    """Fraction of the pixels brighter than the black background."""
+    return float((rgb.max(axis=-1) > 40).mean())
 
 
 def run_client(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -63,10 +95,61 @@ def run_client(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+def test_real_stages_end_to_end(real_stack, short_clip, tmp_path):
+    import json
+
+    from egoavatar.splatting import load_ply
+    from egoavatar.studio.bvh import parse_bvh
+
+    video, head_pose = short_clip
+    out = tmp_path / "results"
+    t = time.monotonic()
+    r = run_client("clients.rest", "--url", real_stack.url, "--quiet", "run", str(video), "--head-pose", str(head_pose),
+                   "--views", json.dumps([small_camera(head_pose)]), "--outputs", "gaussians", "--frame", "0",
+                   "--frame", str(N_SHORT - 1), "--out", str(out), timeout=600)
+    assert r.returncode == 0, r.stderr + r.stdout
+    print(f"{N_SHORT} frames, real stages: upload to results {time.monotonic() - t:.1f} s")
+    job = json.loads((out / "job.json").read_text())
+    stages = job["timings"]["stages"]
+    assert job["motion"] == "pipeline" and stages["geometry"]["mean_ms"] > 5 and stages["render"]["mean_ms"] > 5, stages
+    with av.open(str(out / "video.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == N_SHORT and frames[0].shape == (96, 96, 3)  # one frame per input frame
+    covered = [avatar_pixels(f) for f in frames]
+    assert min(covered) > 0.01 and max(covered) < 0.6, covered  # the avatar on a black background, every frame
+    assert np.abs(frames[0].astype(int) - frames[-1]).mean() > 1  # it moves
+    bvh = parse_bvh((out / "motion.bvh").read_text())
+    assert bvh.num_frames == N_SHORT and abs(bvh.frame_time - 0.04) < 1e-3
+    assert np.ptp(bvh.motion, axis=0).max() > 1.0  # solved motion, not the rest pose repeated (degrees / cm)
+    for seq in (0, N_SHORT - 1):
+        assert job["downloads"][f"mesh_{seq:06d}.glb"]["source"] == "pipeline"
+        assert (out / f"mesh_{seq:06d}.glb").read_bytes()[:4] == b"glTF"
+        assert job["downloads"][f"gaussians_{seq:06d}.ply"]["source"] == "pipeline"  # the predicted Gaussians
+        g = load_ply(out / f"gaussians_{seq:06d}.ply")
+        assert g.means.shape[0] > 1000 and bool(np.isfinite(g.means.numpy()).all())
+        assert float(np.ptp(g.means.numpy()[:, 1])) > 1.0  # spread over a standing body's height
+
+    live = tmp_path / "live"
+    r = run_client("clients.headset", "--target", real_stack.grpc_target, str(video), "--head-pose", str(head_pose),
+                   "--out", str(live), "--json", timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    print(json.dumps(s))
+    assert s["sent"] == s["received"] == N_SHORT and s["delivered"] + sum(s["errors"].values()) == N_SHORT
+    assert set(s["errors"]) <= {"dropped"} and s["delivered"] >= 3, s
+    assert 0 < s["latency"]["p50_ms"] <= s["latency"]["p99_ms"] < 30000
+    assert s["stage_mean_ms"]["geometry"] > 5 and s["stage_mean_ms"]["render"] > 5
+    jpgs = sorted(live.glob("*_front.jpg"))
+    assert len(jpgs) == s["delivered"]
+    for jpg in jpgs:
+        assert 0.01 < avatar_pixels(cv2.imread(str(jpg))) < 0.6, jpg
+
+
+@pytest.mark.slow
 def test_stack_end_to_end(stack, tmp_path):
     out = tmp_path / "results"
     t = time.monotonic()
-    r = run_client("clients.rest", "--url", stack["url"], "--quiet", "run", str(SAMPLE / "ego.mp4"), "--head-pose",
+    r = run_client("clients.rest", "--url", stack.url, "--quiet", "run", str(SAMPLE / "ego.mp4"), "--head-pose",
                    str(SAMPLE / "head_pose.csv"), "--out", str(out), "--frame", "0")
     assert r.returncode == 0, r.stderr
     print(f"upload to results: {time.monotonic() - t:.1f} s")
@@ -79,7 +162,7 @@ def test_stack_end_to_end(stack, tmp_path):
     assert load_ply(out / "gaussians_000000.ply").means.shape[0] > 1000
     assert (out / "mesh_000000.glb").read_bytes()[:4] == b"glTF"
 
-    r = run_client("clients.headset", "--target", stack["grpc"], str(SAMPLE / "ego.mp4"), "--head-pose",
+    r = run_client("clients.headset", "--target", stack.grpc_target, str(SAMPLE / "ego.mp4"), "--head-pose",
                    str(SAMPLE / "head_pose.csv"), "--views", "front,ego")
     assert r.returncode == 0, r.stderr
     print(r.stdout)
@@ -94,23 +177,23 @@ def test_stack_end_to_end(stack, tmp_path):
 def test_stack_security_restart_and_sigterm(stack):
     # Redis has a password; the services listen on the loopback interface only
     with pytest.raises(redis.AuthenticationError):
-        redis.Redis(port=stack["redis_port"]).xlen("ea:in:pose")
-    kids = children(stack["proc"].pid)
+        redis.Redis.from_url(stack.redis_url).xlen("ea:in:pose")
+    kids = children(stack.proc.pid)
     stages = {pid: cmd for pid, cmd in kids.items() if "services/" in cmd or "services.gateway" in cmd}
     assert len(stages) == 5, kids
     # a crashed stage comes back
     render = next(pid for pid, cmd in stages.items() if "services/render/server.py" in cmd)
     os.kill(render, signal.SIGKILL)
     deadline = time.monotonic() + 15
-    while not any("services/render/server.py" in c and p != render for p, c in children(stack["proc"].pid).items()):
+    while not any("services/render/server.py" in c and p != render for p, c in children(stack.proc.pid).items()):
         assert time.monotonic() < deadline, "render was not restarted"
         time.sleep(0.2)
     # SIGTERM stops everything, cleanly
-    stack["proc"].send_signal(signal.SIGTERM)
-    assert stack["proc"].wait(30) == 0
+    stack.proc.send_signal(signal.SIGTERM)
+    assert stack.proc.wait(30) == 0
     for pid in stages:
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
-    log = (stack["logs"] / "gateway-0.log").read_text()
+    log = (stack.logs / "gateway-0.log").read_text()
     assert "gateway stopped" in log
 
 
