@@ -135,3 +135,92 @@ def test_live_sessions_drop_stale_frames(url):
         assert all(r.WhichOneof("result") == "error" and r.error.code == "dropped" for r in res)
     finally:
         topo.close()
+
+
+def test_entry_whose_header_disagrees_is_dead_lettered(url):
+    topo = Topology(url)
+    bus = RedisBus.from_url(url)
+    try:
+        f0, _f1, f2 = frames("h", 3)
+        submit(bus, f0)
+        bus.publish("pose", "EgoFrame", "h", 1, f2.SerializeToString())  # entry says seq 1, payload says seq 2
+        submit(bus, f2)
+        res = ResultReader(bus, "h").collect(3, 20)
+        assert [r.WhichOneof("result") for r in res] == ["frame", "error", "frame"]
+        assert res[1].error.code == "dead_letter" and "payload's header says h/2" in res[1].error.message
+        assert bus.r.xlen(bus.out_stream("h")) == 3
+    finally:
+        topo.close()
+
+
+def _turn(w: StageWorker) -> None:
+    """One iteration of StageWorker.run, in this thread."""
+    if not w.connected:
+        w.bus.ensure_groups(w.stage.name)
+        w.connected = True
+    w.step()
+
+
+def test_frames_stashed_before_a_redis_outage_are_replayed(url):
+    bus = RedisBus.from_url(url)
+    w = StageWorker(PassThrough("ik", *STAGE_TYPES["ik"], stateful=True), RedisBus.from_url(url),
+                    WorkerConfig(block_ms=20, lease_ms=2000), "ik-0")
+    for seq in (1, 2):  # seq 0 is late: 1 and 2 wait in the stash, read but unacknowledged
+        d = pb.PoseDetections()
+        d.header.session_id, d.header.seq = "o", seq
+        bus.publish("ik", "PoseDetections", "o", seq, d.SerializeToString())
+    for _ in range(3):
+        _turn(w)
+    nxt = bus.in_stream("geometry", "o")
+    assert bus.r.xlen(nxt) == 0 and sum(len(s) for s in w._stash.values()) == 2
+    w._reset("redis")  # what run() does when Redis goes away: the in-memory stash is gone
+    d = pb.PoseDetections()
+    d.header.session_id, d.header.seq = "o", 0
+    bus.publish("ik", "PoseDetections", "o", 0, d.SerializeToString())
+    for _ in range(5):
+        _turn(w)
+    assert [int(f[b"q"]) for _, f in bus.r.xrange(nxt)] == [0, 1, 2]
+
+
+class _LeakyState(PassThrough):
+    """A stateful stage with a bug on frame 2: its new state cannot be serialised."""
+
+    def process(self, msg, state):
+        out, _ = super().process(msg, state)
+        return out, (threading.Lock() if msg.header.seq == 2 else msg.header.seq)
+
+
+def test_a_frame_whose_output_cannot_be_committed_fails_alone(url):
+    topo = Topology(url)
+    bus = RedisBus.from_url(url)
+    ik = next(w for w in topo.workers if w.stage.name == "ik")
+    ik.stage = _LeakyState("ik", *STAGE_TYPES["ik"], stateful=True)
+    try:
+        for f in frames("b", 5):
+            submit(bus, f)
+        res = ResultReader(bus, "b").collect(5, 30)
+        assert [r.WhichOneof("result") for r in res] == ["frame", "frame", "error", "frame", "frame"]
+        assert (res[2].error.stage, res[2].error.code) == ("ik", "internal")
+        assert "cannot commit" in res[2].error.message and "pickle" in res[2].error.message
+    finally:
+        topo.close()
+
+
+def test_workers_survive_their_streams_being_deleted(url):
+    topo = Topology(url)
+    bus = RedisBus.from_url(url)
+    try:
+        for f in frames("n", 3):
+            submit(bus, f)
+        assert len(ResultReader(bus, "n").collect(3, 20)) == 3
+        for stage in ("pose", "ik", "render"):  # e.g. an operator's cleanup: the next XREADGROUP says NOGROUP
+            bus.r.delete(*bus.stage_streams(stage))
+        for f in frames("n", 3, start=3):
+            submit(bus, f)
+        res = ResultReader(bus, "n", start_seq=3).collect(3, 20)
+        assert [result_header(r).seq for r in res] == [3, 4, 5]
+        assert all(r.WhichOneof("result") == "frame" for r in res)
+        assert all(t.is_alive() for t in topo.threads)
+        assert sum(w.resets for w in topo.workers) >= 3
+    finally:
+        topo.close()

@@ -59,7 +59,7 @@ class EmbeddedPipeline:
 
     def __init__(self, avatar: str, views: list[str], preset: str = "realtime", outputs: tuple[str, ...] = ()):
         self.avatar, self.views, self.preset, self.outputs = avatar, views, preset, outputs
-        self.stages = {name: make_stage(name, max_avatars=1, ort_threads=1) for name in STAGE_ORDER}
+        self.stages = {name: make_stage(name, max_avatars=1, ort_threads=1, allow_paths=True) for name in STAGE_ORDER}
         self.states: dict[str, object] = {}
         self.times = StageTimes()
 

@@ -6,6 +6,7 @@ LRU bound. Per-session state (IK, geometry) is plain data, so the transport can 
 
 from __future__ import annotations
 
+import re
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -25,19 +26,27 @@ from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.views import camera_from_proto
 
 MAX_IMAGE_PIXELS = 4096 * 4096
+AVATAR_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 class AvatarCache:
-    """Loaded avatars, least recently used first out."""
+    """Loaded avatars, least recently used first out.
 
-    def __init__(self, loader, max_items: int = 4):
-        self.loader, self.max = loader, max_items
+    Frames name their avatar; off the wire only a bundle name is accepted (``s1``), never a path, so a
+    message cannot point a worker at an arbitrary directory. ``allow_paths`` is for the embedded
+    pipeline, whose caller (``egoavatar run --avatar DIR``) is the machine's own user.
+    """
+
+    def __init__(self, loader, max_items: int = 4, allow_paths: bool = False):
+        self.loader, self.max, self.allow_paths = loader, max_items, allow_paths
         self.items: OrderedDict[str, Any] = OrderedDict()
         self.lock = threading.Lock()
 
     def get(self, name: str):
         if not name:
             raise InvalidInputError("frame names no avatar")
+        if not self.allow_paths and (not AVATAR_NAME.fullmatch(name) or ".." in name):
+            raise InvalidInputError(f"avatar {name[:80]!r} is not a bundle name (letters, digits, '_', '-', '.')")
         with self.lock:
             if name in self.items:
                 self.items.move_to_end(name)
@@ -70,6 +79,14 @@ def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndar
     return np.ascontiguousarray(img)
 
 
+def check_views(header: pb.FrameHeader) -> list[Camera]:
+    """The frame's requested output views as cameras; checked at the first stage so that a bad request
+    fails before any model runs."""
+    if not header.views:
+        raise InvalidInputError("the frame requests no views")
+    return [camera_from_proto(vc) for vc in header.views]
+
+
 def headset_camera(width: int, height: int, camera_to_world) -> Camera:
     """The headset's fisheye (the studio's ego camera model) at this frame size and pose."""
     if abs(width / height - EGO_NATIVE[0] / EGO_NATIVE[1]) > 0.01:
@@ -98,17 +115,18 @@ def _bundle(name: str) -> AvatarBundle:
 class PoseStage(Stage):
     name, stateful, input_type, output_type = "pose", False, pb.EgoFrame, pb.PoseDetections
 
-    def __init__(self, max_avatars: int = 4, ort_threads: int = 1):
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False):
         from egoavatar.pose_detector import EgoPoseDetector
 
         def load(name: str):
             b = _bundle(name)
             return EgoPoseDetector(b.path("pose_detector"), threads=ort_threads)
 
-        self.models = AvatarCache(load, max_avatars)
+        self.models = AvatarCache(load, max_avatars, allow_paths)
 
     def process(self, msg: pb.EgoFrame, state=None):
         det_model = self.models.get(msg.header.avatar)
+        check_views(msg.header)
         img = decode_image(msg.image, msg.encoding, msg.width, msg.height)
         cam = headset_camera(msg.width, msg.height, msg.camera_to_world)
         det = det_model.detect(img, cam, cam.camera_to_world)
@@ -135,10 +153,10 @@ class IKState:
 class IKStage(Stage):
     name, stateful, input_type, output_type = "ik", True, pb.PoseDetections, pb.Motion
 
-    def __init__(self, max_avatars: int = 4, **_):
+    def __init__(self, max_avatars: int = 4, allow_paths: bool = False, **_):
         from egoavatar.cli.ik import load_solver
 
-        self.solvers = AvatarCache(load_solver, max_avatars)
+        self.solvers = AvatarCache(load_solver, max_avatars, allow_paths)
 
     def process(self, msg: pb.PoseDetections, state: IKState | None):
         solver = self.solvers.get(msg.header.avatar)
@@ -167,7 +185,7 @@ class GeometryState:
 class GeometryStage(Stage):
     name, stateful, input_type, output_type = "geometry", True, pb.Motion, pb.DeformedMesh
 
-    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, **_):
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, **_):
         def load(name: str):
             b = _bundle(name)
             char = b.character()
@@ -178,7 +196,7 @@ class GeometryStage(Stage):
                 md = MotionDeformer.from_bundle(b, threads=ort_threads)
             return char, md
 
-        self.models = AvatarCache(load, max_avatars)
+        self.models = AvatarCache(load, max_avatars, allow_paths)
         self._sessions: dict = {}  # (avatar, preset) -> an EgoDeformerSession reused for its operators
 
     def process(self, msg: pb.Motion, state: GeometryState | None):
@@ -235,15 +253,17 @@ class GeometryStage(Stage):
 class RenderStage(Stage):
     name, stateful, input_type, output_type = "render", False, pb.DeformedMesh, pb.RenderedFrame
 
-    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, **_):
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, **_):
         from egoavatar.gaussian_predictor import GaussianPredictor
 
-        self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars)
+        self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars,
+                                  allow_paths)
 
     def process(self, msg: pb.DeformedMesh, state=None):
         from egoavatar.gaussian_predictor import render_gaussians, root_position
 
         gp = self.models.get(msg.header.avatar)
+        cams = check_views(msg.header)
         n = msg.num_vertices
         if len(msg.vertices) != n * 12:
             raise InvalidInputError(f"mesh has {len(msg.vertices)} bytes for {n} vertices")
@@ -256,10 +276,7 @@ class RenderStage(Stage):
         out.theta[:] = list(msg.theta)
         if "gaussians" in msg.header.outputs:
             out.gaussians_ply = gaussians_ply_bytes(g)
-        if not msg.header.views:
-            raise InvalidInputError("the frame requests no views")
-        for vc in msg.header.views:
-            cam = camera_from_proto(vc)
+        for cam in cams:
             rgb, _ = render_gaussians(g, cam)
             _, jpg = cv2.imencode(".jpg", (rgb.detach().numpy()[:, :, ::-1] * 255).astype(np.uint8))
             out.views.add(name=cam.name, image=jpg.tobytes(), encoding="jpeg", width=cam.width, height=cam.height)

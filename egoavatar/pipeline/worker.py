@@ -40,6 +40,8 @@ STAGE_LATENCY = Histogram("egoavatar_stage_seconds", "stage processing time", ["
                           buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5))
 STREAM_LAG = Gauge("egoavatar_stream_lag", "entries not yet acknowledged", ["stage"])
 PARTITIONS = Gauge("egoavatar_partitions_owned", "partitions leased by this worker", ["stage"])
+RESETS = Counter("egoavatar_worker_resets_total", "times the worker dropped its in-memory view and restarted from "
+                 "Redis (Redis unavailable, or an unexpected error in the worker itself)", ["stage", "reason"])
 
 
 @dataclass
@@ -66,6 +68,8 @@ class StageWorker:
         self._stash_since: dict[str, float] = {}
         self._last_claim = 0.0
         self._poison: set[str] = set()
+        self._replay: set[int] = set()  # owned partitions whose pending entries must be read again
+        self.resets = 0
 
     def _next_stage(self) -> str | None:
         if self.stage.name not in STAGE_ORDER:
@@ -84,14 +88,28 @@ class StageWorker:
                     self.connected, backoff = True, 0.1
                     log.info("connected", extra={"stage": self.stage.name})
                 self.step()
+                continue
             except (redis.ConnectionError, redis.TimeoutError) as exc:
-                self.connected = False
-                self._cache.clear()
-                self._stash.clear()
+                self._reset("redis")
                 log.warning("redis unavailable, retrying in %.1fs: %s", backoff, exc)
-                self.stop.wait(backoff)
-                backoff = min(backoff * 2, 5.0)
+            except Exception:  # a bug in the worker itself (stage errors are caught per frame): never die of it
+                self._reset("error")
+                log.exception("stage %s: worker step failed; starting over from Redis in %.1fs", self.stage.name, backoff)
+            self.stop.wait(backoff)
+            backoff = min(backoff * 2, 5.0)
         self.shutdown()
+
+    def _reset(self, reason: str) -> None:
+        """Forget the in-memory view (session cache, stash); what Redis holds is the truth. Stashed entries
+        are pending on this consumer and ``>`` reads never return them again, so every owned partition's
+        pending entries are replayed (as on a take-over); a stateless stage reclaims its own idle entries."""
+        self.connected = False
+        self._cache.clear()
+        self._stash.clear()
+        self._stash_since.clear()
+        self._replay |= self.owned
+        self.resets += 1
+        RESETS.labels(self.stage.name, reason).inc()
 
     def shutdown(self) -> None:
         """Hand back partitions at once (their pending entries are claimed by the next owner)."""
@@ -107,6 +125,10 @@ class StageWorker:
     def step(self) -> None:
         if self.stage.stateful:
             self._manage_leases()
+            for p in sorted(self._replay & self.owned):
+                self._take_over(p)
+                self._replay.discard(p)
+            self._replay &= self.owned
             streams = [self.bus.stage_streams(self.stage.name)[p] for p in sorted(self.owned)]
             if not streams:
                 self.stop.wait(self.cfg.block_ms / 1000)
@@ -165,6 +187,7 @@ class StageWorker:
 
     def _lose(self, p: int) -> None:
         self.owned.discard(p)
+        self._replay.discard(p)
         for s in [s for s in self._cache if self.bus.partition(s) == p]:
             self._cache.pop(s, None)
             self._stash.pop(s, None)
@@ -177,7 +200,14 @@ class StageWorker:
             return
         if e.session not in self._cache:
             blob, nxt = self.bus.load_session(self.stage.name, e.session)
-            self._cache[e.session] = (self.stage.load_state(blob), nxt)
+            try:
+                state = self.stage.load_state(blob)
+            except Exception:  # unreadable (e.g. written by an incompatible version): the session starts afresh
+                log.exception("stage %s: session %s's state cannot be read; starting it afresh", self.stage.name,
+                              e.session)
+                FRAME_ERRORS.labels(self.stage.name, "state_lost").inc()
+                state = None
+            self._cache[e.session] = (state, nxt)
         _state, nxt = self._cache[e.session]
         if e.seq < nxt:  # already processed (redelivery after a crash)
             self.bus.ack(e, self.stage.name)
@@ -218,7 +248,7 @@ class StageWorker:
         newest: dict[str, int] = {}
         decoded: dict[str, object] = {}
         for e in entries:
-            msg = self._decode(e)
+            msg, _why = self._decode(e)
             decoded[e.id] = msg
             if msg is not None and msg.header.flow == pb.LIVE:
                 newest[e.session] = max(newest.get(e.session, -1), e.seq)
@@ -235,12 +265,16 @@ class StageWorker:
         return keep
 
     def _decode(self, e: Entry):
+        """-> (message, None), or (None, why the entry is malformed)."""
         msg = pb.FrameError() if e.kind == "FrameError" else self.stage.input_type()
         try:
             msg.ParseFromString(e.payload)
-            return msg
-        except DecodeError:
-            return None
+        except DecodeError as exc:
+            return None, f"malformed protobuf payload ({len(e.payload)} bytes, not a {type(msg).__name__}): {exc}"
+        if msg.header.session_id != e.session or msg.header.seq != e.seq:  # what the transport orders and dedupes by
+            return None, (f"malformed entry: it is {e.session or '-'}/{e.seq} but its payload's header says "
+                          f"{msg.header.session_id or '-'}/{msg.header.seq}")
+        return msg, None
 
     def _handle(self, e: Entry, state):
         """Process one entry (in order, for stateful stages); returns the new session state."""
@@ -252,9 +286,9 @@ class StageWorker:
         if e.kind not in (self.stage.input_type.__name__, "FrameError"):
             self._dead(e, f"stage {self.stage.name} got a {e.kind or 'untyped'} entry", state)
             return state
-        msg = self._decode(e)
+        msg, why = self._decode(e)
         if msg is None:
-            self._dead(e, "malformed protobuf payload", state)
+            self._dead(e, why, state)
             return state
         if e.kind == "FrameError":  # travel on, keeping every later stage's sequence
             self._commit(e, msg, "FrameError", state)
@@ -274,7 +308,16 @@ class StageWorker:
             self._forward_error(e, msg.header, "internal", f"{type(exc).__name__}: {exc}", state)
             return state
         STAGE_LATENCY.labels(self.stage.name).observe(time.time() - t0)
-        self._commit(e, out, type(out).__name__, new_state)
+        try:
+            self._commit(e, out, type(out).__name__, new_state)
+        except redis.RedisError:
+            raise
+        except Exception as exc:  # the output or the new state cannot be serialised: this frame fails
+            log.exception("stage %s cannot commit %s/%d", self.stage.name, e.session, e.seq)
+            FRAME_ERRORS.labels(self.stage.name, "internal").inc()
+            self._forward_error(e, msg.header, "internal", f"cannot commit the output: {type(exc).__name__}: {exc}",
+                                state)
+            return state
         return new_state
 
     def _forward_error(self, e: Entry, header, code: str, message: str, state) -> None:
