@@ -38,7 +38,7 @@ FLAG_NAMES = {FLAG_HELD: "held", FLAG_JUMP: "jump_rejected", FLAG_RELOCALISED: "
 @dataclass
 class IKConfig:
     w_data: float = 1.0
-    w_temporal: float = 0.25
+    w_temporal: float = 0.1
     w_limit: float = 20.0
     w_reg: float = 0.05
     coarse_iterations: int = 3
@@ -257,6 +257,23 @@ def _objective(rig, cfg, theta, t, conf, prev_kp, mean_theta, reg_mask) -> tuple
     return e, kp
 
 
+def wrap_root_rotation(
+    theta: np.ndarray,  # [B, 54]
+) -> np.ndarray:  # [B, 54], root rotation vector with angle ≤ π
+    """The same rotation with its root rotation vector ω taken to |ω| ≤ π (ω − 2π ω/|ω| when |ω| > π).
+
+    LM steps add to ω; a body turning on the spot would otherwise carry |ω| past π towards 2π, where
+    the rotation vector's Jacobian is singular and the solver locks up (seen as 50+ cm failures)."""
+    w = theta[:, 3:6]
+    a = np.linalg.norm(w, axis=-1, keepdims=True)
+    wrapped = np.where(a > np.pi, w * (1.0 - 2.0 * np.pi / np.maximum(a, 1e-12)), w)
+    if not (a > np.pi).any():
+        return theta
+    out = theta.copy()
+    out[:, 3:6] = wrapped
+    return out
+
+
 def lm_solve(
     rig: _Rig,
     cfg: IKConfig,
@@ -305,6 +322,7 @@ def lm_solve(
         step = -np.linalg.solve(Hd, g[..., None])[..., 0]
         cand = theta.copy()
         cand[:, idx] = th + step
+        cand = wrap_root_rotation(cand)
         e_new, _ = _objective(rig, cfg, cand, t, conf, prev_kp, mean_theta, reg_mask)
         better = e_new <= energy
         theta[better] = cand[better]

@@ -86,7 +86,9 @@ def test_temporal_term_lowers_jitter(char):
         assert np.linalg.norm(kp - base, axis=-1).mean() < np.linalg.norm(noisy - base, axis=-1).mean()
         return np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1).mean()
 
-    assert jitter(IKConfig()) < 0.8 * jitter(IKConfig(w_temporal=0.0))
+    without = jitter(IKConfig(w_temporal=0.0))
+    assert jitter(IKConfig(w_temporal=0.25)) < 0.8 * without
+    assert jitter(IKConfig()) < 0.95 * without  # the default (0.1) trades some smoothing for less lag
 
 
 def test_streaming_and_batch_agree(char):
@@ -139,3 +141,30 @@ def test_energies_follow_the_paper(char):
     e = energies(ik.rig, ik.config, theta, target, np.ones((1, 25)), kp, ik.mean_theta)
     assert e["data"][0] == pytest.approx(25 * 0.1 * ik.config.w_data)  # Σ_j ‖·‖₂, not squared
     assert e["temporal"][0] == pytest.approx(0.0) and e["limit"][0] == 0.0
+
+
+def test_turning_on_the_spot_through_pi_keeps_tracking(char):
+    """Two full turns about the vertical: the root rotation vector must not run past π into 2π."""
+    from egoavatar.ik_solver import wrap_root_rotation
+
+    T = 80
+    theta = np.tile(smooth_motion(char, 1, seed=5)[0] * 0.3, (T, 1))
+    theta[:, 3:6] = 0.0
+    yaw = np.linspace(0.0, 4 * np.pi, T)  # 9° per frame
+    theta[:, 4] = np.angle(np.exp(1j * yaw))  # the same rotations, as a mocap clip writes them: within ±π
+    ik = IKSolver(char)
+    joints = ik.keypoints(theta)
+    s = ik.session()
+    res = [s.step(j) for j in joints]
+    err = np.stack([np.linalg.norm(r.keypoints[0] - j, axis=-1).mean() for r, j in zip(res, joints, strict=True)])
+    assert err.max() < 0.01, err.max()
+    assert max(np.linalg.norm(r.theta[0, 3:6]) for r in res) <= np.pi + 1e-9
+    # wrapping keeps the rotation
+    import roma
+    import torch
+
+    w = np.array([[0.0, 0.0, 0.0, 0.3, 3.5, -0.2] + [0.0] * 48])
+    R0 = roma.rotvec_to_rotmat(torch.tensor(w[:, 3:6]))
+    R1 = roma.rotvec_to_rotmat(torch.tensor(wrap_root_rotation(w)[:, 3:6]))
+    np.testing.assert_allclose(R0.numpy(), R1.numpy(), atol=1e-12)
+    assert np.linalg.norm(wrap_root_rotation(w)[0, 3:6]) < np.pi

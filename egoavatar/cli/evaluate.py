@@ -48,12 +48,17 @@ def ik(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: J
 @app.command()
 @handle_errors
 def geometry(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
-             theta: Annotated[str, typer.Option(help="gt, ik-gt-noisy, or a .npy of θ [T,54]")] = "gt",
-             preset: Annotated[str, typer.Option(help="realtime, quality or both")] = "both") -> None:
+             theta: Annotated[str, typer.Option(help="detector (detector + IK: the pipeline's), gt, ik-gt-noisy, "
+                                                    "or a .npy of θ [T,54]")] = "detector",
+             mask: Annotated[str, typer.Option(help="EgoDeformer target: detector or gt silhouettes")] = "detector",
+             preset: Annotated[str, typer.Option(help="realtime, quality or both")] = "both",
+             every: Annotated[int, typer.Option(help="Evaluate every N-th frame")] = 4,
+             quality_frames: Annotated[int, typer.Option(help="Frames the 1000-iteration preset runs on")] = 4) -> None:
     """MotionDeformer / EgoDeformer: P2SD (cm, head excluded) and egocentric silhouette IoU."""
     from egoavatar.cli.geometry import eval_geometry
 
-    _emit(eval_geometry(avatar, dataset, json_out, preset=preset, theta=theta), None)
+    _emit(eval_geometry(avatar, dataset, json_out, preset=preset, theta=theta, every=every,
+                        quality_frames=quality_frames, log=lambda m: console.print(m, highlight=False), mask=mask), None)
 
 
 @app.command()

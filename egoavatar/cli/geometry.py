@@ -72,12 +72,12 @@ def export_cmd(
 
 def eval_geometry(avatar: str | Path, dataset: str | Path, json_out: str | Path | None = None,
                   preset: str = "both", theta: str = "gt", every: int = 4, quality_frames: int = 4,
-                  seed: int = 0, log=lambda m: None) -> dict:
+                  seed: int = 0, log=lambda m: None, mask: str = "detector") -> dict:
     """LBS vs MotionDeformer vs + EgoDeformer on a test_hmd dataset -> the metrics dict (written as JSON)."""
     from egoavatar.training.motion_deformer import evaluate_geometry
 
     return evaluate_geometry(avatar, Path(dataset), None if json_out is None else Path(json_out), preset, theta,
-                             every, quality_frames, seed, log)
+                             every, quality_frames, seed, log, mask)
 
 
 @app.command("eval")
@@ -88,14 +88,16 @@ def eval_cmd(
     avatar: AvatarOpt = "s1",
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics here.")] = None,
     preset: Annotated[str, typer.Option(help="EgoDeformer preset: realtime, quality or both.")] = "both",
-    theta: Annotated[str, typer.Option(help="θ source: gt, ik-gt-noisy, or a .npy file [T, 54].")] = "gt",
+    theta: Annotated[str, typer.Option(help="θ source: detector (detector + IK, the pipeline's), gt, ik-gt-noisy, "
+                                            "or a .npy file [T, 54].")] = "detector",
+    mask: Annotated[str, typer.Option(help="EgoDeformer target: detector (the pipeline's) or gt silhouettes.")] = "detector",
     every: Annotated[int, typer.Option(help="Evaluate every N-th frame (the realtime EgoDeformer runs on all).")] = 4,
     quality_frames: Annotated[int, typer.Option(help="Frames the 1000-iteration quality preset runs on.")] = 4,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """P2SD (cm, head excluded) and ego-silhouette IoU of each geometry stage, and their ms per frame."""
     result = eval_geometry(avatar, dataset, json_out, preset, theta, every, quality_frames, seed,
-                           log=lambda m: console.print(m, highlight=False))
+                           log=lambda m: console.print(m, highlight=False), mask=mask)
     sys.stdout.write(json.dumps(result, indent=1) + "\n")
 
 

@@ -120,17 +120,25 @@ def detector_joints(avatar: str, dataset: Path) -> Path:
     bundle = AvatarBundle.open(avatar)
     out = Path(dataset) / f"detections_{bundle.subject}.npz"
     model_file = bundle.path("pose_detector")
-    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime:
+    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime and "silhouette" in np.load(out).files:
         return out
     det = EgoPoseDetector(model_file, threads=1)
     cams = json.loads((Path(dataset) / "cameras.json").read_text())["cameras"]
     ego = Camera.from_json(next(c for c in cams if c["name"] == "ego"))
     m = np.load(Path(dataset) / "motion.npz")
-    joints, conf = [], []
+    joints, conf, sil = [], [], []
     for t in range(len(m["theta"])):
         img = cv2.imread(str(Path(dataset) / "images" / "ego" / f"{t:06d}.jpg"))[:, :, ::-1]
         d = det.detect(np.ascontiguousarray(img), ego, m["head_pose"][t])
         joints.append(d.joints_world)
         conf.append(d.confidence)
-    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf))
+        sil.append((d.silhouette >= 0.5).astype(np.uint8))
+    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil))
     return out
+
+
+def detector_theta(avatar: str, dataset: Path) -> np.ndarray:
+    """θ [T, 54] of the streaming IKSolver on the bundle's detections of a dataset (the pipeline's motion)."""
+    det = np.load(detector_joints(avatar, dataset))
+    sess = load_solver(avatar).session()
+    return np.stack([sess.step(j, c).theta[0] for j, c in zip(det["joints_world"], det["confidence"], strict=True)])

@@ -502,9 +502,10 @@ IK_NOISE_M = 0.02  # ik-gt-noisy: Gaussian noise on the ground-truth joints (as 
 IK_DROP = 0.10  # ... and this fraction of the joints missing
 
 
-def theta_source(source: str, char: Character, motion: dict, seed: int = 0, avatar: str | Path | None = None
-                 ) -> np.ndarray:
-    """θ [T, 54] for an evaluation: "gt", "ik-gt-noisy" (IKSolver on perturbed GT joints) or a .npy file."""
+def theta_source(source: str, char: Character, motion: dict, seed: int = 0, avatar: str | Path | None = None,
+                 dataset: Path | None = None) -> np.ndarray:
+    """θ [T, 54] for an evaluation: "gt", "ik-gt-noisy" (IKSolver on perturbed GT joints), "detector"
+    (detector + streaming IK on the dataset's ego frames) or a .npy file."""
     gt = np.asarray(motion["theta"], dtype=np.float32)
     if source == "gt":
         return gt
@@ -525,13 +526,19 @@ def theta_source(source: str, char: Character, motion: dict, seed: int = 0, avat
         noisy = joints + rng.normal(scale=IK_NOISE_M, size=joints.shape)
         conf = (rng.random(joints.shape[:2]) > IK_DROP).astype(np.float64)
         return solver.solve_batch(noisy, conf).theta.astype(np.float32)
+    if source == "detector":  # the pipeline's motion: the bundle's EgoPoseDetector, then the streaming IKSolver
+        from egoavatar.cli.ik import detector_theta
+
+        if avatar is None or dataset is None:
+            raise InvalidInputError("θ source 'detector' needs the avatar and the dataset")
+        return detector_theta(str(avatar), Path(dataset)).astype(np.float32)
     path = Path(source)
     if path.suffix == ".npy" and path.is_file():
         th = np.load(path).astype(np.float32)
         if th.shape != gt.shape:
             raise InvalidInputError(f"{path}: θ must be {gt.shape}, got {th.shape}")
         return th
-    raise InvalidInputError(f"unknown θ source {source!r}: gt, ik-gt-noisy or an existing .npy file [T, 54]")
+    raise InvalidInputError(f"unknown θ source {source!r}: gt, ik-gt-noisy, detector or an existing .npy file [T, 54]")
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -545,7 +552,7 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
 
 def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None = None, preset_name: str = "both",
                       theta: str = "gt", every: int = 4, quality_frames: int = 4, seed: int = 0,
-                      log: Log = lambda m: None) -> dict:
+                      log: Log = lambda m: None, mask: str = "detector") -> dict:
     """P2SD (cm, head excluded, to the full-resolution ground truth) and ego IoU of each geometry stage."""
     from egoavatar.bundle import AvatarBundle
     from egoavatar.ego_deformer import EgoDeformerSession, body_target, ego_camera_at
@@ -557,6 +564,8 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
         raise InvalidInputError(f"preset must be realtime, quality or both, got {preset_name!r}")
     if every < 1:
         raise InvalidInputError("every must be ≥ 1")
+    if mask not in ("detector", "gt"):
+        raise InvalidInputError(f"mask must be 'detector' or 'gt', got {mask!r}")
     dataset = Path(dataset)
     if not (dataset / "dataset.json").is_file():
         raise InvalidInputError(f"{dataset} is not a finished studio dataset (no dataset.json)")
@@ -578,17 +587,29 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
     def p2sd_cm(verts: np.ndarray, idx: np.ndarray) -> float:
         return float(np.mean([p2s(verts[k][keep], body_v[t]).mean() for k, t in enumerate(idx)]) * 100)
 
-    def ego_inputs(t: int):
+    detected = None
+    if mask == "detector":  # the EgoDeformer's target is what the pipeline has: the detector's silhouette
+        from egoavatar.cli.ik import detector_joints
+
+        detected = np.load(detector_joints(str(avatar), dataset))["silhouette"]
+
+    def ego_labels(t: int):
         labels = cv2.imread(str(dataset / "labels" / "ego" / f"{t:06d}.png"), cv2.IMREAD_GRAYSCALE)
         if labels is None:
             raise InvalidInputError(f"{dataset}: missing labels/ego/{t:06d}.png")
-        body, ignore = body_target(labels)
+        return body_target(labels)
+
+    def ego_inputs(t: int):
+        body, ignore = ego_labels(t)
+        if detected is not None:
+            body = detected[t] > 0
         return body, ignore, ego_camera_at(ego0, motion["head_pose"][t])
 
-    def ego_iou(verts: np.ndarray, t: int) -> float:
+    def ego_iou(verts: np.ndarray, t: int) -> float:  # against the ground-truth silhouette, always
         from egoavatar.silhouette import RenderCameras, render_silhouettes
 
-        body, ignore, cam = ego_inputs(t)
+        body, ignore = ego_labels(t)
+        cam = ego_camera_at(ego0, motion["head_pose"][t])
         sil = render_silhouettes(torch.from_numpy(np.asarray(verts, np.float32)), char.template.faces,
                                  RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
         return mask_iou(sil & ~ignore, body)
@@ -605,7 +626,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
         return np.stack(out), float(np.median(ms))
 
     t0 = time.perf_counter()
-    th = theta_source(theta, char, motion, seed, avatar)
+    th = theta_source(theta, char, motion, seed, avatar, dataset)
     log(f"θ source {theta}: {time.perf_counter() - t0:.1f} s")
     windows = motion_windows(torch.from_numpy(th))
     with torch.no_grad():
@@ -614,7 +635,8 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
     ms = {"lbs_only": _median_ms(lambda: char.pose(windows[:1, -1]), 20),
           "motion_deformer": _median_ms(lambda: md(windows[:1].numpy()), 50)}
     presets = ["realtime", "quality"] if preset_name == "both" else [preset_name]
-    result: dict = {"avatar": bundle.subject, "dataset": str(dataset), "theta_source": theta, "every": every,
+    result: dict = {"avatar": bundle.subject, "dataset": str(dataset), "theta_source": theta, "mask_source": mask,
+                    "every": every,
                     "frames_evaluated": len(frames), "head_excluded": True, "p2sd_to": "full-resolution ground truth",
                     "presets": {}}
     md_p2sd = p2sd_cm(md_v[frames], frames)
