@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 STAGES = ("pose", "ik", "geometry", "render")
 SERVICES = (*STAGES, "gateway")
+SECRET_KEYS = ("REDIS_PASSWORD", "EGOAVATAR_TOKENS")  # what deploy/README.md tells the operator to create
 
 
 # ---------------------------------------------------------------------------------------------- a small kustomize
@@ -186,12 +187,16 @@ def test_every_deployment_is_probed_bounded_and_locked_down(overlay):
             for e in c.get("env", []):
                 if "valueFrom" in e:
                     ref = e["valueFrom"]["secretKeyRef"]
-                    assert ref["key"] in secrets[ref["name"]]["stringData"], (dname, ref)
+                    assert ref["name"] == "egoavatar-secrets" and ref["key"] in SECRET_KEYS, (dname, ref)
+                    if name == "dev":
+                        assert ref["key"] in secrets[ref["name"]]["stringData"], (dname, ref)
             mounts = {m["name"] for m in c.get("volumeMounts", [])}
             assert mounts == {v["name"] for v in pod.get("volumes", [])}
         for v in pod.get("volumes", []):
             if "persistentVolumeClaim" in v:
                 assert v["persistentVolumeClaim"]["claimName"] in claims
+    # production renders no Secret: `kubectl apply -k` must never overwrite the operator's real one with placeholders
+    assert set(secrets) == ({"egoavatar-secrets"} if name == "dev" else set())
     for o in objs:
         assert o["metadata"]["namespace"] == {"dev": "egoavatar-dev", "production": "egoavatar"}[name]
         assert o["metadata"]["labels"]["app.kubernetes.io/part-of"] == "egoavatar"
@@ -263,8 +268,9 @@ def test_dev_overlay_is_small_and_model_free():
     for stage in STAGES:
         res = by(objs, "Deployment")[stage]["spec"]["template"]["spec"]["containers"][0]["resources"]
         assert res["requests"]["cpu"] == "100m"
-    base = by(build(DEPLOY / "base"), "Secret")["egoavatar-secrets"]["stringData"]
-    assert base["REDIS_PASSWORD"] == "change-me"  # a placeholder the production gateway refuses
+    dev = by(objs, "Secret")["egoavatar-secrets"]["stringData"]
+    assert dev["REDIS_PASSWORD"] == "change-me" and set(dev) == set(SECRET_KEYS)  # placeholders production refuses
+    assert not by(build(DEPLOY / "base"), "Secret")
 
 
 # ---------------------------------------------------------------------------------------------- compose

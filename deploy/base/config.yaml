@@ -1,5 +1,7 @@
-# Settings for every service (EGOAVATAR_*) and the secrets. The Secret's values are placeholders: the gateway
-# refuses to start in production with them; create the real one out of band (see deploy/README.md).
+# Settings for every service (EGOAVATAR_*). The secrets (Secret egoavatar-secrets: REDIS_PASSWORD,
+# EGOAVATAR_TOKENS) are not part of the base: an overlay that rendered them would overwrite the operator's
+# real Secret on every `kubectl apply -k`. Production: create it out of band (deploy/README.md);
+# the dev overlay ships placeholders (overlays/dev/secret.yaml).
 ---
 apiVersion: v1
 kind: ConfigMap
@@ -18,12 +20,3 @@ data:
   EGOAVATAR_HEADSET_PORT: '50051'
   EGOAVATAR_DATA_DIR: /data/jobs
   NUMBA_CACHE_DIR: /tmp/numba-cache
----
-apiVersion: v1
-kind: Secret
-metadata:
-  name: egoavatar-secrets
-type: Opaque
-stringData:
-  REDIS_PASSWORD: change-me
-  EGOAVATAR_TOKENS: ''

@@ -5,6 +5,7 @@ kind: Kustomization
 namespace: egoavatar-dev
 resources:
   - ../../base
+  - secret.yaml
 patches:
   - path: config.yaml
   - target:
