@@ -224,3 +224,41 @@ def test_workers_survive_their_streams_being_deleted(url):
         assert sum(w.resets for w in topo.workers) >= 3
     finally:
         topo.close()
+
+
+def test_live_frames_are_dropped_before_a_slow_stateful_stage(url):
+    cfg = WorkerConfig(block_ms=20, lease_ms=1000, live_max_age_s=30.0)  # only "a newer frame is waiting" drops
+    topo = Topology(url, replicas=0)
+    for name in ("pose", "ik", "geometry", "render"):
+        topo.add(name, f"{name}-0", 0.05 if name == "geometry" else 0.0, cfg)
+    bus = RedisBus.from_url(url)
+    try:
+        t0 = time.monotonic()
+        for f in frames("headset", 40, flow=pb.LIVE):  # 200 frames/s into a 20 frames/s stage
+            f.header.capture_time = time.time()
+            submit(bus, f)
+            time.sleep(0.005)
+        res = ResultReader(bus, "headset").collect(40, 30)
+        elapsed = time.monotonic() - t0
+        assert [result_header(r).seq for r in res] == list(range(40))
+        dropped = [r.error for r in res if r.WhichOneof("result") == "error"]
+        assert all(e.code == "dropped" for e in dropped)
+        assert sum(e.stage == "geometry" for e in dropped) >= 10, [e.stage for e in dropped]
+        assert res[-1].WhichOneof("result") == "frame"  # newest first: the latest frame always gets through
+        assert elapsed < 40 * 0.05  # geometry did not work through the backlog
+    finally:
+        topo.close()
+
+
+def test_live_error_results_are_never_relabelled_dropped(url):
+    topo = Topology(url)
+    bus = RedisBus.from_url(url)
+    try:
+        err = pb.FrameError(stage="pose", code="invalid_input", message="cannot decode the jpeg image")
+        h = err.header
+        h.session_id, h.seq, h.flow, h.capture_time = "late", 0, pb.LIVE, time.time() - 5.0  # old by now
+        bus.publish("render", "FrameError", "late", 0, err.SerializeToString())
+        res = ResultReader(bus, "late").collect(1, 20)
+        assert (res[0].error.stage, res[0].error.code) == ("pose", "invalid_input")
+    finally:
+        topo.close()

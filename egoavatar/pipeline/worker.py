@@ -134,8 +134,7 @@ class StageWorker:
                 self.stop.wait(self.cfg.block_ms / 1000)
                 return
             entries = self.bus.read(self.stage.name, self.consumer, streams, self.cfg.batch, self.cfg.block_ms)
-            for e in entries:
-                self._stateful_entry(e)
+            self._stateful_entries(entries)
             self._flush_gaps()
         else:
             now = time.monotonic()
@@ -149,8 +148,8 @@ class StageWorker:
                         entries.append(e)
             entries += self.bus.read(self.stage.name, self.consumer, self.bus.stage_streams(self.stage.name),
                                      self.cfg.batch, self.cfg.block_ms)
-            for e in self._drop_stale(entries):
-                self._handle(e, None)
+            for e, msg in self._drop_stale(entries):
+                self._handle(e, None, msg)
         STREAM_LAG.labels(self.stage.name).set(self.bus.lag(self.stage.name))
 
     # ------------------------------------------------------------------ leases
@@ -180,10 +179,10 @@ class StageWorker:
         stream = self.bus.stage_streams(self.stage.name)[p]
         self.bus.claim_idle(self.stage.name, self.consumer, stream, 0)
         pending = self.bus.read_own_pending(self.stage.name, self.consumer, stream)
-        for e in sorted(pending, key=lambda e: (e.session, e.seq)):
+        for e in pending:
             if self.bus.deliveries(self.stage.name, e) > self.cfg.max_deliveries:
                 self._poison.add(e.id)
-            self._stateful_entry(e)
+        self._stateful_entries(pending)
 
     def _lose(self, p: int) -> None:
         self.owned.discard(p)
@@ -194,10 +193,18 @@ class StageWorker:
             self._stash_since.pop(s, None)
 
     # ------------------------------------------------------------------ per-entry logic
-    def _stateful_entry(self, e: Entry) -> None:
+    def _stateful_entries(self, entries: list[Entry]) -> None:
+        """Stash a read batch, then process each session's frames in sequence (a live frame whose successor
+        is in the same batch is dropped, so the whole batch has to be seen first)."""
+        sessions = [e.session for e in entries if self._stash_entry(e)]
+        for session in dict.fromkeys(sessions):
+            if session in self._stash:
+                self._drain(session)
+
+    def _stash_entry(self, e: Entry) -> bool:
         if e.seq < 0 or not e.session:
             self._dead(e, "entry without session or sequence number")
-            return
+            return False
         if e.session not in self._cache:
             blob, nxt = self.bus.load_session(self.stage.name, e.session)
             try:
@@ -211,10 +218,10 @@ class StageWorker:
         _state, nxt = self._cache[e.session]
         if e.seq < nxt:  # already processed (redelivery after a crash)
             self.bus.ack(e, self.stage.name)
-            return
+            return False
         self._stash[e.session][e.seq] = e
         self._stash_since.setdefault(e.session, time.monotonic())
-        self._drain(e.session)
+        return True
 
     def _drain(self, session: str) -> None:
         stash = self._stash[session]
@@ -223,7 +230,12 @@ class StageWorker:
             e = stash.pop(nxt, None)
             if e is None:
                 break
-            new_state = self._handle(e, state)
+            msg, later = self._frame(e), stash.get(nxt + 1)
+            if msg is not None and self._stale(msg, later is not None and later.kind != "FrameError"):
+                self._drop(e, msg, state)  # the session's next frame is already here: skip this one's work
+                new_state = state
+            else:
+                new_state = self._handle(e, state, msg)
             self._cache[session] = (new_state, nxt + 1)
             self._stash_since[session] = time.monotonic()
         if not stash:
@@ -241,27 +253,35 @@ class StageWorker:
                 self._cache[session] = (state, first)
                 self._drain(session)
 
-    def _drop_stale(self, entries: list[Entry]) -> list[Entry]:
-        """Live sessions: newest first; older frames in the batch and frames past the age budget are dropped."""
-        if self.stage.name not in ("pose", "render"):
-            return entries
+    def _frame(self, e: Entry):
+        """The decoded input frame, or None for what is not one (an upstream error, a poison or malformed entry)."""
+        if e.kind != self.stage.input_type.__name__ or e.id in self._poison:
+            return None
+        return self._decode(e)[0]
+
+    def _stale(self, msg, superseded: bool) -> bool:
+        """Live sessions, newest first: a frame is dropped when a newer one is already waiting or it is too old."""
+        return msg.header.flow == pb.LIVE and (
+            superseded or time.time() - msg.header.capture_time > self.cfg.live_max_age_s)
+
+    def _drop(self, e: Entry, msg, state) -> None:
+        FRAMES_DROPPED.labels(self.stage.name).inc()
+        self._forward_error(e, msg.header, "dropped", "stale live frame dropped", state)
+
+    def _drop_stale(self, entries: list[Entry]) -> list[tuple[Entry, object]]:
+        """Stateless stages: a live session's older frames in the batch and frames past the age budget are
+        dropped; -> the (entry, decoded frame or None) pairs to process."""
+        decoded = [(e, self._frame(e)) for e in entries]
         newest: dict[str, int] = {}
-        decoded: dict[str, object] = {}
-        for e in entries:
-            msg, _why = self._decode(e)
-            decoded[e.id] = msg
+        for e, msg in decoded:
             if msg is not None and msg.header.flow == pb.LIVE:
                 newest[e.session] = max(newest.get(e.session, -1), e.seq)
         keep = []
-        now = time.time()
-        for e in entries:
-            msg = decoded[e.id]
-            if msg is not None and msg.header.flow == pb.LIVE and (
-                    e.seq < newest[e.session] or now - msg.header.capture_time > self.cfg.live_max_age_s):
-                FRAMES_DROPPED.labels(self.stage.name).inc()
-                self._forward_error(e, msg.header, "dropped", "stale live frame dropped", None)
+        for e, msg in decoded:
+            if msg is not None and self._stale(msg, e.seq < newest.get(e.session, e.seq)):
+                self._drop(e, msg, None)
                 continue
-            keep.append(e)
+            keep.append((e, msg))
         return keep
 
     def _decode(self, e: Entry):
@@ -276,8 +296,9 @@ class StageWorker:
                           f"{msg.header.session_id or '-'}/{msg.header.seq}")
         return msg, None
 
-    def _handle(self, e: Entry, state):
-        """Process one entry (in order, for stateful stages); returns the new session state."""
+    def _handle(self, e: Entry, state, msg=None):
+        """Process one entry (in order, for stateful stages), ``msg`` its payload if already decoded; returns
+        the new session state."""
         FRAMES_IN.labels(self.stage.name).inc()
         if e.id in self._poison:
             self._poison.discard(e.id)
@@ -286,10 +307,11 @@ class StageWorker:
         if e.kind not in (self.stage.input_type.__name__, "FrameError"):
             self._dead(e, f"stage {self.stage.name} got a {e.kind or 'untyped'} entry", state)
             return state
-        msg, why = self._decode(e)
         if msg is None:
-            self._dead(e, why, state)
-            return state
+            msg, why = self._decode(e)
+            if msg is None:
+                self._dead(e, why, state)
+                return state
         if e.kind == "FrameError":  # travel on, keeping every later stage's sequence
             self._commit(e, msg, "FrameError", state)
             return state
