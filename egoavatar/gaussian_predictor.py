@@ -42,6 +42,9 @@ class GaussianConfig:
     max_offset_m: float = 0.015
     sh_degree: int = SH_DEGREE
     base_map: bool = True  # a learned per-texel constant added to the UNet output (ours)
+    # the DDC-style baseline of Table 1: a view-independent dynamic texture on the same mesh — only the
+    # colour (SH degree 0) is predicted; the splats sit on the surface as fixed, opaque, texel-sized discs
+    texture_only: bool = False
 
     @classmethod
     def from_dict(cls, d: dict) -> GaussianConfig:
@@ -189,10 +192,15 @@ def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: Gau
     """Raw UNet maps [B, 59, R, R] + texel geometry -> Gaussians (means, quats, scales, opacities, sh) [B, N, ...]."""
     R = table.resolution
     g = raw.reshape(raw.shape[0], OUT_CHANNELS, R * R)[:, :, table.rows * R + table.cols].transpose(1, 2)  # [B,N,59]
+    base = torch.sqrt(table.texel_area).to(g)[None, :, None] * 0.6
+    if cfg.texture_only:  # a dynamic texture: colour only, view-independent, on the surface
+        sh = torch.cat([g[..., 7:10, None].transpose(-1, -2), torch.zeros(*g.shape[:2], 15, 3, dtype=g.dtype)], 2)
+        scales = base * torch.tensor([1.0, 1.0, 0.2], dtype=g.dtype)
+        return {"means": pos, "quats": quat, "scales": scales.expand(*g.shape[:2], 3),
+                "opacities": torch.full(g.shape[:2], 0.99, dtype=g.dtype), "sh": sh}
     dx = torch.tanh(g[..., 0:3]) * cfg.max_offset_m
     dq = F.normalize(g[..., 3:7] + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=g.dtype), dim=-1)
     sh = g[..., 7:55].reshape(*g.shape[:2], 16, 3)
-    base = torch.sqrt(table.texel_area).to(g)[None, :, None] * 0.6
     scales = base * torch.exp(torch.clamp(g[..., 55:58], -3.0, 1.5))
     opac = torch.sigmoid(g[..., 58] + 3.0)
     return {"means": pos + dx, "quats": quat_mul(quat, dq), "scales": scales, "opacities": opac, "sh": sh}

@@ -149,3 +149,16 @@ def test_onnx_export_parity(s1, tmp_path):
     assert gp.cfg == cfg
     g = gp.predict(s1.template.vertices.numpy(), np.zeros(3))
     assert g["means"].shape == (len(gp.table.face), 3)
+
+
+def test_texture_only_baseline_is_a_view_independent_surface_texture(s1):
+    cfg = GaussianConfig(uv_resolution=64, width=0.125, texture_only=True)
+    table = TexelTable.build(s1, 64)
+    pos, n, q = texel_geometry(s1.template.vertices[None], s1.template.faces, table)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        net.base.normal_()
+        g = assemble(net(normal_map(n, table), torch.zeros(1, 3)), table, pos, q, cfg)
+    assert torch.equal(g["means"], pos) and torch.equal(g["quats"], q)
+    assert (g["sh"][:, :, 1:] == 0).all() and (g["sh"][:, :, 0] != 0).any()  # colour only, no view dependence
+    assert g["scales"].shape == pos.shape and (g["opacities"] == 0.99).all()

@@ -69,3 +69,33 @@ def appearance(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", jso
     from egoavatar.cli.gaussians import eval_appearance
 
     _emit(eval_appearance(avatar, dataset, frames), json_out)
+
+
+@app.command()
+@handle_errors
+def paper(
+    subject: Annotated[str, typer.Option(help="Avatar bundle (s1, s2, s3 or a directory).")] = "s1",
+    all_subjects: Annotated[bool, typer.Option("--all-subjects", help="s1, s2 and s3 (Table 3 on s1 only).")] = False,
+    dataset: Annotated[Path | None, typer.Option(help="test_hmd capture (default data/SUBJECT_test_hmd).")] = None,
+    json_out: JsonOpt = None,
+    markdown_out: Annotated[Path | None, typer.Option("--markdown", help="Also write the tables as markdown.")] = None,
+    every: Annotated[int, typer.Option(help="P2SD on every N-th frame.")] = 4,
+    appearance_frames: Annotated[int, typer.Option(help="Frames rendered into the hold-out views per row.")] = 12,
+) -> None:
+    """The paper's Tables 2, 3 and 1 on the studio benchmark (each subject's test_hmd capture)."""
+    from egoavatar.evaluation import markdown, orderings, paper_tables
+
+    subjects = ["s1", "s2", "s3"] if all_subjects else [subject]
+    results = []
+    for s in subjects:
+        ds = dataset if dataset is not None and not all_subjects else Path(f"data/{s}_test_hmd")
+        res = paper_tables(s, ds, every, appearance_frames, log=lambda m: console.print(m, highlight=False),
+                           table3=(s == subjects[0]))
+        res["orderings"] = orderings(res)
+        results.append(res)
+    out = results[0] if len(results) == 1 else {"subjects": results}
+    if markdown_out:
+        markdown_out.parent.mkdir(parents=True, exist_ok=True)
+        markdown_out.write_text(markdown(results))
+    _emit(out, json_out)
+    console.print(markdown(results), highlight=False)

@@ -26,8 +26,10 @@ def train(
     minutes: Annotated[float, typer.Option(help="Wall-clock budget.")] = 20.0,
     uv: Annotated[int, typer.Option(help="UV resolution (realtime 128, quality 512).")] = 128,
     width: Annotated[float, typer.Option(help="UNet channel multiplier (1.0 = the paper's).")] = 0.25,
-    views_per_step: Annotated[int, typer.Option()] = 2,
+    views_per_step: Annotated[int, typer.Option()] = 3,
     seed: Annotated[int, typer.Option()] = 0,
+    texture_only: Annotated[bool, typer.Option("--texture-only", help="Train the DDC-style baseline (a "
+                                               "view-independent dynamic texture) instead.")] = False,
 ) -> None:
     """Train on multi-view images with L1 + SSIM (ID-MRF needs VGG weights: off here)."""
     from rich.progress import Progress
@@ -38,7 +40,7 @@ def train(
 
     with Progress(console=console) as bar:
         task = bar.add_task("training", total=None)
-        meta = run(avatar, dataset, out, GaussianConfig(uv_resolution=uv, width=width),
+        meta = run(avatar, dataset, out, GaussianConfig(uv_resolution=uv, width=width, texture_only=texture_only),
                    TrainConfig(minutes=minutes, views_per_step=views_per_step, seed=seed),
                    progress=lambda s, loss: bar.update(task, description=f"step {s} loss {loss:.4f}"))
     console.print(json.dumps(meta, indent=1))
@@ -50,7 +52,8 @@ def export(
     checkpoint: Annotated[Path, typer.Option(help="A training checkpoint.pt.")],
     avatar: Annotated[str, typer.Option()] = "s1",
 ) -> None:
-    """Export to ONNX into the avatar bundle (component gaussian_predictor), parity-checked against torch."""
+    """Export to ONNX into the avatar bundle, parity-checked against torch (component gaussian_predictor, or
+    texture_predictor for a --texture-only baseline)."""
     import onnxruntime as ort
 
     from egoavatar.bundle import AvatarBundle, register_component
@@ -59,7 +62,8 @@ def export(
 
     bundle = AvatarBundle.open(avatar)
     net = load_net(checkpoint)
-    path = export_onnx(net, bundle.root / "gaussian_predictor.onnx")
+    component = "texture_predictor" if net.cfg.texture_only else "gaussian_predictor"
+    path = export_onnx(net, bundle.root / f"{component}.onnx")
     R = net.cfg.uv_resolution
     x, r = torch.randn(1, 3, R, R), torch.randn(1, 3)
     with torch.no_grad():
@@ -69,7 +73,7 @@ def export(
     if err > 1e-4:
         raise RuntimeError(f"ONNX parity {err:.2e} > 1e-4")
     cmd = f"egoavatar gaussians export --checkpoint {checkpoint} --avatar {avatar}"
-    register_component(bundle.root, "gaussian_predictor", "gaussian_predictor.onnx", cmd, bundle.subject)
+    register_component(bundle.root, component, f"{component}.onnx", cmd, bundle.subject)
     console.print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, ONNX parity {err:.1e})")
 
 

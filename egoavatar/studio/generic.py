@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from egoavatar.studio.appearance import random_lighting, random_look
-from egoavatar.studio.capture import CaptureConfig, capture
+from egoavatar.studio.capture import CaptureConfig, capture, sequence_motion
 from egoavatar.subjects import random_subject
 
 
@@ -40,9 +40,13 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
                 progress(i + 1, people)
             continue
         char = build_character(subject, command)
-        cfg = CaptureConfig(subject=subject.name, sequence="generic", motion=clips, frames=frames, views="0",
-                            ego_scale=ego_scale, outdoor=outdoor, seed=int(rng.integers(1 << 31)), workers=workers,
-                            hmd=hmd, command=command)
+        # the person's ``frames`` are spread evenly over all of its clips (every k-th 25 fps frame), not
+        # the first seconds of the first one: pose variety is what pretraining needs
+        total = len(sequence_motion(char, clips)[0])
+        stride = max(1, total // frames)
+        cfg = CaptureConfig(subject=subject.name, sequence="generic", motion=clips, frames=min(total, stride * frames),
+                            views="0", ego_scale=ego_scale, outdoor=outdoor, seed=int(rng.integers(1 << 31)),
+                            workers=workers, hmd=hmd, stride=stride, command=command)
         capture(cfg, target, None, char=char, look=look, lighting=lighting, style=style)
         done.append(target.name)
         if progress:

@@ -179,7 +179,7 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
         losses.append(float(loss.detach()))
         step += 1
         if progress:
-            progress(step, float(loss))
+            progress(step, losses[-1])
         if step % tcfg.eval_every == 0:
             history.append(validate())
         if step % tcfg.checkpoint_every == 0:

@@ -1,0 +1,230 @@
+"""The paper's tables (§6) on the studio benchmark, composed from each component's evaluation.
+
+``paper_tables`` runs the whole method on a subject's ``test_hmd`` capture — EgoPoseDetector, IKSolver,
+MotionDeformer, EgoDeformer (``realtime`` preset, the detector's silhouettes), GaussianPredictor — and
+its ablations, with the same metrics as the paper:
+
+* Table 2 shape: MPJPE (cm, camera frame, 25 joints) of the generic and the personalised detector.
+* Table 3 shape (one subject): MPJPE (cm, world, after IK), P2SD (cm, head excluded, to the
+  full-resolution ground-truth surface) and PSNR / SSIM (hold-out views, head excluded) for
+  ``w/o E_Reg``, ``w/o MotionDeformer`` (LBS), ``w/o EgoDeformer``, ``full`` and ``w/ GT motion``.
+* Table 1 shape: PSNR / SSIM of the full method and of the DDC-style baseline (the same meshes,
+  appearance from a view-independent dynamic texture: the bundle's ``texture_predictor``).
+
+Everything runs on CPU; ``every`` subsamples the frames for P2SD and ``appearance_frames`` picks the
+frames rendered into the hold-out views (the EgoDeformer and the IK run on every frame: both are
+temporal).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from egoavatar.cameras import Camera
+from egoavatar.character import skeleton as S
+from egoavatar.errors import InvalidInputError, NotFoundError
+
+Log = Callable[[str], None]
+ROWS = ("w/o E_Reg", "w/o MotionDeformer", "w/o EgoDeformer", "full", "w/ GT motion")
+
+
+def _stream_ik(solver, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
+    sess = solver.session()
+    return np.stack([sess.step(j, c).theta[0] for j, c in zip(joints, conf, strict=True)])
+
+
+def _ego_refine(char, vertices: np.ndarray, masks: np.ndarray, ignores: list[np.ndarray], cams: list[Camera]
+                ) -> np.ndarray:
+    """The realtime EgoDeformer over a whole sequence (warm start and low-pass need every frame)."""
+    from egoavatar.ego_deformer import EgoDeformerSession
+
+    sess = EgoDeformerSession(char, "realtime")
+    return np.stack([sess.step(v, m, c, i).vertices for v, m, i, c in zip(vertices, masks, ignores, cams, strict=True)])
+
+
+def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = lambda m: None) -> dict:
+    """θ, meshes and their MPJPE / P2SD for every row of Table 3 (meshes kept for the appearance)."""
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.cli.ik import detector_joints, load_solver
+    from egoavatar.ego_deformer import body_target, ego_camera_at
+    from egoavatar.motion_deformer import MotionDeformer
+    from egoavatar.training.motion_deformer import SurfaceDistance
+
+    bundle = AvatarBundle.open(avatar)
+    char = bundle.character()
+    motion = dict(np.load(dataset / "motion.npz"))
+    meshes = np.load(dataset / "meshes.npz")
+    T = len(motion["theta"])
+    gt_joints = motion["joints_world"].astype(np.float64)
+    t0 = time.perf_counter()
+    det = np.load(detector_joints(avatar, dataset))
+    log(f"detections: {time.perf_counter() - t0:.0f} s")
+    solver = load_solver(avatar)
+    no_reg = load_solver(avatar)
+    no_reg.config = replace(no_reg.config, w_reg=0.0)
+    theta = {"full": _stream_ik(solver, det["joints_world"], det["confidence"]),
+             "w/o E_Reg": _stream_ik(no_reg, det["joints_world"], det["confidence"]),
+             "w/ GT motion": motion["theta"].astype(np.float64)}
+    log(f"IK: {time.perf_counter() - t0:.0f} s")
+    mpjpe = {k: float(np.linalg.norm(solver.keypoints(th) - gt_joints, axis=-1).mean() * 100)
+             for k, th in theta.items()}
+    md = MotionDeformer.from_bundle(bundle, threads=1)
+    md_v = {k: md.clip(th.astype(np.float32)) for k, th in theta.items()}
+    with torch.no_grad():
+        th_full = torch.from_numpy(theta["full"].astype(np.float32))
+        lbs = torch.cat([char.pose(th_full[i:i + 64]) for i in range(0, T, 64)]).numpy()
+    cams = json.loads((dataset / "cameras.json").read_text())["cameras"]
+    ego0 = Camera.from_json(next(c for c in cams if c["name"] == "ego"))
+    ego_cams = [ego_camera_at(ego0, motion["head_pose"][t]) for t in range(T)]
+    ignores = []
+    for t in range(T):
+        labels = cv2.imread(str(dataset / "labels" / "ego" / f"{t:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        if labels is None:
+            raise InvalidInputError(f"{dataset}: missing labels/ego/{t:06d}.png")
+        ignores.append(body_target(labels)[1])  # the headset's pixels: known from the device, not detected
+    masks = det["silhouette"] > 0
+    verts = {"w/o EgoDeformer": md_v["full"]}
+    for row, base in (("full", md_v["full"]), ("w/o E_Reg", md_v["w/o E_Reg"]), ("w/o MotionDeformer", lbs),
+                      ("w/ GT motion", md_v["w/ GT motion"])):
+        verts[row] = _ego_refine(char, base, masks, ignores, ego_cams)
+        log(f"EgoDeformer {row}: {time.perf_counter() - t0:.0f} s")
+    main = char.meta.get("body_main_faces")
+    p2s = SurfaceDistance(meshes["body_faces"][: main or None], meshes["body_vertices"].shape[1])
+    keep = (char.template.parts != S.PARTS.index("head")).numpy()
+    frames = np.arange(0, T, every)
+    body_v = meshes["body_vertices"]
+    p2sd = {row: float(np.mean([p2s(verts[row][t][keep], body_v[t]).mean() for t in frames]) * 100) for row in ROWS}
+    row_theta = {"w/o E_Reg": "w/o E_Reg", "w/o MotionDeformer": "full", "w/o EgoDeformer": "full", "full": "full",
+                 "w/ GT motion": "w/ GT motion"}
+    return {"frames": T, "p2sd_frames": len(frames), "mpjpe_cm": {r: mpjpe[row_theta[r]] for r in ROWS},
+            "p2sd_cm": p2sd, "theta": {r: theta[row_theta[r]] for r in ROWS}, "vertices": verts,
+            "detector_mpjpe_world_cm": float(np.linalg.norm(det["joints_world"] - gt_joints, axis=-1).mean() * 100)}
+
+
+def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.ndarray]], frames: int = 12,
+               component: str = "gaussian_predictor") -> dict[str, dict[str, float]]:
+    """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3])."""
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.cli.gaussians import masked_psnr_ssim
+    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
+    from egoavatar.training.gaussian_predictor import ViewDataset
+
+    bundle = AvatarBundle.open(avatar)
+    if component not in bundle.manifest["components"]:
+        raise NotFoundError(f"avatar {bundle.subject} has no {component}")
+    gp = GaussianPredictor(bundle.character(), bundle.path(component))
+    data = ViewDataset(dataset)
+    cams = [c for c in data.cameras if c.name.startswith("holdout")] or data.cameras
+    idx = np.linspace(0, len(data) - 1, min(frames, len(data))).round().astype(int)
+    targets = {(int(f), c.name): data.image(c, int(f)) for f in idx for c in cams}
+    out = {}
+    for row, (theta, verts) in rows.items():
+        ps, ss = [], []
+        for f in idx:
+            g = gp.predict(verts[f], root_position(theta[f], gp.char))
+            for cam in cams:
+                rgb, _ = render_gaussians(g, cam)
+                target, body, head = targets[(int(f), cam.name)]
+                p, s = masked_psnr_ssim(rgb.numpy(), target.numpy(), body.numpy(), head.numpy())
+                ps.append(p)
+                ss.append(s)
+        out[row] = {"psnr": float(np.nanmean(ps)), "ssim": float(np.nanmean(ss))}
+    return out
+
+
+def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames: int = 12,
+                 log: Log = lambda m: None, table3: bool = True) -> dict:
+    """Tables 2, 3 (when ``table3``) and 1 for one subject -> a JSON-able dict."""
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.training.pose_detector import eval_pose
+
+    dataset = Path(dataset)
+    if not (dataset / "dataset.json").is_file():
+        raise InvalidInputError(f"{dataset} is not a finished studio dataset (make it with: egoavatar studio capture "
+                                f"--subject {subject} --sequence test_hmd --views holdout --size 256 --out {dataset})")
+    bundle = AvatarBundle.open(subject)
+    comps = bundle.manifest["components"]
+    out: dict = {"subject": bundle.subject, "dataset": str(dataset), "machine": "CPU", "every": every,
+                 "appearance_frames": appearance_frames}
+    t0 = time.perf_counter()
+    if "pose_detector" in comps:
+        pose = eval_pose(subject, dataset, every=1)
+        out["table2"] = {k: pose[k] for k in ("mpjpe_cm_generic", "mpjpe_cm_personalized", "pa_mpjpe_cm_personalized",
+                                               "silhouette_iou", "frames")}
+        log(f"table 2: {out['table2']} ({time.perf_counter() - t0:.0f} s)")
+    else:
+        out["table2"] = {"missing": "no personalised pose_detector in the bundle"}
+    needed = {"pose_detector", "ik", "motion_deformer", "gaussian_predictor"}
+    if not needed <= set(comps):
+        out["table3"] = out["table1"] = {"missing": f"bundle lacks {sorted(needed - set(comps))}"}
+        return out
+    geo = geometry_and_motion(subject, dataset, every, log)
+    rows = ROWS if table3 else ("full",)
+    app = appearance(subject, dataset, {r: (geo["theta"][r], geo["vertices"][r]) for r in rows}, appearance_frames)
+    log(f"appearance: {app} ({time.perf_counter() - t0:.0f} s)")
+    if table3:
+        out["table3"] = {r: {"mpjpe_cm": geo["mpjpe_cm"][r], "p2sd_cm": geo["p2sd_cm"][r], **app[r]} for r in ROWS}
+        out["table3_detector_mpjpe_world_cm"] = geo["detector_mpjpe_world_cm"]
+    out["table1"] = {"full": app["full"]}
+    if "texture_predictor" in comps:
+        out["table1"]["ddc_baseline"] = appearance(subject, dataset, {"full": (geo["theta"]["full"],
+                                                                               geo["vertices"]["full"])},
+                                                   appearance_frames, component="texture_predictor")["full"]
+    else:
+        out["table1"]["ddc_baseline"] = {"missing": "no texture_predictor (DDC-style baseline) in the bundle"}
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def orderings(t: dict) -> dict[str, bool]:
+    """The paper's orderings that a result must reproduce (Tables 2 and 3)."""
+    o = {}
+    if "mpjpe_cm_personalized" in t.get("table2", {}):
+        o["personalisation lowers MPJPE"] = t["table2"]["mpjpe_cm_personalized"] < t["table2"]["mpjpe_cm_generic"]
+    t3 = t.get("table3", {})
+    if "full" in t3:
+        o["E_Reg lowers MPJPE"] = t3["full"]["mpjpe_cm"] < t3["w/o E_Reg"]["mpjpe_cm"]
+        o["MotionDeformer lowers P2SD"] = t3["full"]["p2sd_cm"] < t3["w/o MotionDeformer"]["p2sd_cm"]
+        o["EgoDeformer lowers P2SD"] = t3["full"]["p2sd_cm"] < t3["w/o EgoDeformer"]["p2sd_cm"]
+        o["GT motion is best (P2SD)"] = all(t3["w/ GT motion"]["p2sd_cm"] <= t3[r]["p2sd_cm"] for r in ROWS)
+        o["GT motion is best (PSNR)"] = all(t3["w/ GT motion"]["psnr"] >= t3[r]["psnr"] for r in ROWS)
+    return o
+
+
+def markdown(results: list[dict]) -> str:
+    """The tables as markdown, in the paper's shapes."""
+    lines = ["**Table 2 shape** — detector MPJPE (cm) before / after personalisation", "",
+             "| subject | generic | personalised | PA-MPJPE personalised | silhouette IoU |", "|---|---|---|---|---|"]
+    for r in results:
+        t2 = r["table2"]
+        if "missing" in t2:
+            lines.append(f"| {r['subject']} | — | — | — | — ({t2['missing']}) |")
+        else:
+            lines.append(f"| {r['subject']} | {t2['mpjpe_cm_generic']:.2f} | {t2['mpjpe_cm_personalized']:.2f} | "
+                         f"{t2['pa_mpjpe_cm_personalized']:.2f} | {t2['silhouette_iou']:.3f} |")
+    for r in results:
+        t3 = r.get("table3", {})
+        if "full" not in t3:
+            continue
+        lines += ["", f"**Table 3 shape** — ablations, {r['subject']}", "",
+                  "| | MPJPE (cm) | P2SD (cm) | PSNR (dB) | SSIM |", "|---|---|---|---|---|"]
+        for row in ROWS:
+            x = t3[row]
+            lines.append(f"| {row} | {x['mpjpe_cm']:.2f} | {x['p2sd_cm']:.3f} | {x['psnr']:.2f} | {x['ssim']:.4f} |")
+    lines += ["", "**Table 1 shape** — appearance (hold-out views, head excluded)", "",
+              "| subject | method | PSNR (dB) | SSIM |", "|---|---|---|---|"]
+    for r in results:
+        for name, x in r.get("table1", {}).items():
+            if isinstance(x, dict) and "psnr" in x:
+                lines.append(f"| {r['subject']} | {name} | {x['psnr']:.2f} | {x['ssim']:.4f} |")
+            elif isinstance(x, dict):
+                lines.append(f"| {r['subject']} | {name} | — | — ({x.get('missing', '')}) |")
+    return "\n".join(lines) + "\n"
