@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from egoavatar.cli import character, evaluate, gaussians, ik, pose, stack, studio
+from egoavatar.cli import character, evaluate, gaussians, geometry, ik, pose, stack, studio
 from egoavatar.cli.run import run
 
 app = typer.Typer(
@@ -18,6 +18,7 @@ app.add_typer(studio.app, name="studio")
 app.add_typer(ik.app, name="ik")
 app.add_typer(pose.app, name="pose")
 app.add_typer(gaussians.app, name="gaussians")
+app.add_typer(geometry.app, name="geometry")
 app.add_typer(stack.app, name="stack")
 app.add_typer(evaluate.app, name="eval")
 app.command("run")(run)
