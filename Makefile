@@ -10,7 +10,7 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik
+.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik avatar paper
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -94,9 +94,32 @@ textures: setup
 
 # the S1 training / evaluation datasets (generated, git-ignored under data/)
 datasets: setup
-	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --out data/$(SUBJECT)_train_nohmd_geo --force
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --stride 2 --out data/$(SUBJECT)_train_nohmd_geo --force
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out data/$(SUBJECT)_test_hmd --force
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views 0 --out data/$(SUBJECT)_train_hmd --force
+
+# A whole avatar bundle for one subject (assets/avatars/$(SUBJECT)), every component registered in its
+# manifest: `make avatar SUBJECT=s2`. CPU time on 2 cores: roughly 4-5 h (captures ~1 h, detector
+# personalisation 20 min, MotionDeformer 55 min, GaussianPredictor 50 min, texture baseline 20 min);
+# the generic detector (assets/models) is shared by every subject: `make pose-generic`.
+AVATAR_DATA := data/$(SUBJECT)
+avatar: setup
+	$(BIN)/egoavatar character build --subject $(SUBJECT)
+	$(BIN)/egoavatar ik build --subject $(SUBJECT)
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --stride 2 --out $(AVATAR_DATA)_train_nohmd_geo
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views 0 --out $(AVATAR_DATA)_train_hmd
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out $(AVATAR_DATA)_test_hmd
+	$(BIN)/egoavatar pose personalize --data $(AVATAR_DATA)_train_hmd --subject $(SUBJECT) --run runs/pose/default/$(SUBJECT)
+	$(BIN)/egoavatar geometry train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/motion_deformer/$(SUBJECT) --avatar $(SUBJECT) --export
+	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/gp_$(SUBJECT) --avatar $(SUBJECT) --minutes 50
+	$(BIN)/egoavatar gaussians export --checkpoint runs/gp_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
+	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/texture_$(SUBJECT) --avatar $(SUBJECT) --minutes 20 --width 0.125 --texture-only
+	$(BIN)/egoavatar gaussians export --checkpoint runs/texture_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
+	@du -sh assets/avatars/$(SUBJECT)
+
+# the paper's tables on the studio benchmark (needs each subject's test_hmd capture, see `make avatar`)
+paper: setup
+	$(BIN)/egoavatar eval paper --subject s1 --json runs/paper_s1.json --markdown runs/paper_s1.md
 
 # the EgoPoseDetector: data, generic pretraining, personalisation, evaluation
 pose-data: setup
