@@ -50,8 +50,9 @@ def _ego_refine(char, vertices: np.ndarray, masks: np.ndarray, ignores: list[np.
     return np.stack([sess.step(v, m, c, i).vertices for v, m, i, c in zip(vertices, masks, ignores, cams, strict=True)])
 
 
-def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = lambda m: None) -> dict:
-    """θ, meshes and their MPJPE / P2SD for every row of Table 3 (meshes kept for the appearance)."""
+def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = lambda m: None,
+                        rows: tuple[str, ...] = ROWS) -> dict:
+    """θ, meshes and their MPJPE / P2SD for the ``rows`` of Table 3 (meshes kept for the appearance)."""
     from egoavatar.bundle import AvatarBundle
     from egoavatar.cli.ik import detector_joints, load_solver
     from egoavatar.ego_deformer import body_target, ego_camera_at
@@ -94,6 +95,8 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     verts = {"w/o EgoDeformer": md_v["full"]}
     for row, base in (("full", md_v["full"]), ("w/o E_Reg", md_v["w/o E_Reg"]), ("w/o MotionDeformer", lbs),
                       ("w/ GT motion", md_v["w/ GT motion"])):
+        if row not in rows:
+            continue
         verts[row] = _ego_refine(char, base, masks, ignores, ego_cams)
         log(f"EgoDeformer {row}: {time.perf_counter() - t0:.0f} s")
     main = char.meta.get("body_main_faces")
@@ -101,11 +104,11 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     keep = (char.template.parts != S.PARTS.index("head")).numpy()
     frames = np.arange(0, T, every)
     body_v = meshes["body_vertices"]
-    p2sd = {row: float(np.mean([p2s(verts[row][t][keep], body_v[t]).mean() for t in frames]) * 100) for row in ROWS}
+    p2sd = {row: float(np.mean([p2s(verts[row][t][keep], body_v[t]).mean() for t in frames]) * 100) for row in rows}
     row_theta = {"w/o E_Reg": "w/o E_Reg", "w/o MotionDeformer": "full", "w/o EgoDeformer": "full", "full": "full",
                  "w/ GT motion": "w/ GT motion"}
-    return {"frames": T, "p2sd_frames": len(frames), "mpjpe_cm": {r: mpjpe[row_theta[r]] for r in ROWS},
-            "p2sd_cm": p2sd, "theta": {r: theta[row_theta[r]] for r in ROWS}, "vertices": verts,
+    return {"frames": T, "p2sd_frames": len(frames), "mpjpe_cm": {r: mpjpe[row_theta[r]] for r in rows},
+            "p2sd_cm": p2sd, "theta": {r: theta[row_theta[r]] for r in rows}, "vertices": verts,
             "detector_mpjpe_world_cm": float(np.linalg.norm(det["joints_world"] - gt_joints, axis=-1).mean() * 100)}
 
 
@@ -184,6 +187,47 @@ def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames:
     return out
 
 
+def robustness(subject: str, dataset: Path, contact_sheet: Path | None = None, every: int = 4,
+               appearance_frames: int = 12, log: Log = lambda m: None) -> dict:
+    """The full method on an outdoor test capture (paper §6.5): the same metrics, and a contact sheet
+    (ego input | a hold-out view | our render of it) for a qualitative look."""
+    dataset = Path(dataset)
+    if not (dataset / "dataset.json").is_file():
+        raise InvalidInputError(f"{dataset} is not a finished studio dataset (make it with: egoavatar studio capture "
+                                f"--subject {subject} --sequence test_hmd --outdoor --views holdout --size 256 "
+                                f"--out {dataset})")
+    geo = geometry_and_motion(subject, dataset, every, log, rows=("full",))
+    app = appearance(subject, dataset, {"full": (geo["theta"]["full"], geo["vertices"]["full"])}, appearance_frames)
+    out = {"dataset": str(dataset), "mpjpe_cm": geo["mpjpe_cm"]["full"], "p2sd_cm": geo["p2sd_cm"]["full"],
+           **app["full"]}
+    if contact_sheet is not None:
+        out["contact_sheet"] = str(_contact_sheet(subject, dataset, geo, Path(contact_sheet)))
+    return out
+
+
+def _contact_sheet(subject: str, dataset: Path, geo: dict, path: Path, frames: int = 4) -> Path:
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
+    from egoavatar.training.gaussian_predictor import ViewDataset
+
+    gp = GaussianPredictor.from_bundle(AvatarBundle.open(subject))
+    data = ViewDataset(dataset)
+    cam = next((c for c in data.cameras if c.name.startswith("holdout")), data.cameras[0])
+    rows = []
+    for f in np.linspace(0, len(data) - 1, frames).round().astype(int):
+        ego = cv2.imread(str(dataset / "images" / "ego" / f"{f:06d}.jpg"))
+        gt = cv2.imread(str(dataset / "images" / cam.name / f"{f:06d}.jpg"))
+        g = gp.predict(geo["vertices"]["full"][f], root_position(geo["theta"]["full"][f], gp.char))
+        rgb, _ = render_gaussians(g, cam)
+        ours = (rgb.numpy()[:, :, ::-1] * 255).astype(np.uint8)
+        h = gt.shape[0]
+        ego = cv2.resize(ego, (int(ego.shape[1] * h / ego.shape[0]), h))
+        rows.append(np.concatenate([ego, gt, ours], 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.concatenate(rows, 0))
+    return path
+
+
 def orderings(t: dict) -> dict[str, bool]:
     """The paper's orderings that a result must reproduce (Tables 2 and 3)."""
     o = {}
@@ -227,4 +271,10 @@ def markdown(results: list[dict]) -> str:
                 lines.append(f"| {r['subject']} | {name} | {x['psnr']:.2f} | {x['ssim']:.4f} |")
             elif isinstance(x, dict):
                 lines.append(f"| {r['subject']} | {name} | — | — ({x.get('missing', '')}) |")
+    for r in results:
+        if "robustness_outdoor" in r:
+            x = r["robustness_outdoor"]
+            lines += ["", f"**Robustness (§6.5 shape)** — full method, outdoor test capture, {r['subject']}", "",
+                      "| MPJPE (cm) | P2SD (cm) | PSNR (dB) | SSIM |", "|---|---|---|---|",
+                      f"| {x['mpjpe_cm']:.2f} | {x['p2sd_cm']:.3f} | {x['psnr']:.2f} | {x['ssim']:.4f} |"]
     return "\n".join(lines) + "\n"

@@ -81,6 +81,8 @@ def paper(
     markdown_out: Annotated[Path | None, typer.Option("--markdown", help="Also write the tables as markdown.")] = None,
     every: Annotated[int, typer.Option(help="P2SD on every N-th frame.")] = 4,
     appearance_frames: Annotated[int, typer.Option(help="Frames rendered into the hold-out views per row.")] = 12,
+    outdoor: Annotated[Path | None, typer.Option(help="An outdoor test capture (studio capture --outdoor): the "
+                                                  "robustness variant, with a contact sheet next to --json.")] = None,
 ) -> None:
     """The paper's Tables 2, 3 and 1 on the studio benchmark (each subject's test_hmd capture)."""
     from egoavatar.evaluation import markdown, orderings, paper_tables
@@ -92,6 +94,12 @@ def paper(
         res = paper_tables(s, ds, every, appearance_frames, log=lambda m: console.print(m, highlight=False),
                            table3=(s == subjects[0]))
         res["orderings"] = orderings(res)
+        if outdoor is not None and s == subjects[0]:
+            from egoavatar.evaluation import robustness
+
+            sheet = (json_out.parent if json_out else Path("runs")) / f"robustness_{s}.png"
+            res["robustness_outdoor"] = robustness(s, outdoor, sheet, every, appearance_frames,
+                                                   log=lambda m: console.print(m, highlight=False))
         results.append(res)
     out = results[0] if len(results) == 1 else {"subjects": results}
     if markdown_out:
