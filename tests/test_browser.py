@@ -1,9 +1,11 @@
-"""The web page in headless Chromium (Selenium): upload the sample with progress, wait for the job, play the
-result; watch a live headset session and orbit its camera with the mouse. Screenshots go to docs/media/."""
+"""The web page in headless Chromium (Selenium), served by `egoavatar stack up` with the real stages: upload the
+sample with progress, wait for the job, play the result and check the player shows the rendered avatar; watch
+a live headset session and orbit its camera with the mouse. Screenshots go to docs/media/."""
 
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import tempfile
 import threading
@@ -14,7 +16,8 @@ import pytest
 import redis
 
 from clients.headset import stream
-from services.gateway.testing import local_gateway
+from egoavatar.cli.stack import redis_process
+from services.gateway.testing import stack_process
 
 webdriver = pytest.importorskip("selenium.webdriver", reason="pip install selenium (make setup)")
 from selenium.webdriver.chrome.options import Options  # noqa: E402
@@ -36,8 +39,11 @@ pytestmark = [pytest.mark.slow,
 
 @pytest.fixture(scope="module")
 def gw(tmp_path_factory):
-    with local_gateway(tmp_path_factory.mktemp("jobs")) as g:
-        yield g
+    """The whole topology with the committed S1 models; our own Redis, so the test can read the viewer camera."""
+    with redis_process(secrets.token_hex(12)) as redis_url, \
+            stack_process(tmp_path_factory.mktemp("logs"), {"tenantA": A}, redis_url=redis_url,
+                          env={"EGOAVATAR_LIVE_DRAIN_S": "30"}) as s:
+        yield s
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +65,15 @@ def js(driver, script: str, *args):
     return driver.execute_script(script, *args)
 
 
+# the fraction of an element's pixels brighter than the black background, drawn through a canvas
+COVERAGE = """const el = arguments[0], w = el.videoWidth || el.naturalWidth, h = el.videoHeight || el.naturalHeight;
+const c = document.createElement("canvas"); c.width = w; c.height = h;
+const g = c.getContext("2d"); g.drawImage(el, 0, 0);
+const px = g.getImageData(0, 0, w, h).data; let n = 0;
+for (let i = 0; i < px.length; i += 4) if (Math.max(px[i], px[i + 1], px[i + 2]) > 40) n++;
+return n / (w * h);"""
+
+
 def test_upload_progress_and_player(gw, browser):
     d = browser
     d.get(gw.url)
@@ -70,19 +85,21 @@ def test_upload_progress_and_player(gw, browser):
     d.find_element(By.ID, "video").send_keys(str(SAMPLE / "ego.mp4"))
     d.find_element(By.ID, "head_pose").send_keys(str(SAMPLE / "head_pose.csv"))
     d.find_element(By.ID, "upload-button").click()
-    WebDriverWait(d, 120).until(lambda d: d.find_element(By.ID, "job-status").get_attribute("data-state") in ("done", "failed"))
+    WebDriverWait(d, 900).until(lambda d: d.find_element(By.ID, "job-status").get_attribute("data-state") in ("done", "failed"))
     status = d.find_element(By.ID, "job-status").text
     assert d.find_element(By.ID, "job-status").get_attribute("data-state") == "done", status
-    assert "300/300 frames" in status
+    assert "300/300 frames" in status and "frames/s" in status
     assert float(d.find_element(By.ID, "upload-progress").get_attribute("value")) == 100
     assert float(d.find_element(By.ID, "job-progress").get_attribute("value")) == 100
     player = d.find_element(By.ID, "player")
     WebDriverWait(d, 30).until(lambda d: js(d, "return arguments[0].readyState", player) >= 2)
     duration, width, height = js(d, "const v = arguments[0]; return [v.duration, v.videoWidth, v.videoHeight]", player)
     assert abs(duration - 12.0) < 0.2 and (width, height) == (256, 256)  # 300 frames at 25 fps, the front view
-    js(d, "arguments[0].currentTime = 6.0", player)
-    WebDriverWait(d, 10).until(lambda d: js(d, "return !arguments[0].seeking && arguments[0].readyState >= 3", player))
+    js(d, "arguments[0].pause(); arguments[0].currentTime = 6.0", player)
+    WebDriverWait(d, 10).until(lambda d: js(d, "return !arguments[0].seeking && arguments[0].readyState >= 2", player))
     time.sleep(0.5)  # let the player draw the frame before the screenshot
+    covered = js(d, COVERAGE, player)
+    assert 0.01 < covered < 0.6, covered  # the rendered avatar on black, not an empty or uniform frame
     assert len(d.find_elements(By.CSS_SELECTOR, "#downloads a")) == 4
     MEDIA.mkdir(parents=True, exist_ok=True)
     d.save_screenshot(str(MEDIA / "gateway_web.png"))
@@ -93,7 +110,7 @@ def test_live_viewer_with_mouse_orbit(gw, browser):
     if not d.current_url.startswith(gw.url):
         d.get(gw.url)
     done: dict = {}
-    t = threading.Thread(target=lambda: done.update(stats=stream(gw.grpc_target, A, SAMPLE / "ego.mp4", max_frames=250,
+    t = threading.Thread(target=lambda: done.update(stats=stream(gw.grpc_target, A, SAMPLE / "ego.mp4", max_frames=300,
                                                                 views=("front",))))
     t.start()
     deadline = time.monotonic() + 20
@@ -119,6 +136,7 @@ def test_live_viewer_with_mouse_orbit(gw, browser):
     time.sleep(1.0)
     assert frames(d) > seen  # frames keep coming after the orbit
     assert "frame" in d.find_element(By.ID, "live-status").text
+    assert 0.01 < js(d, COVERAGE, d.find_element(By.ID, "live-frame")) < 0.6  # the avatar, seen by the orbit camera
     d.save_screenshot(str(MEDIA / "gateway_live.png"))
-    t.join(30)
+    t.join(120)
     assert done["stats"].views["viewer"] > 0  # the headset's results now carry the viewer's camera

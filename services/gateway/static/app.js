@@ -69,7 +69,10 @@ async function poll(id) {
   try {
     const job = await (await api(`/v1/jobs/${id}`)).json();
     $("job-progress").value = job.frames_total ? 100 * job.frames_done / job.frames_total : 0;
-    const t = job.timings && job.timings.end_to_end ? `, ${job.timings.end_to_end.mean_ms.toFixed(0)} ms/frame in the pipeline` : "";
+    // throughput since the job started, and the pipeline latency of a frame (queueing included)
+    const end = job.finished || Date.now() / 1000;
+    const fps = job.started && end > job.started ? `, ${(job.frames_done / (end - job.started)).toFixed(1)} frames/s` : "";
+    const t = fps + (job.timings && job.timings.end_to_end ? `, latency ${(job.timings.end_to_end.p50_ms / 1000).toFixed(1)} s` : "");
     setStatus($("job-status"), `job ${id}: ${job.state} (${job.frames_done}/${job.frames_total} frames${t})` +
       (job.error ? ` — ${job.error}` : ""), job.state);
     if (job.state === "done") { play(id); refreshJobs(); return; }
