@@ -1,0 +1,37 @@
+"""The paper-table composition: orderings, markdown, and clear errors (the heavy run is `make paper`)."""
+
+from __future__ import annotations
+
+import pytest
+
+from egoavatar.errors import InvalidInputError
+from egoavatar.evaluation import ROWS, markdown, orderings, paper_tables
+
+
+def result(p2sd_full: float = 1.7, psnr_gt: float = 27.0) -> dict:
+    t3 = {r: {"mpjpe_cm": 3.0, "p2sd_cm": 2.0, "psnr": 25.0, "ssim": 0.9} for r in ROWS}
+    t3["full"] |= {"p2sd_cm": p2sd_full}
+    t3["w/o E_Reg"] |= {"mpjpe_cm": 3.5}
+    t3["w/ GT motion"] |= {"mpjpe_cm": 0.0, "p2sd_cm": 1.5, "psnr": psnr_gt}
+    return {"subject": "s1", "table2": {"mpjpe_cm_generic": 5.0, "mpjpe_cm_personalized": 3.7,
+                                        "pa_mpjpe_cm_personalized": 3.0, "silhouette_iou": 0.9, "frames": 10},
+            "table3": t3, "table1": {"full": {"psnr": 25.0, "ssim": 0.9}, "ddc_baseline": {"missing": "not trained"}}}
+
+
+def test_orderings_follow_the_paper():
+    assert all(orderings(result()).values())
+    o = orderings(result(p2sd_full=2.5, psnr_gt=20.0))  # the EgoDeformer made it worse, GT motion not best
+    assert not o["EgoDeformer lowers P2SD"] and not o["MotionDeformer lowers P2SD"]
+    assert not o["GT motion is best (PSNR)"] and o["E_Reg lowers MPJPE"]
+
+
+def test_markdown_has_every_table_and_row():
+    md = markdown([result(), {"subject": "s2", "table2": {"missing": "no detector"}, "table1": {}}])
+    for row in ROWS:
+        assert f"| {row} |" in md
+    assert "| s1 | 5.00 | 3.70 |" in md and "| s2 | — |" in md and "not trained" in md
+
+
+def test_paper_tables_refuse_an_unfinished_dataset(tmp_path):
+    with pytest.raises(InvalidInputError, match="not a finished studio dataset"):
+        paper_tables("s1", tmp_path)
