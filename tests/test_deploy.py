@@ -330,3 +330,20 @@ def test_monitoring_scrapes_everything_and_the_dashboard_uses_real_metrics():
     used = {re.sub(r"_(bucket|total|count|sum)$", "", m) for e in exprs for m in re.findall(r"egoavatar_[a-z_]+", e)}
     assert used and used <= known, used - known
     assert {"egoavatar_stream_lag", "egoavatar_stage_seconds", "egoavatar_gateway_live_latency_seconds"} <= used
+
+
+def test_dockerfile_python_matches_the_package():
+    """The image's Python (and the documented CUDA variant's) satisfies pyproject's requires-python."""
+    import re
+    import tomllib
+
+    from packaging.specifiers import SpecifierSet
+
+    root = Path(__file__).resolve().parents[1]
+    docker = (root / "services" / "Dockerfile").read_text()
+    spec = SpecifierSet(tomllib.loads((root / "pyproject.toml").read_text())["project"]["requires-python"])
+    base = re.search(r"^ARG BASE=python:(\d+\.\d+)", docker, re.M)
+    assert base and spec.contains(base.group(1) + ".0"), base
+    assert "nvidia/cuda" not in docker  # CUDA comes from the wheels, not from a base with another Python
+    for arg in re.findall(r"--build-arg (\w+)=", docker):
+        assert re.search(rf"^ARG {arg}=", docker, re.M), f"documented build arg {arg} is not declared"
