@@ -243,6 +243,12 @@ class GaussianPredictor:
         return {k: val[0] for k, val in g.items()}
 
 
+def without_head(g: dict[str, Tensor], table: TexelTable) -> dict[str, Tensor]:
+    """One frame's Gaussians [N, ...] without the head texels' (for a camera inside the head)."""
+    keep = ~table.is_head
+    return {k: v[keep] for k, v in g.items()}
+
+
 def _providers(ort) -> list[str]:
     avail = ort.get_available_providers()
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in avail]

@@ -162,3 +162,19 @@ def test_texture_only_baseline_is_a_view_independent_surface_texture(s1):
     assert torch.equal(g["means"], pos) and torch.equal(g["quats"], q)
     assert (g["sh"][:, :, 1:] == 0).all() and (g["sh"][:, :, 0] != 0).any()  # colour only, no view dependence
     assert g["scales"].shape == pos.shape and (g["opacities"] == 0.99).all()
+
+
+def test_without_head_drops_exactly_the_head_texels(s1):
+    table = TexelTable.build(s1, 64)
+    pos, n, q = texel_geometry(s1.template.vertices[None], s1.template.faces, table)
+    cfg = GaussianConfig(uv_resolution=64, width=0.125)
+    with torch.no_grad():
+        g = {k: v[0] for k, v in assemble(GaussianPredictorNet(cfg)(normal_map(n, table), torch.zeros(1, 3)),
+                                          table, pos, q, cfg).items()}
+    from egoavatar.gaussian_predictor import without_head
+
+    h = without_head(g, table)
+    assert len(h["means"]) == int((~table.is_head).sum()) < len(g["means"])
+    head_top = float(pos[0][table.is_head][:, 1].min())
+    assert float(h["means"][:, 1].max()) < float(g["means"][:, 1].max())  # the crown is gone
+    assert head_top > 1.3  # the head texels are the head's (template height ~1.7 m)

@@ -260,24 +260,27 @@ class RenderStage(Stage):
                                   allow_paths)
 
     def process(self, msg: pb.DeformedMesh, state=None):
-        from egoavatar.gaussian_predictor import render_gaussians, root_position
+        from egoavatar.gaussian_predictor import render_gaussians, root_position, without_head
 
         gp = self.models.get(msg.header.avatar)
         cams = check_views(msg.header)
         n = msg.num_vertices
         if len(msg.vertices) != n * 12:
             raise InvalidInputError(f"mesh has {len(msg.vertices)} bytes for {n} vertices")
-        verts = np.frombuffer(msg.vertices, dtype="<f4").reshape(n, 3)
+        verts = np.frombuffer(msg.vertices, dtype="<f4").reshape(n, 3).copy()
         theta = np.asarray(msg.theta, dtype=np.float32)
         root = root_position(theta, gp.char) if theta.size == S.NUM_DOF else verts.mean(0)
         g = gp.predict(verts, root)
+        headless = None
         out = pb.RenderedFrame(vertices=msg.vertices, num_vertices=n)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = list(msg.theta)
         if "gaussians" in msg.header.outputs:
             out.gaussians_ply = gaussians_ply_bytes(g)
         for cam in cams:
-            rgb, _ = render_gaussians(g, cam)
+            if cam.name == "ego":  # the headset's own camera sits inside the wearer's head: leave the head out
+                headless = headless or without_head(g, gp.table)
+            rgb, _ = render_gaussians(headless if cam.name == "ego" else g, cam)
             _, jpg = cv2.imencode(".jpg", (rgb.detach().numpy()[:, :, ::-1] * 255).astype(np.uint8))
             out.views.add(name=cam.name, image=jpg.tobytes(), encoding="jpeg", width=cam.width, height=cam.height)
         return out, None
