@@ -251,14 +251,83 @@ def test_live_frames_are_dropped_before_a_slow_stateful_stage(url):
 
 
 def test_live_error_results_are_never_relabelled_dropped(url):
+    bus = RedisBus.from_url(url)
+    bus.ensure_groups("render")
+    err = pb.FrameError(stage="pose", code="invalid_input", message="cannot decode the jpeg image")
+    err.header.session_id, err.header.seq, err.header.flow = "late", 0, pb.LIVE
+    bus.publish("render", "FrameError", "late", 0, err.SerializeToString())
+    newer = pb.DeformedMesh()  # in the same read batch: frame 0 is superseded, but it is an error result
+    newer.header.session_id, newer.header.seq, newer.header.flow, newer.header.capture_time = "late", 1, pb.LIVE, time.time()
+    bus.publish("render", "DeformedMesh", "late", 1, newer.SerializeToString())
     topo = Topology(url)
+    try:
+        res = ResultReader(bus, "late").collect(2, 20)
+        assert (res[0].error.stage, res[0].error.code) == ("pose", "invalid_input")
+        assert res[1].WhichOneof("result") == "frame"
+    finally:
+        topo.close()
+
+
+def test_live_frames_past_the_age_budget_after_entry_are_still_delivered(url):
+    cfg = WorkerConfig(block_ms=20, lease_ms=1000, live_max_age_s=0.2)
+    topo = Topology(url, replicas=0)
+    for name in ("pose", "ik", "geometry", "render"):  # geometry alone takes longer than the age budget
+        topo.add(name, f"{name}-0", 0.3 if name == "geometry" else 0.0, cfg)
     bus = RedisBus.from_url(url)
     try:
-        err = pb.FrameError(stage="pose", code="invalid_input", message="cannot decode the jpeg image")
-        h = err.header
-        h.session_id, h.seq, h.flow, h.capture_time = "late", 0, pb.LIVE, time.time() - 5.0  # old by now
-        bus.publish("render", "FrameError", "late", 0, err.SerializeToString())
-        res = ResultReader(bus, "late").collect(1, 20)
-        assert (res[0].error.stage, res[0].error.code) == ("pose", "invalid_input")
+        for f in frames("slow", 5, flow=pb.LIVE):  # slower than geometry: no frame is ever superseded
+            f.header.capture_time = time.time()
+            submit(bus, f)
+            time.sleep(0.4)
+        res = ResultReader(bus, "slow").collect(5, 20)
+        assert [r.WhichOneof("result") for r in res] == ["frame"] * 5  # not dropped at render for their age
+        assert all(r.frame.header.trace.spans[-1].end - r.frame.header.capture_time > 0.2 for r in res)
+    finally:
+        topo.close()
+
+
+class _Usurped(PassThrough):
+    """While it works on frame 0, another worker takes the partition (the lease expired meanwhile)."""
+
+    def __init__(self, bus: RedisBus):
+        super().__init__("ik", *STAGE_TYPES["ik"], stateful=True)
+        self.bus, self.stolen = bus, False
+
+    def process(self, msg, state):
+        if not self.stolen:
+            self.stolen = True
+            self.bus.r.set(self.bus.lease_key("ik", self.bus.partition(msg.header.session_id)), "thief", px=60_000)
+        return super().process(msg, state)
+
+
+def test_a_worker_that_lost_its_lease_writes_nothing(url):
+    bus = RedisBus.from_url(url)
+    w = StageWorker(_Usurped(bus), RedisBus.from_url(url), WorkerConfig(block_ms=20, lease_ms=2000), "ik-0")
+    d = pb.PoseDetections()
+    d.header.session_id, d.header.seq = "u", 0
+    bus.publish("ik", "PoseDetections", "u", 0, d.SerializeToString())
+    for _ in range(3):
+        _turn(w)
+    nxt, p = bus.in_stream("geometry", "u"), bus.partition("u")
+    assert bus.r.xlen(nxt) == 0 and bus.r.get(f"{bus.prefix}:next:ik:u") is None  # the commit was refused
+    assert p not in w.owned
+    bus.r.delete(bus.lease_key("ik", p))  # the thief goes away: the worker takes the partition back, replays
+    for _ in range(3):
+        _turn(w)
+    assert bus.r.xlen(nxt) == 1 and bus.r.get(f"{bus.prefix}:next:ik:u") == b"1"
+
+
+def test_a_frame_that_outlasts_the_lease_keeps_its_partition(url):
+    cfg = WorkerConfig(block_ms=20, lease_ms=300)
+    topo = Topology(url, replicas=0)
+    for name in ("pose", "ik", "geometry", "render"):
+        topo.add(name, f"{name}-0", 0.7 if name == "ik" else 0.0, cfg)  # each ik frame outlasts two leases
+    bus = RedisBus.from_url(url)
+    try:
+        for f in frames("long", 3):
+            submit(bus, f)
+        res = ResultReader(bus, "long").collect(3, 30)
+        assert [r.WhichOneof("result") for r in res] == ["frame"] * 3
+        assert bus.r.xlen(bus.dlq) == 0
     finally:
         topo.close()

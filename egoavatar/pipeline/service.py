@@ -41,6 +41,7 @@ class ServiceSettings(BaseSettings):
     metrics_port: int = 0  # 0: no metrics endpoint
     partitions: int = 8
     batch: int = 8
+    stateful_batch: int = 128
     block_ms: int = 200
     claim_idle_ms: int = 5000
     max_deliveries: int = 3
@@ -136,7 +137,7 @@ def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> Non
     log = logging.getLogger("egoavatar.service")
     stage = build_stage(settings)
     bus = RedisBus.from_url(settings.redis_url, partitions=settings.partitions)
-    cfg = WorkerConfig(batch=settings.batch, block_ms=settings.block_ms, claim_idle_ms=settings.claim_idle_ms,
+    cfg = WorkerConfig(batch=settings.batch, stateful_batch=settings.stateful_batch, block_ms=settings.block_ms, claim_idle_ms=settings.claim_idle_ms,
                        max_deliveries=settings.max_deliveries, lease_ms=settings.lease_ms,
                        live_max_age_s=settings.live_max_age_s, gap_timeout_s=settings.gap_timeout_s)
     worker = StageWorker(stage, bus, cfg)

@@ -25,6 +25,10 @@ PREFIX = "ea"
 STATEFUL = {"ik", "geometry"}
 
 _COMMIT = """
+if ARGV[13] ~= '' then
+  if redis.call('GET', KEYS[6]) ~= ARGV[13] then return -1 end
+  redis.call('PEXPIRE', KEYS[6], ARGV[14])
+end
 local fresh = redis.call('SET', KEYS[1], '1', 'NX', 'EX', ARGV[1])
 if fresh then
   redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[2], '*', 'k', ARGV[6], 's', ARGV[7], 'q', ARGV[8], 'p', ARGV[5])
@@ -44,6 +48,14 @@ if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) else return 0 end
 """
+
+
+class LeaseLostError(Exception):
+    """A stateful stage's commit was refused: the worker no longer holds the partition's lease."""
+
+    def __init__(self, stage: str, partition: int):
+        super().__init__(f"{stage}: the lease on partition {partition} is no longer ours")
+        self.partition = partition
 
 
 @dataclass
@@ -120,14 +132,22 @@ class RedisBus:
                            maxlen=self.maxlen, approximate=True)
 
     def commit(self, stage: str, entry: Entry | None, dest: str, kind: str, session: str, seq: int, payload: bytes,
-               state: bytes | None = None, next_seq: int | None = None, is_out: bool = False) -> bool:
-        """Atomically: output (once per stage/session/seq), session state, and the input's ack."""
+               state: bytes | None = None, next_seq: int | None = None, is_out: bool = False,
+               lease_owner: str | None = None, lease_ms: int = 0) -> bool:
+        """Atomically: output (once per stage/session/seq), session state, and the input's ack; -> whether
+        the output is new. With ``lease_owner`` (stateful stages) nothing is written unless that worker still
+        holds the session's partition lease (raises LeaseLostError), and the lease is renewed."""
+        p = self.partition(session)
         keys = [f"{self.prefix}:done:{stage}:{session}:{seq}", dest, entry.stream if entry else dest,
-                f"{self.prefix}:state:{stage}:{session}", f"{self.prefix}:next:{stage}:{session}"]
+                f"{self.prefix}:state:{stage}:{session}", f"{self.prefix}:next:{stage}:{session}",
+                self.lease_key(stage, p)]
         args = [self.ttl, self.maxlen, stage, entry.id if entry else "", payload, kind, session, seq,
                 state or b"", "1" if state is not None else "0", next_seq if next_seq is not None else 0,
-                "1" if is_out else "0"]
-        return bool(self._commit(keys=keys, args=args))
+                "1" if is_out else "0", lease_owner or "", lease_ms]
+        done = int(self._commit(keys=keys, args=args))
+        if done < 0:
+            raise LeaseLostError(stage, p)
+        return bool(done)
 
     def ack(self, entry: Entry, stage: str) -> None:
         self.r.xack(entry.stream, stage, entry.id)

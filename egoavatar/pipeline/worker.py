@@ -27,7 +27,7 @@ from prometheus_client import Counter, Gauge, Histogram
 from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.pipeline.messages import STAGE_ORDER, add_span, error_result, worker_id
 from egoavatar.pipeline.stage import Stage
-from egoavatar.pipeline.transport import Entry, RedisBus
+from egoavatar.pipeline.transport import Entry, LeaseLostError, RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 log = logging.getLogger("egoavatar.worker")
@@ -46,12 +46,13 @@ RESETS = Counter("egoavatar_worker_resets_total", "times the worker dropped its 
 
 @dataclass
 class WorkerConfig:
-    batch: int = 16
+    batch: int = 16  # entries read per stream per step
+    stateful_batch: int = 128  # the same for a partition stream: all a live session has waiting, to drop the older
     block_ms: int = 200
     claim_idle_ms: int = 5000
     max_deliveries: int = 3
     lease_ms: int = 3000
-    live_max_age_s: float = 1.0  # live frames older than this are dropped before expensive stages
+    live_max_age_s: float = 1.0  # live frames older than this on entering the pipeline are dropped
     gap_timeout_s: float = 30.0  # a stateful stage waits this long for a missing frame before skipping it
 
 
@@ -80,6 +81,8 @@ class StageWorker:
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
         backoff = 0.1
+        if self.stage.stateful:
+            threading.Thread(target=self._keep_leases, name=f"{self.stage.name}-leases", daemon=True).start()
         while not self.stop.is_set():
             try:
                 if not self.connected:
@@ -133,7 +136,8 @@ class StageWorker:
             if not streams:
                 self.stop.wait(self.cfg.block_ms / 1000)
                 return
-            entries = self.bus.read(self.stage.name, self.consumer, streams, self.cfg.batch, self.cfg.block_ms)
+            entries = self.bus.read(self.stage.name, self.consumer, streams, self.cfg.stateful_batch,
+                                    self.cfg.block_ms)
             self._stateful_entries(entries)
             self._flush_gaps()
         else:
@@ -153,6 +157,18 @@ class StageWorker:
         STREAM_LAG.labels(self.stage.name).set(self.bus.lag(self.stage.name))
 
     # ------------------------------------------------------------------ leases
+    def _keep_leases(self) -> None:
+        """Heartbeat and renew the owned leases every lease_ms / 3 from a thread of their own, so that a frame
+        that outlasts lease_ms (a cold start, a loaded machine) does not cost the partition; when the process
+        dies, so does this thread, and the leases expire."""
+        while not self.stop.wait(self.cfg.lease_ms / 3000):
+            try:
+                self.bus.heartbeat(self.stage.name, self.consumer, time.time(), 3 * self.cfg.lease_ms / 1000)
+                for p in list(self.owned):
+                    self.bus.renew_lease(self.stage.name, p, self.consumer, self.cfg.lease_ms)
+            except redis.RedisError:  # the main loop sees it too, and backs off
+                pass
+
     def _manage_leases(self) -> None:
         name, P = self.stage.name, self.bus.partitions
         live = max(1, self.bus.heartbeat(name, self.consumer, time.time(), 3 * self.cfg.lease_ms / 1000))
@@ -224,15 +240,23 @@ class StageWorker:
         return True
 
     def _drain(self, session: str) -> None:
+        try:
+            self._drain_stash(session)
+        except LeaseLostError as exc:  # e.g. a frame outlasted lease_ms and another worker took over
+            log.warning("%s; leaving its frames to the new owner", exc)
+            self._lose(exc.partition)
+
+    def _drain_stash(self, session: str) -> None:
         stash = self._stash[session]
-        while True:
+        newest = max((q for q, x in stash.items() if x.kind != "FrameError"), default=-1)  # upstream errors aside
+        while not self.stop.is_set():  # on SIGTERM the rest stays pending for the next owner
             state, nxt = self._cache[session]
             e = stash.pop(nxt, None)
             if e is None:
                 break
-            msg, later = self._frame(e), stash.get(nxt + 1)
-            if msg is not None and self._stale(msg, later is not None and later.kind != "FrameError"):
-                self._drop(e, msg, state)  # the session's next frame is already here: skip this one's work
+            msg = self._frame(e)
+            if msg is not None and self._stale(msg, newest > nxt):
+                self._drop(e, msg, state)  # a newer frame of the session is already here: skip this one's work
                 new_state = state
             else:
                 new_state = self._handle(e, state, msg)
@@ -260,17 +284,22 @@ class StageWorker:
         return self._decode(e)[0]
 
     def _stale(self, msg, superseded: bool) -> bool:
-        """Live sessions, newest first: a frame is dropped when a newer one is already waiting or it is too old."""
-        return msg.header.flow == pb.LIVE and (
-            superseded or time.time() - msg.header.capture_time > self.cfg.live_max_age_s)
+        """Live sessions, newest first: a frame is dropped at any stage when a newer one of its session is
+        already waiting there, and on entering the pipeline when it is older than the age budget. Later
+        stages do not drop by age: under sustained overload every frame would be too old by the last stage
+        and nothing would come out, though the work upstream was done."""
+        if msg.header.flow != pb.LIVE:
+            return False
+        return superseded or (self.stage.name == STAGE_ORDER[0]
+                              and time.time() - msg.header.capture_time > self.cfg.live_max_age_s)
 
     def _drop(self, e: Entry, msg, state) -> None:
         FRAMES_DROPPED.labels(self.stage.name).inc()
         self._forward_error(e, msg.header, "dropped", "stale live frame dropped", state)
 
     def _drop_stale(self, entries: list[Entry]) -> list[tuple[Entry, object]]:
-        """Stateless stages: a live session's older frames in the batch and frames past the age budget are
-        dropped; -> the (entry, decoded frame or None) pairs to process."""
+        """Stateless stages: a live session's older frames in the batch (and at the entry, frames past the
+        age budget) are dropped; -> the (entry, decoded frame or None) pairs to process."""
         decoded = [(e, self._frame(e)) for e in entries]
         newest: dict[str, int] = {}
         for e, msg in decoded:
@@ -332,7 +361,7 @@ class StageWorker:
         STAGE_LATENCY.labels(self.stage.name).observe(time.time() - t0)
         try:
             self._commit(e, out, type(out).__name__, new_state)
-        except redis.RedisError:
+        except (redis.RedisError, LeaseLostError):
             raise
         except Exception as exc:  # the output or the new state cannot be serialised: this frame fails
             log.exception("stage %s cannot commit %s/%d", self.stage.name, e.session, e.seq)
@@ -357,9 +386,11 @@ class StageWorker:
             dest, payload, kind, is_out = self.bus.out_stream(session), res.SerializeToString(), "FrameResult", True
         else:
             dest, payload, is_out = self.bus.in_stream(self.next_stage, session), out.SerializeToString(), False
-        blob = self.stage.dump_state(state) if self.stage.stateful else None
-        self.bus.commit(self.stage.name, e, dest, kind, session, seq, payload, state=blob,
-                        next_seq=seq + 1 if self.stage.stateful else None, is_out=is_out)
+        stateful = self.stage.stateful
+        self.bus.commit(self.stage.name, e, dest, kind, session, seq, payload,
+                        state=self.stage.dump_state(state) if stateful else None,
+                        next_seq=seq + 1 if stateful else None, is_out=is_out,
+                        lease_owner=self.consumer if stateful else None, lease_ms=self.cfg.lease_ms)
         FRAMES_OUT.labels(self.stage.name).inc()
 
     def _dead(self, e: Entry, reason: str, state=None) -> None:
