@@ -36,7 +36,7 @@ class TrainConfig:
     max_steps: int = 100_000
     views_per_step: int = 3
     lr: float = 1e-3  # the UNet (the paper: 3e-4 for a GPU-sized run)
-    lr_base: float = 5e-3  # the per-texel base map (3DGS's per-Gaussian learning rates are of this order)
+    lr_base: float = 1.5e-2  # the per-texel base map (few views see a texel per step: a high rate)
     lr_final_fraction: float = 0.1  # cosine decay to this fraction over max(step / max_steps, time / minutes)
     w_l1: float = 1.0
     w_ssim: float = 0.2
@@ -134,6 +134,8 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
             raise ValueError(f"{ckpt} was trained with {state.get('gcfg')}, not {asdict(gcfg)}: use another --out")
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
+        for gr, lr in zip(opt.param_groups, [tcfg.lr, tcfg.lr_base], strict=False):  # this run's rates
+            gr["base_lr"] = lr
         losses, history, step, spent = state["losses"], state.get("history", []), state["step"], state.get("seconds", 0.0)
     if tcfg.idmrf_weights:
         raise NotImplementedError("ID-MRF with user-supplied VGG weights is not wired in this version")
