@@ -109,3 +109,16 @@ def test_sigterm_is_graceful(tmp_path):
         t = time.monotonic()
         stack.kill(p, signal.SIGTERM)
         assert p.popen.returncode == 0 and time.monotonic() - t < 8
+
+
+def test_direct_calls_keep_state_for_a_bounded_number_of_sessions():
+    from egoavatar.pipeline.messages import STAGE_TYPES
+    from egoavatar.pipeline.service import StageServicer
+    from egoavatar.pipeline.stage import PassThrough
+
+    servicer = StageServicer(PassThrough("ik", *STAGE_TYPES["ik"], stateful=True), max_sessions=3)
+    for s in ("a", "b", "c", "a", "d"):  # "b" is the least recently used when "d" arrives
+        d = pb.PoseDetections()
+        d.header.session_id, d.header.seq = s, servicer.states.get(s, -1) + 1
+        servicer._one(d, None)
+    assert list(servicer.states) == ["c", "a", "d"] and servicer.states["a"] == 1

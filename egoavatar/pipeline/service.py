@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 import time
+from collections import OrderedDict
 from concurrent import futures
 
 import grpc
@@ -85,11 +86,12 @@ def build_stage(settings: ServiceSettings) -> Stage:
 
 
 class StageServicer:
-    """The stage's gRPC face: direct calls run the same stage object (session state kept in-process)."""
+    """The stage's gRPC face: direct calls run the same stage object (session state kept in-process, for
+    the ``max_sessions`` most recently seen sessions)."""
 
-    def __init__(self, stage: Stage):
-        self.stage = stage
-        self.states: dict[str, object] = {}
+    def __init__(self, stage: Stage, max_sessions: int = 1024):
+        self.stage, self.max_sessions = stage, max_sessions
+        self.states: OrderedDict[str, object] = OrderedDict()
         self.lock = threading.Lock()
 
     def _one(self, msg, context):
@@ -100,6 +102,9 @@ class StageServicer:
                 out, new_state = self.stage.process(msg, state)
                 if self.stage.stateful:
                     self.states[msg.header.session_id] = new_state
+                    self.states.move_to_end(msg.header.session_id)
+                    while len(self.states) > self.max_sessions:
+                        self.states.popitem(last=False)
         except NotFoundError as exc:
             context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
         except InvalidInputError as exc:
