@@ -81,6 +81,7 @@ bench: setup
 	$(BIN)/python benchmarks/bench_splatting.py --dense-pixels 0
 	$(BIN)/python benchmarks/bench_pose_detector.py
 	$(BIN)/python benchmarks/bench_gateway.py
+	$(BIN)/python benchmarks/bench_pipeline.py --json runs/bench/pipeline.json
 
 # committed studio assets
 sample: setup
