@@ -80,6 +80,9 @@ bench: setup
 	$(BIN)/python benchmarks/bench_studio.py
 	$(BIN)/python benchmarks/bench_splatting.py --dense-pixels 0
 	$(BIN)/python benchmarks/bench_pose_detector.py
+	NUMBA_NUM_THREADS=1 $(BIN)/python benchmarks/bench_ik.py --json runs/bench/ik.json
+	$(BIN)/python benchmarks/bench_geometry.py --dataset data/s1_test_hmd
+	$(BIN)/python benchmarks/bench_run.py --json runs/bench/run.json
 	$(BIN)/python benchmarks/bench_gateway.py
 	$(BIN)/python benchmarks/bench_pipeline.py --json runs/bench/pipeline.json
 

@@ -301,13 +301,18 @@ def lm_solve(
         Jf = Jac[..., idx]  # [B, K, 3, n]
         r = kp - t
         wd = cfg.w_data * conf * _irls_weight(np.linalg.norm(r, axis=-1), cfg.irls_eps)  # [B, K]
-        H = np.einsum("bk,bkin,bkim->bnm", wd, Jf, Jf)
-        g = np.einsum("bk,bkin,bki->bn", wd, Jf, r)
-        if prev_kp is not None:
+        A = Jf.reshape(B, -1, n)  # [B, 3K, n]
+        if prev_kp is not None:  # data and temporal rows share the keypoint Jacobian: one weighted product
             rt = kp - prev_kp
             wt = cfg.w_temporal * _irls_weight(np.linalg.norm(rt, axis=-1), cfg.irls_eps)
-            H += np.einsum("bk,bkin,bkim->bnm", wt, Jf, Jf)
-            g += np.einsum("bk,bkin,bki->bn", wt, Jf, rt)
+            w3 = np.repeat(wd + wt, 3, axis=1)  # [B, 3K]
+            wr3 = (wd[..., None] * r + wt[..., None] * rt).reshape(B, -1)
+        else:
+            w3 = np.repeat(wd, 3, axis=1)
+            wr3 = (wd[..., None] * r).reshape(B, -1)
+        At = A.transpose(0, 2, 1)  # [B, n, 3K]
+        H = At @ (A * w3[..., None])  # Σ w JᵀJ  [B, n, n]
+        g = (At @ wr3[..., None])[..., 0]  # Σ w Jᵀ r  [B, n]
         th = theta[:, idx]
         viol = np.maximum(th - rig.hi[idx], 0) - np.maximum(rig.lo[idx] - th, 0)
         wl = cfg.w_limit * _irls_weight(np.abs(viol), cfg.irls_eps) * (viol != 0)
