@@ -130,7 +130,7 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
     step, spent = 0, 0.0
     if ckpt.is_file():  # resume
         state = torch.load(ckpt, weights_only=False)
-        if state.get("gcfg") != asdict(gcfg):
+        if GaussianConfig.from_dict(state.get("gcfg", {})) != gcfg:  # fields added later take their defaults
             raise ValueError(f"{ckpt} was trained with {state.get('gcfg')}, not {asdict(gcfg)}: use another --out")
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
