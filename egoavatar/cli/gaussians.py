@@ -154,3 +154,49 @@ def eval_cmd(
     if json_out:
         json_out.write_text(text + "\n")
     console.print(text)
+
+
+@app.command()
+@handle_errors
+def media(
+    dataset: Annotated[Path, typer.Option(help="Studio test_hmd dataset with hold-out views.")] = Path("data/s1_test_hmd"),
+    avatar: Annotated[str, typer.Option()] = "s1",
+    out: Annotated[Path, typer.Option(help="Directory for the MP4 and the PNG.")] = Path("docs/media"),
+    frames: Annotated[int, typer.Option(help="Frames of the orbit video (from the start of the sequence).")] = 90,
+    stride: Annotated[int, typer.Option(help="Use every N-th frame of the sequence.")] = 3,
+    size: Annotated[int, typer.Option(help="Orbit view size (px).")] = 256,
+) -> None:
+    """An orbit of the avatar over the test sequence (ground-truth geometry) as MP4, and a contact sheet
+    of the hold-out views (ground truth above, ours below) as PNG."""
+    from rich.progress import track
+
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
+    from egoavatar.studio.capture import write_video
+    from egoavatar.training.gaussian_predictor import ViewDataset
+    from egoavatar.views import preset_camera
+
+    bundle = AvatarBundle.open(avatar)
+    gp = GaussianPredictor.from_bundle(bundle)
+    data = ViewDataset(dataset)
+    out.mkdir(parents=True, exist_ok=True)
+    idx = list(range(0, min(len(data), frames * stride), stride))
+    video = []
+    for k, f in enumerate(track(idx, description="orbit", console=console)):
+        g = gp.predict(data.vertices[f], root_position(data.theta[f], gp.char))
+        root = root_position(data.theta[f], gp.char)
+        rgb, _ = render_gaussians(g, preset_camera("orbit", root, 4 * k, size=size))
+        video.append((rgb.numpy() * 255).astype(np.uint8))
+    mp4 = out / f"gaussian_predictor_{bundle.subject}_orbit.mp4"
+    write_video(mp4, video, 25.0 / stride)
+    cams = [c for c in data.cameras if c.name.startswith("holdout")] or data.cameras
+    tiles = []
+    for f in np.linspace(0, len(data) - 1, 3).round().astype(int):
+        g = gp.predict(data.vertices[f], root_position(data.theta[f], gp.char))
+        gt = [(data.image(c, int(f))[0].numpy() * 255).astype(np.uint8) for c in cams]
+        ours = [(render_gaussians(g, c)[0].numpy() * 255).astype(np.uint8) for c in cams]
+        tiles += gt + ours
+    png = out / f"gaussian_predictor_{bundle.subject}_holdout.png"
+    save_contact_sheet(png, tiles, cols=len(cams))
+    console.print(f"wrote {mp4} ({len(video)} frames) and {png} (rows: ground truth, ours; 3 frames × {len(cams)} "
+                  f"hold-out views)")
