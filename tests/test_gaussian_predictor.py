@@ -178,3 +178,20 @@ def test_without_head_drops_exactly_the_head_texels(s1):
     head_top = float(pos[0][table.is_head][:, 1].min())
     assert float(h["means"][:, 1].max()) < float(g["means"][:, 1].max())  # the crown is gone
     assert head_top > 1.3  # the head texels are the head's (template height ~1.7 m)
+
+
+def test_media_command_writes_an_orbit_and_a_contact_sheet(tiny_dataset, tmp_path):
+    import av
+    import cv2
+    from typer.testing import CliRunner
+
+    from egoavatar.cli.main import app
+
+    r = CliRunner().invoke(app, ["gaussians", "media", "--dataset", str(tiny_dataset), "--out", str(tmp_path),
+                                 "--frames", "3", "--stride", "1", "--size", "64"])
+    assert r.exit_code == 0, r.output
+    with av.open(str(tmp_path / "gaussian_predictor_s1_orbit.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 3 and frames[0].shape == (64, 64, 3) and frames[0].mean() > 1  # the avatar, not black
+    sheet = cv2.imread(str(tmp_path / "gaussian_predictor_s1_holdout.png"))
+    assert sheet.shape == (6 * 64, 2 * 64, 3)  # 3 frames × (ground truth, ours) rows, the dataset's 2 views
