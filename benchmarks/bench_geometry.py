@@ -2,12 +2,16 @@
 
 Run: .venv/bin/python benchmarks/bench_geometry.py [--dataset data/s1_test_hmd] [--frames 20]
 Uses the S1 bundle's ``motion_deformer`` component when present (else a randomly initialised export)
-and, when a test_hmd dataset is given, its real ego masks and headset poses; prints one JSON object."""
+and, when a test_hmd dataset is given, its real ego masks and headset poses; prints one JSON object.
+Every time is a median of wall clock (``*_ms``) with the process's CPU time next to it (``*_cpu_ms``,
+all threads): on a shared machine the wall clock is inflated by the load (``machine.loadavg``), the
+CPU time much less so; with 2 threads the CPU time can be up to twice the unloaded wall clock."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -27,15 +31,23 @@ from egoavatar.silhouette import RenderCameras, render_silhouettes
 from egoavatar.studio.rig import dome_cameras, ego_camera, head_poses
 
 
-def median_ms(fn, repeat: int, warmup: int = 2) -> float:
+def median_ms(fn, repeat: int, warmup: int = 2) -> tuple[float, float]:
+    """Median (wall ms, process CPU ms) of ``repeat`` calls after ``warmup`` untimed ones."""
     for _ in range(warmup):
         fn()
-    ts = []
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(ts))
+        cpu.append((time.process_time() - c0) * 1e3)
+        wall.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def record(out: dict, key: str, times: tuple[float, float], per: int = 1) -> None:
+    """``key`` (wall ms) and ``key`` with ``_ms`` -> ``_cpu_ms`` (process CPU ms), each divided by ``per``."""
+    out[key] = times[0] / per
+    out[key.replace("_ms", "_cpu_ms", 1)] = times[1] / per
 
 
 def frames_from(dataset: Path | None, char, n: int):
@@ -73,7 +85,8 @@ def main() -> None:
     args = ap.parse_args()
     bundle = AvatarBundle.open(args.avatar)
     char = bundle.character()
-    out: dict = {"machine": {"torch_threads_default": torch.get_num_threads()}}
+    out: dict = {"machine": {"torch_threads_default": torch.get_num_threads(), "cpus": os.cpu_count(),
+                             "loadavg_start": [round(x, 2) for x in os.getloadavg()]}}
     try:
         md = MotionDeformer.from_bundle(bundle, threads=1)
         out["motion_deformer_model"] = str(bundle.path("motion_deformer"))
@@ -84,33 +97,42 @@ def main() -> None:
         out["motion_deformer_model"] = "random initialisation (no bundle component)"
     theta, masks, ignores, egos = frames_from(args.dataset, char, args.frames)
     windows = motion_windows(torch.from_numpy(theta)).numpy()
-    out["motion_deformer_onnx_ms_per_frame_1_thread"] = median_ms(lambda: md(windows[:1]), 50, 5)
-    out["motion_deformer_onnx_ms_per_frame_batch16_1_thread"] = median_ms(lambda: md(windows[:16]), 5) / 16
+    record(out, "motion_deformer_onnx_ms_per_frame_1_thread", median_ms(lambda: md(windows[:1]), 50, 5))
+    record(out, "motion_deformer_onnx_ms_per_frame_batch16_1_thread", median_ms(lambda: md(windows[:16]), 5), 16)
     verts = md.clip(theta)
 
-    torch.set_num_threads(2)
     v = torch.from_numpy(verts[0]).requires_grad_(True)
     ego_rc = RenderCameras.from_cameras([egos[0]])
-    out["silhouette_ego_forward_ms"] = median_ms(lambda: render_silhouettes(v.detach(), char.template.faces, ego_rc), 10)
-    out["silhouette_ego_forward_backward_ms"] = median_ms(
-        lambda: render_silhouettes(v, char.template.faces, ego_rc).sum().backward(), 10)
     dome = RenderCameras.from_cameras(dome_cameras(128)[:8])
-    out["silhouette_8_dome_views_128_forward_backward_ms"] = median_ms(
-        lambda: render_silhouettes(v, char.template.faces, dome).sum().backward(), 5)
+    for threads in (1, 2):  # torch's; the rasteriser's kernels are single-threaded
+        torch.set_num_threads(threads)
+        sfx = f"_{threads}_thread" + ("s" if threads > 1 else "")
+        record(out, "silhouette_ego_forward_ms" + sfx,
+               median_ms(lambda: render_silhouettes(v.detach(), char.template.faces, ego_rc), 10))
+        record(out, "silhouette_ego_forward_backward_ms" + sfx,
+               median_ms(lambda: render_silhouettes(v, char.template.faces, ego_rc).sum().backward(), 10))
+        record(out, "silhouette_8_dome_views_128_forward_backward_ms" + sfx,
+               median_ms(lambda: render_silhouettes(v, char.template.faces, dome).sum().backward(), 5))
+    torch.set_num_threads(out["machine"]["torch_threads_default"])
 
-    for name in ("realtime", "quality"):
-        iters = None if name == "realtime" else args.quality_iterations
-        cfg = preset(name) if iters is None else preset(name, iterations=iters)
+    runs = [("realtime", preset("realtime"), len(masks)), ("quality", preset("quality", iterations=args.quality_iterations),
+            min(3, len(masks))), ("realtime_2_threads", preset("realtime", threads=2), min(4, len(masks)))]
+    for name, cfg, n in runs:
         sess = EgoDeformerSession(char, cfg)
-        n = len(masks) if name == "realtime" else min(3, len(masks))
-        ms = [sess.step(verts[i], masks[i], egos[i], ignores[i]).ms for i in range(n)]
-        per = float(np.median(ms[1:] if len(ms) > 1 else ms))
-        entry = {"iterations": cfg.iterations, "ms_per_frame": per, "threads": cfg.threads}
-        if iters is not None:
-            entry = {"iterations": preset(name).iterations, "ms_per_iteration": per / iters,
-                     "ms_per_frame": per / iters * preset(name).iterations, "threads": cfg.threads,
-                     "timed_iterations": iters}
+        wall, cpu = [], []
+        for i in range(n):
+            c0 = time.process_time()
+            wall.append(sess.step(verts[i], masks[i], egos[i], ignores[i]).ms)
+            cpu.append((time.process_time() - c0) * 1e3)
+        per = float(np.median(wall[1:] if n > 1 else wall))  # the first frame pays the cold start
+        per_cpu = float(np.median(cpu[1:] if n > 1 else cpu))
+        scale = preset(name.split("_")[0]).iterations / cfg.iterations  # quality: timed on fewer, scaled up
+        entry = {"iterations": round(cfg.iterations * scale), "ms_per_frame": per * scale,
+                 "cpu_ms_per_frame": per_cpu * scale, "threads": cfg.threads, "frames": n}
+        if scale != 1:
+            entry.update(timed_iterations=cfg.iterations, ms_per_iteration=per / cfg.iterations)
         out[f"ego_deformer_{name}"] = entry
+    out["machine"]["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")
 
