@@ -201,8 +201,15 @@ def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: Gau
     dx = torch.tanh(g[..., 0:3]) * cfg.max_offset_m
     dq = F.normalize(g[..., 3:7] + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=g.dtype), dim=-1)
     sh = g[..., 7:55].reshape(*g.shape[:2], 16, 3)
-    scales = base * torch.exp(torch.clamp(g[..., 55:58], -3.0, 1.5))
-    opac = torch.sigmoid(g[..., 58] + 3.0)
+    # tangential scales stay at least half a texel spacing (base·e^-0.2 ≈ 0.49·√area): neighbouring splats then
+    # tile the surface at any image resolution instead of relying on the 0.3 px² screen-space low-pass, which
+    # fills the gaps at the training resolution only (at 2× it left a body 20 % transparent); the normal
+    # axis may be thin (a surfel)
+    lo = torch.tensor([-0.2, -0.2, -3.0], dtype=g.dtype)
+    scales = base * torch.exp(torch.minimum(torch.maximum(g[..., 55:58], lo), torch.tensor(1.5, dtype=g.dtype)))
+    # opacity ≥ 0.7: skin and cloth are opaque; free opacities drifted to ~0.25 at the training resolution
+    # (many splats per pixel blend), which leaves the body see-through in finer views
+    opac = 0.7 + 0.3 * torch.sigmoid(g[..., 58] + 3.0)
     return {"means": pos + dx, "quats": quat_mul(quat, dq), "scales": scales, "opacities": opac, "sh": sh}
 
 

@@ -195,3 +195,27 @@ def test_media_command_writes_an_orbit_and_a_contact_sheet(tiny_dataset, tmp_pat
     assert len(frames) == 3 and frames[0].shape == (64, 64, 3) and frames[0].mean() > 1  # the avatar, not black
     sheet = cv2.imread(str(tmp_path / "gaussian_predictor_s1_holdout.png"))
     assert sheet.shape == (6 * 64, 2 * 64, 3)  # 3 frames × (ground truth, ours) rows, the dataset's 2 views
+
+
+def test_the_body_stays_opaque_at_four_times_the_resolution(s1):
+    """Splats tile the surface (opacity floor, texel-sized tangential scales): coverage does not rely on the
+    screen-space low-pass, so a view 4× finer than training still sees an opaque body."""
+    import cv2
+
+    from egoavatar.gaussian_predictor import render_gaussians
+    from egoavatar.views import preset_camera
+
+    cfg = GaussianConfig(uv_resolution=128, width=0.125)
+    table = TexelTable.build(s1, 128)
+    pos, n, q = texel_geometry(s1.template.vertices[None], s1.template.faces, table)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        net.base[:, 55:59] = -10.0  # what free training drifted to: tiny splats, low opacity
+        g = {k: v[0] for k, v in assemble(net(normal_map(n, table), torch.zeros(1, 3)), table, pos, q, cfg).items()}
+    root = s1.joint_centers[0].numpy()
+    _, a_lo = render_gaussians(g, preset_camera("front", root, 0, size=96))
+    _, a_hi = render_gaussians(g, preset_camera("front", root, 0, size=384))
+    inside = cv2.resize((a_lo.numpy() > 0.5).astype(np.uint8), (384, 384), interpolation=cv2.INTER_NEAREST) > 0
+    inside = cv2.erode(inside.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # away from the contour
+    assert inside.sum() > 2000
+    assert a_hi.numpy()[inside].mean() > 0.9, a_hi.numpy()[inside].mean()
