@@ -2,10 +2,11 @@
 
 Soft rasterisation (in the spirit of SoftRas): vertices are projected with the exact camera model
 (``cameras.project_pinhole`` / ``cameras.project_fisheye``), each face is a straight-edged 2-D
-triangle, and its coverage of a pixel centre at signed distance s (pixels, positive inside) is
-D = sigmoid(s / σ). Faces combine as A = 1 − Π_j (1 − D_j), computed in log space:
-A = 1 − exp(−Σ_j softplus(s_j / σ)). Only (face, pixel) pairs within ``reach`` pixels of a face's
-bounding box are evaluated, so the cost scales with the projected area, not faces × pixels.
+triangle; a pixel centre inside any face has coverage 1, one outside sigmoid(−d / σ), d (pixels)
+its distance to the nearest face, and 0 beyond ``reach`` — the gradient moves the contour. Only
+(face, pixel) pairs within ``reach`` pixels of a face's bounding box are evaluated, so the cost
+scales with the projected area, not faces × pixels; the numba kernels first mark the covered
+pixels, then measure distances only around faces whose reach holds uncovered ones (the contour).
 Pixel convention (OpenCV): the centre of pixel (col, row) is at (col, row). A face counts only if
 all its vertices are in front of a pinhole camera (z > near) or inside a fisheye's field of view.
 """
@@ -229,15 +230,15 @@ class _NearestFace(torch.autograd.Function):
     @staticmethod
     def forward(ctx, pixels, valid, faces, height, width, s):
         pix = pixels.detach().double().cpu().numpy()
-        fc = faces.cpu().numpy().astype(np.int64)
-        ok = valid.cpu().numpy()[:, fc].all(-1)
+        fc = np.ascontiguousarray(faces.cpu().numpy(), dtype=np.int64)
+        vis = valid.cpu().numpy()
         N, hw = pix.shape[0], height * width
         covered = np.zeros((N, hw), dtype=np.bool_)
         best = np.full((N, hw), NO_FACE, dtype=np.float64)
         best_face = np.full((N, hw), -1, dtype=np.int64)
         best_edge = np.zeros((N, hw), dtype=np.int64)
         best_t = np.zeros((N, hw), dtype=np.float64)
-        _raster_forward(pix, fc, ok, height, width, float(s.reach_px), float(s.min_area_px2), float(s.max_face_px),
+        _raster_forward(pix, fc, vis, height, width, float(s.reach_px), float(s.min_area_px2), float(s.max_face_px),
                         covered, best, best_face, best_edge, best_t)
         ctx.saved = (pix, fc, covered, best_face, best_edge, best_t, width, pixels.dtype, pixels.device)
         nearest = torch.from_numpy(best).to(pixels.dtype).reshape(-1)
@@ -258,56 +259,81 @@ NO_FACE = -1e4  # "signed distance" of pixels with no face within reach (coverag
 
 
 @numba.njit(cache=True)
-def _raster_forward(pix, faces, ok, H, W, reach, min_area, max_span, covered, best, best_face, best_edge, best_t):
-    """Per image and face, visit the pixel centres of its grown bounding box (see soft_silhouette_torch)."""
-    N, F = ok.shape
+def _face_table(pix, faces, valid, n, min_area, max_span, tri, box):
+    """Image n's 2-D triangles -> tri [F, 6] (x0, y0, x1, y1, x2, y2), box [F, 4] (min x, max x, min y,
+    max y); returns which faces count: all vertices visible, not degenerate, not huge."""
+    F = faces.shape[0]
+    usable = np.zeros(F, dtype=np.bool_)
+    for f in range(F):
+        a0x, a0y = pix[n, faces[f, 0], 0], pix[n, faces[f, 0], 1]
+        a1x, a1y = pix[n, faces[f, 1], 0], pix[n, faces[f, 1], 1]
+        a2x, a2y = pix[n, faces[f, 2], 0], pix[n, faces[f, 2], 1]
+        tri[f, 0], tri[f, 1], tri[f, 2], tri[f, 3], tri[f, 4], tri[f, 5] = a0x, a0y, a1x, a1y, a2x, a2y
+        area = 0.5 * abs((a1x - a0x) * (a2y - a0y) - (a1y - a0y) * (a2x - a0x))
+        box[f, 0], box[f, 1] = min(a0x, a1x, a2x), max(a0x, a1x, a2x)
+        box[f, 2], box[f, 3] = min(a0y, a1y, a2y), max(a0y, a1y, a2y)
+        visible = valid[n, faces[f, 0]] and valid[n, faces[f, 1]] and valid[n, faces[f, 2]]
+        usable[f] = visible and area > min_area and max(box[f, 1] - box[f, 0], box[f, 3] - box[f, 2]) <= max_span
+    return usable  # (area > min_area also rejects NaN)
+
+
+@numba.njit(cache=True)
+def _raster_forward(pix, faces, valid, H, W, reach, min_area, max_span, covered, best, best_face, best_edge, best_t):
+    """Per image: pass 1 marks the pixel centres inside any face (covered); pass 2 visits, per face, the
+    uncovered pixel centres of its bounding box grown by ``reach`` for the nearest face (see soft_silhouette_torch)."""
+    N, F = valid.shape[0], faces.shape[0]
+    tri = np.empty((F, 6))
+    box = np.empty((F, 4))
     for n in range(N):
-        for f in range(F):
-            if not ok[n, f]:
+        usable = _face_table(pix, faces, valid, n, min_area, max_span, tri, box)
+        for f in range(F):  # pass 1: only the face's own bounding box can hold centres inside it
+            if not usable[f]:
                 continue
-            a0x, a0y = pix[n, faces[f, 0], 0], pix[n, faces[f, 0], 1]
-            a1x, a1y = pix[n, faces[f, 1], 0], pix[n, faces[f, 1], 1]
-            a2x, a2y = pix[n, faces[f, 2], 0], pix[n, faces[f, 2], 1]
-            area = 0.5 * abs((a1x - a0x) * (a2y - a0y) - (a1y - a0y) * (a2x - a0x))
-            if not (area > min_area):  # also rejects NaN
-                continue
-            mnx, mxx = min(a0x, a1x, a2x), max(a0x, a1x, a2x)
-            mny, mxy = min(a0y, a1y, a2y), max(a0y, a1y, a2y)
-            if max(mxx - mnx, mxy - mny) > max_span:
-                continue
-            x0, x1 = max(int(np.ceil(mnx - reach)), 0), min(int(np.floor(mxx + reach)), W - 1)
-            y0, y1 = max(int(np.ceil(mny - reach)), 0), min(int(np.floor(mxy + reach)), H - 1)
-            xs = (a0x, a1x, a2x)
-            ys = (a0y, a1y, a2y)
+            a0x, a0y, a1x, a1y, a2x, a2y = tri[f, 0], tri[f, 1], tri[f, 2], tri[f, 3], tri[f, 4], tri[f, 5]
+            x0, x1 = max(int(np.ceil(box[f, 0])), 0), min(int(np.floor(box[f, 1])), W - 1)
+            y0, y1 = max(int(np.ceil(box[f, 2])), 0), min(int(np.floor(box[f, 3])), H - 1)
             for y in range(y0, y1 + 1):
                 for x in range(x0, x1 + 1):
                     idx = y * W + x
                     if covered[n, idx]:
                         continue
-                    pos = 0
-                    neg = 0
+                    c0 = (a1x - a0x) * (y - a0y) - (a1y - a0y) * (x - a0x)  # edge × (centre − its start)
+                    c1 = (a2x - a1x) * (y - a1y) - (a2y - a1y) * (x - a1x)
+                    c2 = (a0x - a2x) * (y - a2y) - (a0y - a2y) * (x - a2x)
+                    if (c0 >= 0 and c1 >= 0 and c2 >= 0) or (c0 <= 0 and c1 <= 0 and c2 <= 0):
+                        covered[n, idx] = True
+        free = np.zeros((H + 1, W + 1), dtype=np.int32)  # integral image of the uncovered pixels
+        for y in range(H):
+            for x in range(W):
+                free[y + 1, x + 1] = free[y + 1, x] + free[y, x + 1] - free[y, x] + (not covered[n, y * W + x])
+        for f in range(F):  # pass 2: every pixel visited is outside every face
+            if not usable[f]:
+                continue
+            x0, x1 = max(int(np.ceil(box[f, 0] - reach)), 0), min(int(np.floor(box[f, 1] + reach)), W - 1)
+            y0, y1 = max(int(np.ceil(box[f, 2] - reach)), 0), min(int(np.floor(box[f, 3] + reach)), H - 1)
+            if x1 < x0 or y1 < y0 or free[y1 + 1, x1 + 1] - free[y0, x1 + 1] - free[y1 + 1, x0] + free[y0, x0] == 0:
+                continue  # off the image, or an interior face: everything within its reach is covered
+            xs, ys = (tri[f, 0], tri[f, 2], tri[f, 4]), (tri[f, 1], tri[f, 3], tri[f, 5])
+            exs = (xs[1] - xs[0], xs[2] - xs[1], xs[0] - xs[2])  # edge e runs from vertex e to e + 1
+            eys = (ys[1] - ys[0], ys[2] - ys[1], ys[0] - ys[2])
+            dens = (max(exs[0] * exs[0] + eys[0] * eys[0], 1e-12), max(exs[1] * exs[1] + eys[1] * eys[1], 1e-12),
+                    max(exs[2] * exs[2] + eys[2] * eys[2], 1e-12))
+            for y in range(y0, y1 + 1):
+                for x in range(x0, x1 + 1):
+                    idx = y * W + x
+                    if covered[n, idx]:
+                        continue
                     dmin = 1e30
                     emin = 0
                     tmin = 0.0
                     for e in range(3):
-                        ax, ay = xs[e], ys[e]
-                        bx, by = xs[(e + 1) % 3], ys[(e + 1) % 3]
-                        ex, ey = bx - ax, by - ay
-                        px, py = x - ax, y - ay
-                        cr = ex * py - ey * px
-                        if cr >= 0:
-                            pos += 1
-                        if cr <= 0:
-                            neg += 1
-                        t = (px * ex + py * ey) / max(ex * ex + ey * ey, 1e-12)
-                        t = min(max(t, 0.0), 1.0)
+                        ex, ey = exs[e], eys[e]
+                        px, py = x - xs[e], y - ys[e]
+                        t = min(max((px * ex + py * ey) / dens[e], 0.0), 1.0)
                         dx, dy = px - t * ex, py - t * ey
                         d2 = dx * dx + dy * dy
                         if d2 < dmin:
                             dmin, emin, tmin = d2, e, t
-                    if pos == 3 or neg == 3:
-                        covered[n, idx] = True
-                        continue
                     sd = -np.sqrt(max(dmin, 1e-24))
                     if sd > best[n, idx]:
                         best[n, idx] = sd
