@@ -19,9 +19,10 @@ Presets: ``quality`` is the paper's (1000 iterations, a fresh MLP per frame whos
 ego camera frame, the last layer started near zero: a "small initial deformation"); ``realtime``
 warm-starts from the previous frame's MLP and Adam state, runs three iterations at half resolution,
 and feeds the MLP the rest-pose template instead of v, so that yesterday's weights still describe
-the same body points when the limbs have moved. A causal first-order low-pass filter
-(``LowPassFilter``) smooths over time; by default it filters the refinement M' − M rather than the
-vertices, which would make the avatar lag its skeletal motion (at 1 m/s and a 4 Hz cut-off, by ~1.5 cm).
+the same body points when the limbs have moved. Both run on one thread (``threads``). A causal
+first-order low-pass filter (``LowPassFilter``) smooths over time; by default it filters the
+refinement M' − M rather than the vertices, which would make the avatar lag its skeletal motion
+(at 1 m/s and a 4 Hz cut-off, by ~1.5 cm).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
-from egoavatar.motion_deformer import gather_matrix, mesh_edges, neighbour_table, sparse_apply
+from egoavatar.motion_deformer import gather_matrix, mesh_edges, neighbour_table
 from egoavatar.silhouette import RenderCameras, SoftRasterSettings, render_silhouettes, silhouette_loss
 
 
@@ -64,7 +65,9 @@ class EgoDeformerConfig:
     filter_target: str = "offsets"  # "offsets" (M' − M) or "vertices" (M')
     fps: float = 25.0
     seed: int = 0
-    threads: int = 2
+    # torch intra-op threads while refining: each op is small ([V, 64]), and with 2 threads on a busy
+    # machine every op waits for a descheduled worker (realtime at load 7-8: 0.13-1.4 s a frame, not 30 ms)
+    threads: int = 1
 
 
 PRESETS: dict[str, EgoDeformerConfig] = {
@@ -85,38 +88,88 @@ def preset(name: str, **overrides) -> EgoDeformerConfig:
 
 # ----------------------------------------------------------------------------- pure functions
 def rigid_fit(
-    src: Tensor,  # [P, 3]
-    dst: Tensor,  # [P, 3]
-) -> tuple[Tensor, Tensor]:  # R [3, 3], t [3] minimising Σ ‖R src + t − dst‖² (no reflection)
-    """Least-squares rigid transform (Kabsch, by SVD of the cross-covariance)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    H = (src - mu_s).T @ (dst - mu_d)
+    src: Tensor,  # [..., P, 3]
+    dst: Tensor,  # [..., P, 3]
+    weight: Tensor | None = None,  # [..., P] of each point (0: not in the fit), default all 1
+) -> tuple[Tensor, Tensor]:  # R [..., 3, 3], t [..., 3] minimising Σ w ‖R src + t − dst‖² (no reflection)
+    """Least-squares rigid transform (Kabsch, by SVD of the cross-covariance), batched over leading dims."""
+    w = (torch.ones_like(src[..., 0]) if weight is None else weight.to(src))[..., None]  # [..., P, 1]
+    n = w.sum(-2)  # [..., 1]
+    mu_s, mu_d = (w * src).sum(-2) / n, (w * dst).sum(-2) / n  # [..., 3]
+    H = (w * (src - mu_s[..., None, :])).mT @ (dst - mu_d[..., None, :])  # [..., 3, 3]
     U, _, Vh = torch.linalg.svd(H)
-    d = torch.sign(torch.linalg.det(Vh.T @ U.T))
-    D = torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, torch.ones_like(d), d)]))
-    R = Vh.T @ D @ U.T
-    return R, mu_d - R @ mu_s
+    d = torch.sign(torch.linalg.det(Vh.mT @ U.mT))
+    one = torch.ones_like(d)
+    D = torch.stack([one, one, torch.where(d == 0, one, d)], dim=-1)  # diag(1, 1, ±1)
+    R = Vh.mT @ (D[..., :, None] * U.mT)
+    return R, mu_d - (R @ mu_s[..., None])[..., 0]
+
+
+def part_table(
+    parts: list[Tensor],  # vertex indices C(k) of each of K parts
+) -> tuple[Tensor, Tensor]:  # index [K, P] (padded with 0), member [K, P] bool (False on the padding)
+    """The parts as one padded table (for ``arap_energy_cm``, all parts in one batch)."""
+    P = max(len(idx) for idx in parts)
+    index = torch.zeros(len(parts), P, dtype=torch.long)
+    member = torch.zeros(len(parts), P, dtype=torch.bool)
+    for k, idx in enumerate(parts):
+        index[k, : len(idx)] = idx
+        member[k, : len(idx)] = True
+    return index, member
 
 
 def arap_energy_cm(
     before: Tensor,  # [V, 3] v
     after: Tensor,  # [V, 3] v + F(v)
-    parts: list[Tensor],  # vertex indices C(k) of each rigid part
+    parts: tuple[Tensor, Tensor],  # ``part_table``: index [K, P], member [K, P]
 ) -> Tensor:  # []
     """Σ_k mean_{i∈C(k)} ‖v'_i − (R_k v_i + t_k)‖₁ (cm), (R_k, t_k) each part's rigid fit (held fixed)."""
-    total = after.new_zeros(())
-    for idx in parts:
-        src, dst = before[idx], after[idx]
-        with torch.no_grad():
-            R, t = rigid_fit(src.double(), dst.double())
-        total = total + (dst - (src @ R.T.to(dst) + t.to(dst))).abs().sum(-1).mean() * 100.0
-    return total
+    index, member = parts
+    src, dst = before[index], after[index]  # [K, P, 3]
+    with torch.no_grad():
+        R, t = rigid_fit(src.double(), dst.double(), member)
+    fitted = src @ R.mT.to(dst) + t.to(dst)[:, None, :]
+    residual = (dst - fitted).abs().sum(-1) * member  # [K, P]
+    return (residual.sum(-1) / member.sum(-1)).sum() * 100.0
 
 
-def laplacian_energy_cm2(L: Tensor, displacement: Tensor) -> Tensor:  # sparse [V, V] mean operator, [V, 3] -> []
+class _ConstantSparseMatmul(torch.autograd.Function):
+    """A x for a constant sparse CSR A [n, m], its transpose At [m, n] precomputed for the backward (At g)."""
+
+    @staticmethod
+    def forward(ctx, A: Tensor, At: Tensor, x: Tensor) -> Tensor:  # x [m, C] -> [n, C]
+        ctx.At = At
+        return A @ x
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return None, None, ctx.At @ grad
+
+
+def laplacian_operator(
+    faces: Tensor,  # [F, 3]
+    num_vertices: int,
+) -> tuple[Tensor, Tensor]:  # I − L and its transpose, sparse CSR [V, V]; L the uniform 1-ring mean
+    """The uniform Laplacian of a mesh, F_i − mean_{j∈1-ring} F_j, as a constant operator."""
+    import warnings
+
+    V = num_vertices
+    idx, inv = neighbour_table(mesh_edges(faces.numpy()), V)
+    L = gather_matrix(torch.as_tensor(idx), torch.as_tensor(inv), V)
+    eye = torch.arange(V)
+    A = torch.sparse_coo_tensor(torch.cat([torch.stack([eye, eye]), L.indices()], 1),
+                                torch.cat([torch.ones(V), -L.values()]), (V, V), check_invariants=True).coalesce()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return A.to_sparse_csr(), A.t().coalesce().to_sparse_csr()
+
+
+def laplacian_energy_cm2(
+    lap: tuple[Tensor, Tensor],  # ``laplacian_operator``
+    displacement: Tensor,  # [V, 3]
+) -> Tensor:  # []
     """Mean ‖F_i − mean_{j∈1-ring} F_j‖² in cm²."""
-    lap = displacement - sparse_apply(L, displacement[None])[0]
-    return lap.square().sum(-1).mean() * 1e4
+    return _ConstantSparseMatmul.apply(*lap, displacement).square().sum(-1).mean() * 1e4
 
 
 def lowpass_alpha(cutoff_hz: float, fps: float) -> float:
@@ -149,14 +202,19 @@ class LowPassFilter:
 
 
 class DeformationMLP(nn.Module):
-    """F(v): 3 -> 64 -> 64 -> 64 (Linear + BatchNorm + ReLU) -> 3 (Linear), output × output_scale."""
+    """F(v): 3 -> 64 -> 64 -> 64 (Linear + BatchNorm + ReLU) -> 3 (Linear), output × output_scale.
+
+    The Linear layers before BatchNorm have no bias: training-mode BatchNorm removes any per-channel
+    constant, so a bias there changes nothing but costs a broadcast copy per layer and call."""
 
     def __init__(self, hidden: int = 64, output_scale: float = 0.1, init_std: float = 1e-3):
         super().__init__()
         layers: list[nn.Module] = []
         width = 3
         for _ in range(3):
-            layers += [nn.Linear(width, hidden), nn.BatchNorm1d(hidden), nn.ReLU()]
+            linear = nn.Linear(width, hidden)  # (drawn with its bias, so the initialisation is the same)
+            linear.register_parameter("bias", None)  # BatchNorm subtracts the batch mean: a bias would cancel
+            layers += [linear, nn.BatchNorm1d(hidden), nn.ReLU(inplace=True)]  # in place: BatchNorm keeps no output
             width = hidden
         self.body = nn.Sequential(*layers)
         self.head = nn.Linear(hidden, 3)
@@ -201,11 +259,9 @@ class EgoDeformerSession:
         self.config = cfg = preset(config) if isinstance(config, str) else config
         self.char = char
         self.faces = char.template.faces
-        V = char.num_vertices
-        idx, inv = neighbour_table(mesh_edges(self.faces.numpy()), V)
-        self.L = gather_matrix(torch.as_tensor(idx), torch.as_tensor(inv), V)
+        self.lap = laplacian_operator(self.faces, char.num_vertices)
         parts = char.template.parts
-        self.parts = [torch.nonzero(parts == S.PARTS.index(p)).squeeze(1) for p in S.ARAP_PARTS]
+        self.parts = part_table([torch.nonzero(parts == S.PARTS.index(p)).squeeze(1) for p in S.ARAP_PARTS])
         self.filter = LowPassFilter(lowpass_alpha(cfg.filter_cutoff_hz, cfg.fps))
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.mlp: DeformationMLP | None = None
@@ -216,7 +272,7 @@ class EgoDeformerSession:
         cfg = self.config
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=self.gen)))
         self.mlp = DeformationMLP(cfg.hidden, cfg.output_scale, cfg.init_std)
-        self.opt = torch.optim.Adam(self.mlp.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.opt = torch.optim.Adam(self.mlp.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
     def reset(self) -> None:
         self.mlp, self.opt = None, None
@@ -297,7 +353,7 @@ class EgoDeformerSession:
             disp = mlp(x) @ R_cw.T
             refined = v + disp
             sil = render_silhouettes(refined[None], self.faces, cams, raster)
-            energy = {"sil": silhouette_loss(sil, tgt, wt), "lap": laplacian_energy_cm2(self.L, disp),
+            energy = {"sil": silhouette_loss(sil, tgt, wt), "lap": laplacian_energy_cm2(self.lap, disp),
                       "arap": arap_energy_cm(v, refined, self.parts), "anchor": disp.square().sum(-1).mean() * 1e4}
             total = sum(getattr(cfg, "w_" + k) * e for k, e in energy.items())
             opt.zero_grad(set_to_none=True)

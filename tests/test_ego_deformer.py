@@ -11,10 +11,14 @@ import trimesh
 from egoavatar.cameras import Camera, look_at
 from egoavatar.character import skeleton as S
 from egoavatar.ego_deformer import (
+    DeformationMLP,
     EgoDeformerSession,
     LowPassFilter,
     arap_energy_cm,
+    laplacian_energy_cm2,
+    laplacian_operator,
     lowpass_alpha,
+    part_table,
     preset,
     rigid_fit,
 )
@@ -146,10 +150,58 @@ def test_arap_is_zero_for_rigid_part_motion_and_positive_otherwise(s1):
     for k, idx in enumerate(parts):  # every part its own rotation and translation
         R = roma.rotvec_to_rotmat(torch.tensor([0.2 * k, 0.1, -0.3]))
         moved[idx] = v[idx] @ R.T + torch.tensor([0.05 * k, -0.02, 0.1])
-    assert float(arap_energy_cm(v, moved, parts)) < 1e-3
+    table = part_table(parts)
+    assert float(arap_energy_cm(v, moved, table)) < 1e-3
     bent = moved.clone()
     bent[parts[1]] += 0.01 * torch.randn(len(parts[1]), 3, generator=torch.Generator().manual_seed(0))
-    assert float(arap_energy_cm(v, bent, parts)) > 0.1
+    assert float(arap_energy_cm(v, bent, table)) > 0.1
+
+
+def test_batched_rigid_fit_and_arap_match_one_part_at_a_time(s1):
+    """The padded, batched form equals fitting and summing each part on its own (the supp. equation)."""
+    gen = torch.Generator().manual_seed(2)
+    v = s1.template.vertices.clone()
+    after = (v + 0.01 * torch.randn(v.shape, generator=gen)).requires_grad_(True)
+    parts = [torch.nonzero(s1.template.parts == S.PARTS.index(p)).squeeze(1) for p in S.ARAP_PARTS]
+    index, member = part_table(parts)
+    R, t = rigid_fit(v[index].double(), after.detach()[index].double(), member)
+    oracle = after.new_zeros(())
+    for k, idx in enumerate(parts):
+        Rk, tk = rigid_fit(v[idx].double(), after.detach()[idx].double())
+        torch.testing.assert_close(R[k], Rk)
+        torch.testing.assert_close(t[k], tk)
+        oracle = oracle + (after[idx] - (v[idx] @ Rk.T.float() + tk.float())).abs().sum(-1).mean() * 100.0
+    ours = arap_energy_cm(v, after, (index, member))
+    torch.testing.assert_close(ours, oracle)
+    torch.testing.assert_close(torch.autograd.grad(ours, after)[0], torch.autograd.grad(oracle, after)[0])
+
+
+def test_laplacian_energy_matches_its_definition():
+    m = trimesh.creation.icosphere(subdivisions=2)
+    faces = torch.tensor(m.faces, dtype=torch.long)
+    V = len(m.vertices)
+    F = (0.01 * torch.randn(V, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)).requires_grad_(True)
+    ring = [sorted(set(m.vertex_neighbors[i])) for i in range(V)]
+    lap = torch.stack([F[i] - F[ring[i]].mean(0) for i in range(V)])
+    oracle = lap.square().sum(-1).mean() * 1e4
+    A, At = laplacian_operator(faces, V)
+    ours = laplacian_energy_cm2((A.double(), At.double()), F)
+    torch.testing.assert_close(ours, oracle)
+    torch.testing.assert_close(torch.autograd.grad(ours, F)[0], torch.autograd.grad(oracle, F)[0])
+
+
+def test_mlp_without_biases_before_batchnorm_is_the_same_function():
+    """Training-mode BatchNorm removes a per-channel constant: the Linear biases it drops change nothing."""
+    torch.manual_seed(0)
+    mlp = DeformationMLP(init_std=0.1)
+    torch.manual_seed(0)
+    ref = DeformationMLP(init_std=0.1)
+    for layer in ref.body:
+        if isinstance(layer, torch.nn.Linear):  # the same draws, biases restored (and non-zero)
+            layer.bias = torch.nn.Parameter(torch.randn(layer.out_features))
+    x = torch.randn(500, 3, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(mlp(x), ref(x), atol=1e-6, rtol=1e-5)
+    assert all(layer.bias is None for layer in mlp.body if isinstance(layer, torch.nn.Linear))
 
 
 def test_lowpass_passes_constants_and_smooths_noise():
