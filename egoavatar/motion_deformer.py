@@ -362,24 +362,93 @@ def _small_matmuls_as_reductions(model):
     return model
 
 
+def _reductions_as_matmuls(model):
+    """Rewrite ReduceSum over one axis with static trailing dims as MatMul by a constant 0/1 matrix (same values)."""
+    # ONNX Runtime 1.31's CPU ReduceSum has a fixed cost of ~0.1-0.4 ms a call (0.37 ms for the embedded
+    # deformation's [1, V, 4, 3] -> [1, V, 3]); a MatMul with a 2-D right operand is one GEMM over all rows
+    import onnx
+    from onnx import helper, numpy_helper
+
+    inferred = onnx.shape_inference.infer_shapes(model)
+    shapes = {}
+    for vi in [*inferred.graph.value_info, *inferred.graph.input, *inferred.graph.output]:
+        shapes[vi.name] = [d.dim_value if d.HasField("dim_value") else None for d in vi.type.tensor_type.shape.dim]
+    consts = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    consts.update({n.output[0]: numpy_helper.to_array(n.attribute[0].t) for n in model.graph.node
+                   if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value"})
+    nodes, inits = [], []
+
+    def const(name: str, value: np.ndarray) -> str:
+        inits.append(numpy_helper.from_array(value, name))
+        return name
+
+    for node in model.graph.node:
+        shape = shapes.get(node.input[0]) if node.op_type == "ReduceSum" else None
+        axes = consts.get(node.input[1]) if shape is not None and len(node.input) > 1 else None
+        keep = next((a.i for a in node.attribute if a.name == "keepdims"), 1)
+        if not shape or axes is None or axes.size != 1 \
+                or any(a.name == "noop_with_empty_axes" and a.i for a in node.attribute):
+            nodes.append(node)
+            continue
+        a = int(axes.reshape(-1)[0]) % len(shape)
+        trailing = shape[a + 1:]
+        if shape[a] is None or None in trailing:
+            nodes.append(node)
+            continue
+        K, C, out = shape[a], int(np.prod(trailing, dtype=np.int64)), node.output[0]
+        x = node.input[0]
+        if trailing:  # [..., K, *trailing] -> [..., K·C]
+            flat = out + "_flat"
+            nodes.append(helper.make_node("Reshape", [x, const(out + "_flat_shape", np.array([0] * a + [K * C]))], [flat]))
+            x = flat
+        summed = out + "_sum"
+        ones = np.tile(np.eye(C, dtype=np.float32), (K, 1))  # [K·C, C]: Σ_k x[k·C + c]
+        nodes.append(helper.make_node("MatMul", [x, const(out + "_ones", ones)], [summed]))  # [..., C]
+        final = [0] * a + ([1] if keep else []) + list(trailing)
+        nodes.append(helper.make_node("Reshape", [summed, const(out + "_shape", np.array(final))], [out]))
+    used = {x for n in nodes for x in n.input} | {o.name for o in model.graph.output}  # old axes go
+    kept = [i for i in [*model.graph.initializer, *inits] if i.name in used]
+    del model.graph.node[:]
+    model.graph.node.extend(n for n in nodes if n.op_type != "Constant" or n.output[0] in used)
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(kept)
+    return model
+
+
 class MotionDeformer:
-    """ONNX Runtime inference of an exported MotionDeformer (stateless; see ``session`` for streaming)."""
+    """ONNX Runtime inference of an exported MotionDeformer (stateless; see ``session`` for streaming).
+
+    On load, the graph's ReduceSums become MatMuls (``_reductions_as_matmuls``, an ONNX Runtime CPU
+    cost, so bundles exported earlier get it too), and a second session with the batch fixed at 1
+    serves single windows (streaming): its shape computations fold into constants."""
 
     def __init__(self, path: str | Path, threads: int = 1):
+        import onnx
         import onnxruntime as ort
 
         path = Path(path)
         if not path.is_file():
             raise ArtifactError(f"MotionDeformer model {path} does not exist")
+        try:
+            model = onnx.load(str(path))
+            graph = _reductions_as_matmuls(model).SerializeToString()
+            self._ort = ort.InferenceSession(graph, self._options(threads), providers=["CPUExecutionProvider"])
+            self._ort1 = ort.InferenceSession(graph, self._options(threads, batch=1), providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnx and onnxruntime raise their own exception types
+            raise ArtifactError(f"cannot load MotionDeformer model {path}: {exc}") from None
+        meta = next((e.value for e in model.metadata_props if e.key == META_KEY), None)
+        self.meta = json.loads(meta) if meta else {}
+
+    @staticmethod
+    def _options(threads: int, batch: int | None = None):
+        import onnxruntime as ort
+
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        try:
-            self._ort = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ArtifactError(f"cannot load MotionDeformer model {path}: {exc}") from None
-        meta = self._ort.get_modelmeta().custom_metadata_map.get(META_KEY)
-        self.meta = json.loads(meta) if meta else {}
+        if batch is not None:
+            opts.add_free_dimension_override_by_name("batch", batch)
+        return opts
 
     @classmethod
     def from_bundle(cls, bundle, threads: int = 1) -> MotionDeformer:
@@ -393,7 +462,7 @@ class MotionDeformer:
             w = w[None]
         if w.ndim != 3 or w.shape[1:] != (WINDOW, S.NUM_DOF) or not np.isfinite(w).all():
             raise InvalidInputError(f"theta window must be finite [B, 3, 54], got {w.shape}")
-        out = self._ort.run(list(OUTPUT_NAMES), {"theta_window": w})
+        out = (self._ort1 if len(w) == 1 else self._ort).run(list(OUTPUT_NAMES), {"theta_window": w})
         return dict(zip(OUTPUT_NAMES, out, strict=True))
 
     def clip(self, theta: np.ndarray, batch: int = 64) -> np.ndarray:

@@ -16,6 +16,7 @@ from egoavatar.motion_deformer import (
     MotionDeformerConfig,
     MotionDeformerNet,
     MotionDeformerSession,
+    _reductions_as_matmuls,
     export_onnx,
     motion_features,
     motion_windows,
@@ -107,6 +108,30 @@ def test_onnx_parity(s1, tmp_path):
     np.testing.assert_allclose(streamed, ort.clip(th), atol=1e-5)
     with pytest.raises(InvalidInputError):
         ort(np.zeros((1, 2, 54), np.float32))
+
+
+@pytest.mark.parametrize("axis, keepdims", [(1, 0), (1, 1), (2, 0), (2, 1), (-1, 0), (-1, 1), (-2, 1)])
+def test_reductions_as_matmuls_keep_the_values(axis, keepdims):
+    ort = pytest.importorskip("onnxruntime")
+    import onnx
+    from onnx import TensorProto, helper
+
+    shape: list = ["batch", 5, 4, 3]
+    out_shape = [*shape]
+    out_shape[axis % 4: axis % 4 + 1] = [1] if keepdims else []
+    axes = helper.make_tensor("axes", TensorProto.INT64, [1], [axis])
+    node = helper.make_node("ReduceSum", ["x", "axes"], ["y"], keepdims=keepdims)
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, shape)],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, out_shape)], [axes])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    rewritten = _reductions_as_matmuls(model)
+    onnx.checker.check_model(rewritten)
+    assert "ReduceSum" not in {n.op_type for n in rewritten.graph.node}
+    sess = ort.InferenceSession(rewritten.SerializeToString(), providers=["CPUExecutionProvider"])
+    for batch in (1, 3):
+        x = np.random.default_rng(batch).normal(size=(batch, 5, 4, 3)).astype(np.float32)
+        np.testing.assert_allclose(sess.run(None, {"x": x})[0], x.sum(axis=axis, keepdims=bool(keepdims)),
+                                   atol=1e-6, rtol=0)
 
 
 def test_motion_features_ignore_where_and_which_way_the_subject_stands(s1):
