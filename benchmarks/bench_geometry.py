@@ -1,6 +1,6 @@
 """Geometry stage speeds: MotionDeformer ONNX (1 core), the soft rasteriser, the EgoDeformer presets.
 
-Run: .venv/bin/python benchmarks/bench_geometry.py [--dataset data/s1_test_hmd] [--frames 20]
+Run: .venv/bin/python benchmarks/bench_geometry.py [--dataset data/s1_test_hmd] [--frames 20] [--accuracy-frames 120]
 Uses the S1 bundle's ``motion_deformer`` component when present (else a randomly initialised export)
 and, when a test_hmd dataset is given, its real ego masks and headset poses; prints one JSON object.
 Every time is a median of wall clock (``*_ms``) with the process's CPU time next to it (``*_cpu_ms``,
@@ -19,6 +19,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnxruntime as ort
 import torch
 
 from egoavatar.bundle import AvatarBundle
@@ -76,28 +77,67 @@ def frames_from(dataset: Path | None, char, n: int):
     return theta.numpy(), masks, [None] * n, egos
 
 
+def realtime_accuracy(char, md: MotionDeformer, dataset: Path, n: int) -> dict:
+    """The realtime EgoDeformer over the first n frames with ground-truth θ and masks (``eval geometry
+    --theta gt --mask gt``, shortened): P2SD (cm, head excluded, every 2nd frame) and ego IoU before/after."""
+    from egoavatar.silhouette import iou
+    from egoavatar.training.motion_deformer import SurfaceDistance
+
+    theta, masks, ignores, egos = frames_from(dataset, char, n)
+    meshes = np.load(dataset / "meshes.npz")
+    gt_v, gt_f = meshes["body_vertices"], meshes["body_faces"][: char.meta.get("body_main_faces") or None]
+    p2s, keep = SurfaceDistance(gt_f, gt_v.shape[1]), (char.template.parts != S.PARTS.index("head")).numpy()
+    md_v = md.clip(theta)
+    sess = EgoDeformerSession(char, "realtime")
+    refined = np.stack([sess.step(md_v[t], masks[t], egos[t], ignores[t]).vertices for t in range(len(theta))])
+
+    def ego_iou(verts: np.ndarray) -> float:  # against the ground-truth silhouette, headset pixels left out
+        scores = []
+        for t in range(len(theta)):
+            rc = RenderCameras.from_cameras([egos[t]])
+            sil = render_silhouettes(torch.from_numpy(verts[t]), char.template.faces, rc)[0].numpy() >= 0.5
+            scores.append(iou(sil & ~ignores[t], masks[t]))
+        return float(np.mean(scores))
+
+    def p2sd_cm(verts: np.ndarray) -> float:
+        return float(np.mean([p2s(verts[t][keep], gt_v[t]).mean() for t in range(0, len(theta), 2)]) * 100)
+
+    return {"frames": len(theta), "p2sd_cm": {"motion_deformer": p2sd_cm(md_v), "motion_deformer+ego_deformer":
+            p2sd_cm(refined)}, "silhouette_iou_before": ego_iou(md_v), "silhouette_iou_after": ego_iou(refined)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--avatar", default="s1")
     ap.add_argument("--dataset", type=Path, default=Path("data/s1_test_hmd"))
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--quality-iterations", type=int, default=100, help="timed, then scaled to the preset's 1000")
+    ap.add_argument("--accuracy-frames", type=int, default=0,
+                    help="also P2SD and IoU of the realtime preset over this many frames (ground-truth θ and masks)")
     args = ap.parse_args()
     bundle = AvatarBundle.open(args.avatar)
     char = bundle.character()
     out: dict = {"machine": {"torch_threads_default": torch.get_num_threads(), "cpus": os.cpu_count(),
                              "loadavg_start": [round(x, 2) for x in os.getloadavg()]}}
     try:
-        md = MotionDeformer.from_bundle(bundle, threads=1)
-        out["motion_deformer_model"] = str(bundle.path("motion_deformer"))
+        md_path = bundle.path("motion_deformer")
+        md = MotionDeformer(md_path, threads=1)
+        out["motion_deformer_model"] = str(md_path)
     except BundleError:
-        tmp = Path(tempfile.mkdtemp()) / "md.onnx"
-        export_onnx(MotionDeformerNet(char), tmp)
-        md = MotionDeformer(tmp, threads=1)
+        md_path = export_onnx(MotionDeformerNet(char), Path(tempfile.mkdtemp()) / "md.onnx")
+        md = MotionDeformer(md_path, threads=1)
         out["motion_deformer_model"] = "random initialisation (no bundle component)"
     theta, masks, ignores, egos = frames_from(args.dataset, char, args.frames)
     windows = motion_windows(torch.from_numpy(theta)).numpy()
-    record(out, "motion_deformer_onnx_ms_per_frame_1_thread", median_ms(lambda: md(windows[:1]), 50, 5))
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
+    plain = ort.InferenceSession(str(md_path), opts, providers=["CPUExecutionProvider"])  # no load-time rewrite
+    ours, theirs = [], []
+    for _ in range(10):  # interleaved, so that both see the same load
+        ours.append(median_ms(lambda: md(windows[:1]), 5, 1))
+        theirs.append(median_ms(lambda: plain.run(None, {"theta_window": windows[:1]}), 5, 1))
+    record(out, "motion_deformer_onnx_ms_per_frame_1_thread", tuple(np.median(ours, axis=0)))
+    record(out, "motion_deformer_onnx_plain_session_ms_per_frame_1_thread", tuple(np.median(theirs, axis=0)))
     record(out, "motion_deformer_onnx_ms_per_frame_batch16_1_thread", median_ms(lambda: md(windows[:16]), 5), 16)
     verts = md.clip(theta)
 
@@ -132,6 +172,8 @@ def main() -> None:
         if scale != 1:
             entry.update(timed_iterations=cfg.iterations, ms_per_iteration=per / cfg.iterations)
         out[f"ego_deformer_{name}"] = entry
+    if args.accuracy_frames and (args.dataset / "meshes.npz").is_file():
+        out["ego_deformer_realtime_accuracy"] = realtime_accuracy(char, md, args.dataset, args.accuracy_frames)
     out["machine"]["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")
