@@ -52,6 +52,9 @@ def run(
         raise InvalidInputError("--views needs at least one view")
     if preset not in ("realtime", "quality"):
         raise InvalidInputError("--preset must be realtime or quality")
+    for target in (out, bvh, contact_sheet):  # create output folders up front: fail before the work, not after
+        if target is not None:
+            target.parent.mkdir(parents=True, exist_ok=True)
     total = sum(1 for _ in read_video(video))
     inputs = [f for f, _ in read_video(video)] if side_by_side else None
     fps = next(read_video(video))[1]

@@ -315,6 +315,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
     h, w = frames[0].shape[:2]
     ph, pw = h + h % 2, w + w % 2
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as container:
         stream = container.add_stream("libx264", rate=round(fps))
         stream.width, stream.height, stream.pix_fmt = pw, ph, "yuv420p"
