@@ -34,6 +34,9 @@ from egoavatar.errors import InvalidInputError, NotFoundError
 
 Log = Callable[[str], None]
 ROWS = ("w/o E_Reg", "w/o MotionDeformer", "w/o EgoDeformer", "full", "w/ GT motion")
+# the θ each row runs on: the detector + IK with or without E_Reg, or the ground truth
+ROW_THETA = {"w/o E_Reg": "w/o E_Reg", "w/o MotionDeformer": "full", "w/o EgoDeformer": "full", "full": "full",
+             "w/ GT motion": "w/ GT motion"}
 
 
 def _stream_ik(solver, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
@@ -69,19 +72,19 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     det = np.load(detector_joints(avatar, dataset))
     log(f"detections: {time.perf_counter() - t0:.0f} s")
     solver = load_solver(avatar)
-    no_reg = load_solver(avatar)
-    no_reg.config = replace(no_reg.config, w_reg=0.0)
-    theta = {"full": _stream_ik(solver, det["joints_world"], det["confidence"]),
-             "w/o E_Reg": _stream_ik(no_reg, det["joints_world"], det["confidence"]),
-             "w/ GT motion": motion["theta"].astype(np.float64)}
+    sources = {ROW_THETA[r] for r in rows}  # only the θ the requested rows need
+    theta = {"full": _stream_ik(solver, det["joints_world"], det["confidence"])}
+    if "w/o E_Reg" in sources:
+        no_reg = load_solver(avatar)
+        no_reg.config = replace(no_reg.config, w_reg=0.0)
+        theta["w/o E_Reg"] = _stream_ik(no_reg, det["joints_world"], det["confidence"])
+    if "w/ GT motion" in sources:
+        theta["w/ GT motion"] = motion["theta"].astype(np.float64)
     log(f"IK: {time.perf_counter() - t0:.0f} s")
     mpjpe = {k: float(np.linalg.norm(solver.keypoints(th) - gt_joints, axis=-1).mean() * 100)
              for k, th in theta.items()}
     md = MotionDeformer.from_bundle(bundle, threads=1)
     md_v = {k: md.clip(th.astype(np.float32)) for k, th in theta.items()}
-    with torch.no_grad():
-        th_full = torch.from_numpy(theta["full"].astype(np.float32))
-        lbs = torch.cat([char.pose(th_full[i:i + 64]) for i in range(0, T, 64)]).numpy()
     cams = json.loads((dataset / "cameras.json").read_text())["cameras"]
     ego0 = Camera.from_json(next(c for c in cams if c["name"] == "ego"))
     ego_cams = [ego_camera_at(ego0, motion["head_pose"][t]) for t in range(T)]
@@ -93,10 +96,15 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
         ignores.append(body_target(labels)[1])  # the headset's pixels: known from the device, not detected
     masks = det["silhouette"] > 0
     verts = {"w/o EgoDeformer": md_v["full"]}
-    for row, base in (("full", md_v["full"]), ("w/o E_Reg", md_v["w/o E_Reg"]), ("w/o MotionDeformer", lbs),
-                      ("w/ GT motion", md_v["w/ GT motion"])):
+    for row in ("full", "w/o E_Reg", "w/o MotionDeformer", "w/ GT motion"):
         if row not in rows:
             continue
+        if row == "w/o MotionDeformer":  # LBS of the full method's θ
+            with torch.no_grad():
+                th_full = torch.from_numpy(theta["full"].astype(np.float32))
+                base = torch.cat([char.pose(th_full[i:i + 64]) for i in range(0, T, 64)]).numpy()
+        else:
+            base = md_v[ROW_THETA[row]]
         verts[row] = _ego_refine(char, base, masks, ignores, ego_cams)
         log(f"EgoDeformer {row}: {time.perf_counter() - t0:.0f} s")
     main = char.meta.get("body_main_faces")
@@ -105,10 +113,8 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     frames = np.arange(0, T, every)
     body_v = meshes["body_vertices"]
     p2sd = {row: float(np.mean([p2s(verts[row][t][keep], body_v[t]).mean() for t in frames]) * 100) for row in rows}
-    row_theta = {"w/o E_Reg": "w/o E_Reg", "w/o MotionDeformer": "full", "w/o EgoDeformer": "full", "full": "full",
-                 "w/ GT motion": "w/ GT motion"}
-    return {"frames": T, "p2sd_frames": len(frames), "mpjpe_cm": {r: mpjpe[row_theta[r]] for r in rows},
-            "p2sd_cm": p2sd, "theta": {r: theta[row_theta[r]] for r in rows}, "vertices": verts,
+    return {"frames": T, "p2sd_frames": len(frames), "mpjpe_cm": {r: mpjpe[ROW_THETA[r]] for r in rows},
+            "p2sd_cm": p2sd, "theta": {r: theta[ROW_THETA[r]] for r in rows}, "vertices": verts,
             "detector_mpjpe_world_cm": float(np.linalg.norm(det["joints_world"] - gt_joints, axis=-1).mean() * 100)}
 
 
