@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from egoavatar.cameras import Camera, project_fisheye_np
+from egoavatar.character.skeleton import KEYPOINT_NAMES
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.pose_detector import (
     HEATMAP_STRIDE,
@@ -256,6 +257,35 @@ def test_augmentation_rotation_keeps_projection_consistent():
     crop_cam = _crop_camera(size)
     uv = project_fisheye_np(out["joints"].double().numpy(), crop_cam.K, crop_cam.D)
     np.testing.assert_allclose(uv, out["uv"].numpy(), atol=1e-3)
+
+
+def test_mirror_flips_image_joints_and_sides_consistently():
+    size = 64
+    batch = _synthetic_batch(8, size, seed=8)
+    crop_cam = _crop_camera(size)
+    assert T.mirror_is_exact(crop_cam)
+    perm = T.mirror_permutation()
+    names = list(KEYPOINT_NAMES)
+    assert names[perm[names.index("left_wrist")]] == "right_wrist" and names[perm[names.index("neck")]] == "neck"
+    assert sorted(perm.tolist()) == list(range(NUM_JOINTS)) and (perm[perm] == np.arange(NUM_JOINTS)).all()
+    out = T.augment(batch, torch.Generator().manual_seed(1), 0.0, size, mirror=True)
+    flipped = ~torch.isclose(out["joints"], batch["joints"]).all(-1).all(-1)
+    assert 0 < int(flipped.sum()) < 8  # some frames flipped, some not
+    uv = project_fisheye_np(out["joints"].double().numpy(), crop_cam.K, crop_cam.D)
+    np.testing.assert_allclose(uv, out["uv"].numpy(), atol=1e-3)
+    i = int(torch.nonzero(flipped)[0])
+    # the silhouette and the image follow: the flipped image's joint j sits where the original's partner was drawn
+    np.testing.assert_array_equal(out["silhouette"][i, 0].numpy(), batch["silhouette"][i, 0].flip(-1).numpy())
+    j = names.index("left_wrist")
+    u, v = np.round(out["uv"][i, j].numpy()).astype(int)
+    u0, v0 = np.round(batch["uv"][i, perm[j]].numpy()).astype(int)
+    assert abs(u + u0 - (size - 1)) <= 1 and v == v0
+    np.testing.assert_allclose(out["image"][i, :, v0, size - 1 - u0].numpy(), batch["image"][i, :, v0, u0].numpy(),
+                               atol=0.25)  # colour jitter on top of the flip
+    # an off-centre principal point makes the flip inexact: training then leaves it off
+    K = crop_cam.K.copy()
+    K[0, 2] += 3
+    assert not T.mirror_is_exact(Camera("c", crop_cam.model, size, size, K, np.eye(4), crop_cam.D))
 
 
 def _fake_dataset(root, frames: int, seed: int):

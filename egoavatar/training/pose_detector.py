@@ -163,10 +163,46 @@ def to_batch(fs: FrameSet, idx: np.ndarray) -> dict[str, Tensor]:
             "joints": torch.from_numpy(fs.joints_cam[idx]).float(), "uv": torch.from_numpy(fs.uv[idx]).float()}
 
 
-def augment(batch: dict[str, Tensor], gen: torch.Generator, rotate_deg: float, size: int) -> dict[str, Tensor]:
-    """Colour jitter and noise; an in-plane rotation about the principal point (exact for fx = fy, centred c)."""
+def mirror_permutation() -> np.ndarray:
+    """[25] joint index of each joint's left/right counterpart (itself for the neck)."""
+    from egoavatar.character.skeleton import KEYPOINT_NAMES
+
+    swap = {"left_": "right_", "right_": "left_"}
+    names = list(KEYPOINT_NAMES)
+    out = []
+    for n in names:
+        side = next((k for k in swap if n.startswith(k)), None)
+        out.append(names.index(swap[side] + n[len(side):]) if side else names.index(n))
+    return np.asarray(out)
+
+
+def mirror_is_exact(crop_camera: Camera, tol_px: float = 1e-3) -> bool:
+    """A horizontal image flip is the mirrored world (x -> -x) only when cx is the crop's centre and fx = fy."""
+    K = crop_camera.K
+    return abs(K[0, 2] - (crop_camera.width - 1) / 2) < tol_px and abs(K[0, 0] - K[1, 1]) < tol_px and K[0, 1] == 0
+
+
+def augment(batch: dict[str, Tensor], gen: torch.Generator, rotate_deg: float, size: int,
+            mirror: bool = False) -> dict[str, Tensor]:
+    """Colour jitter and noise; an in-plane rotation about the principal point (exact for fx = fy, centred c);
+    with ``mirror``, half of the frames flipped left-right with the joints' x negated and left/right swapped (a
+    mirrored person doing the mirrored motion: doubles the poses; exact only for ``mirror_is_exact`` cameras)."""
     img = batch["image"]
     B = img.shape[0]
+    if mirror:
+        flip = torch.rand(B, generator=gen) < 0.5
+        if bool(flip.any()):
+            perm = torch.from_numpy(mirror_permutation())
+            batch = dict(batch)
+            batch["image"] = torch.where(flip[:, None, None, None], batch["image"].flip(-1), batch["image"])
+            batch["silhouette"] = torch.where(flip[:, None, None, None], batch["silhouette"].flip(-1),
+                                              batch["silhouette"])
+            j, uv = batch["joints"][:, perm], batch["uv"][:, perm]
+            j = torch.cat([-j[..., :1], j[..., 1:]], dim=-1)
+            uv = torch.cat([(size - 1) - uv[..., :1], uv[..., 1:]], dim=-1)
+            batch["joints"] = torch.where(flip[:, None, None], j, batch["joints"])
+            batch["uv"] = torch.where(flip[:, None, None], uv, batch["uv"])
+            img = batch["image"]
 
     def u(lo: float, hi: float, *shape: int) -> Tensor:
         return lo + (hi - lo) * torch.rand(B, *shape, generator=gen)
@@ -276,6 +312,7 @@ class TrainConfig:
     val_max_frames: int = 256
     augment: bool = True
     rotate_deg: float = 10.0
+    mirror: bool = True  # left-right flips (only used when the crop camera makes them exact)
     max_minutes: float | None = None  # training-time budget over all resumes
     seed: int = 0
     threads: int = 2
@@ -417,6 +454,9 @@ def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | N
                     "config": asdict(cfg)}, path)
 
     budget_s = cfg.max_minutes * 60 if cfg.max_minutes else math.inf
+    mirror = cfg.mirror and mirror_is_exact(crop_cam)
+    if cfg.mirror and not mirror:
+        log("left-right flips are off: the crop camera is not symmetric (cx off-centre or fx ≠ fy)")
     stopped = False
     while state["epoch"] < cfg.epochs and not stopped:
         epoch = state["epoch"]
@@ -431,7 +471,7 @@ def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | N
             batch = to_batch(train_fs, idx)
             if cfg.augment:
                 gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + state["step"])
-                batch = augment(batch, gen, cfg.rotate_deg, cfg.size)
+                batch = augment(batch, gen, cfg.rotate_deg, cfg.size, mirror)
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, state["step"], total, state["seconds"] / budget_s)
             parts = train_step(net, opt, batch, cfg.weights)
