@@ -118,12 +118,28 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
             "detector_mpjpe_world_cm": float(np.linalg.norm(det["joints_world"] - gt_joints, axis=-1).mean() * 100)}
 
 
+def _require_dataset(dataset: Path, subject: str, extra: str = "") -> Path:
+    dataset = Path(dataset)
+    if not (dataset / "dataset.json").is_file():
+        raise InvalidInputError(f"{dataset} is not a finished studio dataset (make it with: egoavatar studio capture "
+                                f"--subject {subject} --sequence test_hmd{extra} --views holdout --size 256 "
+                                f"--out {dataset})")
+    return dataset
+
+
+def holdout_selection(data, frames: int) -> tuple[list[Camera], np.ndarray]:
+    """The hold-out cameras of a ViewDataset (all of them when it has none) and ``frames`` evenly spread frames."""
+    cams = [c for c in data.cameras if c.name.startswith("holdout")] or data.cameras
+    return cams, np.linspace(0, len(data) - 1, min(frames, len(data))).round().astype(int)
+
+
 def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.ndarray]], frames: int = 12,
-               component: str = "gaussian_predictor") -> dict[str, dict[str, float]]:
-    """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3])."""
+               component: str = "gaussian_predictor", timing: bool = False) -> dict[str, dict[str, float]]:
+    """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]); with ``timing``, also
+    the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``)."""
     from egoavatar.bundle import AvatarBundle
-    from egoavatar.cli.gaussians import masked_psnr_ssim
     from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
+    from egoavatar.metrics import masked_psnr_ssim
     from egoavatar.training.gaussian_predictor import ViewDataset
 
     bundle = AvatarBundle.open(avatar)
@@ -131,21 +147,51 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
         raise NotFoundError(f"avatar {bundle.subject} has no {component}")
     gp = GaussianPredictor(bundle.character(), bundle.path(component))
     data = ViewDataset(dataset)
-    cams = [c for c in data.cameras if c.name.startswith("holdout")] or data.cameras
-    idx = np.linspace(0, len(data) - 1, min(frames, len(data))).round().astype(int)
+    cams, idx = holdout_selection(data, frames)
     targets = {(int(f), c.name): data.image(c, int(f)) for f in idx for c in cams}
     out = {}
     for row, (theta, verts) in rows.items():
-        ps, ss = [], []
+        ps, ss, tp, tr = [], [], [], []
         for f in idx:
+            t = time.perf_counter()
             g = gp.predict(verts[f], root_position(theta[f], gp.char))
+            tp.append(time.perf_counter() - t)
             for cam in cams:
+                t = time.perf_counter()
                 rgb, _ = render_gaussians(g, cam)
+                tr.append(time.perf_counter() - t)
                 target, body, head = targets[(int(f), cam.name)]
                 p, s = masked_psnr_ssim(rgb.numpy(), target.numpy(), body.numpy(), head.numpy())
                 ps.append(p)
                 ss.append(s)
         out[row] = {"psnr": float(np.nanmean(ps)), "ssim": float(np.nanmean(ss))}
+        if timing:
+            out[row] |= {"ms_predict": 1e3 * float(np.mean(tp)), "ms_render": 1e3 * float(np.mean(tr))}
+    return out
+
+
+def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int = 8, log: Log = lambda m: None) -> dict:
+    """``egoavatar eval appearance``: PSNR / SSIM (hold-out views, head excluded) of the full pipeline (detector,
+    IK, MotionDeformer, realtime EgoDeformer, GaussianPredictor: ``psnr``, ``ssim``), of ground-truth θ through
+    the same avatar (``*_gt_motion``) and of the studio's ground-truth surface (``*_gt_geometry``: the
+    appearance model alone), with the per-frame ms of prediction and rendering."""
+    from egoavatar.bundle import AvatarBundle
+    from egoavatar.training.gaussian_predictor import ViewDataset
+
+    dataset = _require_dataset(dataset, AvatarBundle.open(avatar).subject)
+    geo = geometry_and_motion(avatar, dataset, every, log, rows=("full", "w/ GT motion"))
+    data = ViewDataset(dataset)
+    rows = {"pipeline": (geo["theta"]["full"], geo["vertices"]["full"]),
+            "gt_motion": (geo["theta"]["w/ GT motion"], geo["vertices"]["w/ GT motion"]),
+            "gt_geometry": (data.theta, data.vertices)}
+    app = appearance(avatar, dataset, rows, frames, timing=True)
+    cams, idx = holdout_selection(data, frames)
+    out = {"avatar": str(avatar), "dataset": str(dataset), "frames": len(idx), "views": [c.name for c in cams]}
+    for row, suffix in (("pipeline", ""), ("gt_motion", "_gt_motion"), ("gt_geometry", "_gt_geometry")):
+        out[f"psnr{suffix}"], out[f"ssim{suffix}"] = app[row]["psnr"], app[row]["ssim"]
+    out["ms_predict"] = float(np.mean([a["ms_predict"] for a in app.values()]))
+    out["ms_render"] = float(np.mean([a["ms_render"] for a in app.values()]))
+    out["mpjpe_cm"], out["p2sd_cm"] = geo["mpjpe_cm"]["full"], geo["p2sd_cm"]
     return out
 
 
@@ -155,10 +201,7 @@ def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames:
     from egoavatar.bundle import AvatarBundle
     from egoavatar.training.pose_detector import eval_pose
 
-    dataset = Path(dataset)
-    if not (dataset / "dataset.json").is_file():
-        raise InvalidInputError(f"{dataset} is not a finished studio dataset (make it with: egoavatar studio capture "
-                                f"--subject {subject} --sequence test_hmd --views holdout --size 256 --out {dataset})")
+    dataset = _require_dataset(dataset, subject)
     bundle = AvatarBundle.open(subject)
     comps = bundle.manifest["components"]
     out: dict = {"subject": bundle.subject, "dataset": str(dataset), "machine": "CPU", "every": every,
@@ -197,11 +240,7 @@ def robustness(subject: str, dataset: Path, contact_sheet: Path | None = None, e
                appearance_frames: int = 12, log: Log = lambda m: None) -> dict:
     """The full method on an outdoor test capture (paper §6.5): the same metrics, and a contact sheet
     (ego input | a hold-out view | our render of it) for a qualitative look."""
-    dataset = Path(dataset)
-    if not (dataset / "dataset.json").is_file():
-        raise InvalidInputError(f"{dataset} is not a finished studio dataset (make it with: egoavatar studio capture "
-                                f"--subject {subject} --sequence test_hmd --outdoor --views holdout --size 256 "
-                                f"--out {dataset})")
+    dataset = _require_dataset(dataset, subject, " --outdoor")
     geo = geometry_and_motion(subject, dataset, every, log, rows=("full",))
     app = appearance(subject, dataset, {"full": (geo["theta"]["full"], geo["vertices"]["full"])}, appearance_frames)
     out = {"dataset": str(dataset), "mpjpe_cm": geo["mpjpe_cm"]["full"], "p2sd_cm": geo["p2sd_cm"]["full"],

@@ -94,3 +94,22 @@ def nearest_pa_mpjpe(
             best = torch.minimum(best, err.min(dim=1).values)
         out[t0:t0 + y.shape[0]] = best
     return _like(out.to(_as_points(test_kp, "test_kp").dtype), test_kp)
+
+
+def masked_psnr_ssim(pred: np.ndarray, gt: np.ndarray, body: np.ndarray, head: np.ndarray) -> tuple[float, float]:
+    """PSNR / SSIM on the body's bounding box (dilated 8 px), head region zeroed in both (paper protocol)."""
+    from kornia.metrics import ssim
+
+    ys, xs = np.nonzero(body)
+    if len(ys) == 0:
+        return float("nan"), float("nan")
+    y0, y1 = max(ys.min() - 8, 0), min(ys.max() + 9, body.shape[0])
+    x0, x1 = max(xs.min() - 8, 0), min(xs.max() + 9, body.shape[1])
+    keep = (~head)[..., None]
+    p, g = (pred * keep)[y0:y1, x0:x1], (gt * keep)[y0:y1, x0:x1]
+    mse = float(((p - g) ** 2).mean())
+    psnr = 10 * np.log10(1.0 / max(mse, 1e-10))
+    if min(p.shape[:2]) < 11:
+        return psnr, float("nan")
+    s = ssim(torch.from_numpy(p).permute(2, 0, 1)[None].float(), torch.from_numpy(g).permute(2, 0, 1)[None].float(), 11)
+    return psnr, float(s.mean())

@@ -35,3 +35,32 @@ def test_markdown_has_every_table_and_row():
 def test_paper_tables_refuse_an_unfinished_dataset(tmp_path):
     with pytest.raises(InvalidInputError, match="not a finished studio dataset"):
         paper_tables("s1", tmp_path)
+
+
+def test_eval_appearance_refuses_an_unfinished_dataset(tmp_path):
+    from egoavatar.evaluation import appearance_report
+
+    with pytest.raises(InvalidInputError, match="not a finished studio dataset"):
+        appearance_report("s1", tmp_path)
+
+
+def test_masked_psnr_ssim_excludes_the_head_and_crops_to_the_body():
+    import numpy as np
+
+    from egoavatar.metrics import masked_psnr_ssim
+
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0, 1, (64, 64, 3)).astype(np.float32)
+    body = np.zeros((64, 64), bool)
+    body[20:44, 20:44] = True
+    head = np.zeros((64, 64), bool)
+    head[20:26, 20:44] = True
+    pred = gt.copy()
+    pred[head] = 0.0  # wrong only on the head: ignored
+    pred[:4, :4] = 1.0  # wrong far from the body (outside the dilated box): ignored
+    psnr, ssim = masked_psnr_ssim(pred, gt, body, head)
+    assert psnr == pytest.approx(100.0) and ssim == pytest.approx(1.0, abs=1e-4)
+    pred[30:34, 30:34] += 0.1  # wrong on the body: counted
+    psnr2, ssim2 = masked_psnr_ssim(pred, gt, body, head)
+    assert 30 < psnr2 < 60 and ssim2 < 1.0
+    assert all(np.isnan(masked_psnr_ssim(pred, gt, np.zeros_like(body), head)))

@@ -64,11 +64,14 @@ def geometry(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_
 @app.command()
 @handle_errors
 def appearance(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
-               frames: Annotated[int, typer.Option(help="Frames evaluated (evenly spread).")] = 40) -> None:
-    """GaussianPredictor: PSNR/SSIM on the hold-out views (head excluded)."""
-    from egoavatar.cli.gaussians import eval_appearance
+               frames: Annotated[int, typer.Option(help="Frames evaluated (evenly spread).")] = 40,
+               every: Annotated[int, typer.Option(help="P2SD (reported beside) on every N-th frame")] = 8) -> None:
+    """PSNR/SSIM on the hold-out views (head excluded): the full pipeline (psnr, ssim), ground-truth θ through
+    the avatar (*_gt_motion) and the studio's ground-truth surface (*_gt_geometry), with ms per frame."""
+    from egoavatar.evaluation import appearance_report
 
-    _emit(eval_appearance(avatar, dataset, frames), json_out)
+    _emit(appearance_report(avatar, dataset, frames, every, log=lambda m: console.print(m, highlight=False)),
+          json_out)
 
 
 @app.command()

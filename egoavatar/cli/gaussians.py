@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -77,60 +76,6 @@ def export(
     console.print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, ONNX parity {err:.1e})")
 
 
-def masked_psnr_ssim(pred: np.ndarray, gt: np.ndarray, body: np.ndarray, head: np.ndarray) -> tuple[float, float]:
-    """PSNR / SSIM on the body's bounding box (dilated 8 px), head region zeroed in both (paper protocol)."""
-    from kornia.metrics import ssim
-
-    ys, xs = np.nonzero(body)
-    if len(ys) == 0:
-        return float("nan"), float("nan")
-    y0, y1 = max(ys.min() - 8, 0), min(ys.max() + 9, body.shape[0])
-    x0, x1 = max(xs.min() - 8, 0), min(xs.max() + 9, body.shape[1])
-    keep = (~head)[..., None]
-    p, g = (pred * keep)[y0:y1, x0:x1], (gt * keep)[y0:y1, x0:x1]
-    mse = float(((p - g) ** 2).mean())
-    psnr = 10 * np.log10(1.0 / max(mse, 1e-10))
-    if min(p.shape[:2]) < 11:
-        return psnr, float("nan")
-    s = ssim(torch.from_numpy(p).permute(2, 0, 1)[None].float(), torch.from_numpy(g).permute(2, 0, 1)[None].float(), 11)
-    return psnr, float(s.mean())
-
-
-def eval_appearance(avatar: str, dataset: Path, frames: int = 40, vertices: np.ndarray | None = None) -> dict:
-    """Hold-out views of a test dataset: ground-truth geometry through the avatar (and given meshes)."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians
-    from egoavatar.training.gaussian_predictor import ViewDataset
-
-    bundle = AvatarBundle.open(avatar)
-    gp = GaussianPredictor.from_bundle(bundle)
-    data = ViewDataset(dataset)
-    cams = [c for c in data.cameras if c.name.startswith("holdout")] or data.cameras
-    idx = np.linspace(0, len(data) - 1, min(frames, len(data))).round().astype(int)
-    root_rest = gp.char.joint_centers[0].numpy()
-    out = {"frames": len(idx), "views": [c.name for c in cams]}
-    for key, verts in (("gt_motion", data.vertices), ("pipeline", vertices)):
-        if verts is None:
-            continue
-        ps, ss, tp, tr = [], [], [], []
-        for f in idx:
-            t = time.perf_counter()
-            g = gp.predict(verts[f], data.theta[f, :3] + root_rest)
-            tp.append(time.perf_counter() - t)
-            for cam in cams:
-                t = time.perf_counter()
-                rgb, _ = render_gaussians(g, cam)
-                tr.append(time.perf_counter() - t)
-                target, body, head = data.image(cam, int(f))
-                p, s = masked_psnr_ssim(rgb.numpy(), target.numpy(), body.numpy(), head.numpy())
-                ps.append(p)
-                ss.append(s)
-        suffix = "" if key == "pipeline" else "_gt_motion"
-        out[f"psnr{suffix}"], out[f"ssim{suffix}"] = float(np.nanmean(ps)), float(np.nanmean(ss))
-        out["ms_predict"], out["ms_render"] = 1e3 * float(np.mean(tp)), 1e3 * float(np.mean(tr))
-    return out
-
-
 def save_contact_sheet(path: Path, images: list[np.ndarray], cols: int = 6) -> None:
     h, w = images[0].shape[:2]
     rows = (len(images) + cols - 1) // cols
@@ -138,22 +83,6 @@ def save_contact_sheet(path: Path, images: list[np.ndarray], cols: int = 6) -> N
     for i, im in enumerate(images):
         sheet[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = im
     cv2.imwrite(str(path), sheet[:, :, ::-1])
-
-
-@app.command("eval")
-@handle_errors
-def eval_cmd(
-    dataset: Annotated[Path, typer.Option(help="Studio test_hmd dataset with hold-out views.")],
-    avatar: Annotated[str, typer.Option()] = "s1",
-    frames: Annotated[int, typer.Option(help="Frames evaluated (evenly spread).")] = 40,
-    json_out: Annotated[Path | None, typer.Option("--json")] = None,
-) -> None:
-    """PSNR/SSIM on the hold-out views, head excluded, with ground-truth geometry."""
-    res = eval_appearance(avatar, dataset, frames)
-    text = json.dumps(res, indent=1)
-    if json_out:
-        json_out.write_text(text + "\n")
-    console.print(text)
 
 
 @app.command()
