@@ -201,7 +201,7 @@ def test_a_frame_whose_output_cannot_be_committed_fails_alone(url):
         res = ResultReader(bus, "b").collect(5, 30)
         assert [r.WhichOneof("result") for r in res] == ["frame", "frame", "error", "frame", "frame"]
         assert (res[2].error.stage, res[2].error.code) == ("ik", "internal")
-        assert "cannot commit" in res[2].error.message and "pickle" in res[2].error.message
+        assert "cannot commit" in res[2].error.message and "cannot be stored in a session state" in res[2].error.message
     finally:
         topo.close()
 

@@ -2,15 +2,15 @@
 
 The same objects run in-process (``egoavatar run``) and inside the services (``worker.py``). A
 stage is stateless, or stateful per session: then ``process`` takes and returns the session's
-state, an opaque picklable object the transport keeps in Redis so that any replica can continue a
-session after a crash.
+state, plain data (``state_codec``: arrays, tensors, containers, registered dataclasses; never
+pickle) that the transport keeps in Redis so that any replica can continue a session after a crash.
 """
 
 from __future__ import annotations
 
-import pickle
 from typing import Any, ClassVar
 
+from egoavatar.pipeline import state_codec
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 
@@ -32,10 +32,10 @@ class Stage:
 
     # state (de)serialisation; stages with big states may override
     def dump_state(self, state: Any) -> bytes:
-        return pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+        return state_codec.encode(state)
 
     def load_state(self, blob: bytes | None) -> Any | None:
-        return None if not blob else pickle.loads(blob)
+        return None if not blob else state_codec.decode(blob)
 
 
 class PassThrough(Stage):

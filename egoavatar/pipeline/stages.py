@@ -19,6 +19,7 @@ from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
 from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.messages import matrix, next_header, pack_floats
 from egoavatar.pipeline.stage import Stage
 from egoavatar.studio.rig import EGO_NATIVE, ego_camera
@@ -142,6 +143,7 @@ class PoseStage(Stage):
 
 
 # ----------------------------------------------------------------------------- IK
+@state_codec.register
 @dataclass
 class IKState:
     theta: np.ndarray | None = None
@@ -176,6 +178,7 @@ class IKStage(Stage):
 
 
 # ----------------------------------------------------------------------------- geometry
+@state_codec.register
 @dataclass
 class GeometryState:
     history: list = field(default_factory=list)  # θ of the previous frames (MotionDeformer window)

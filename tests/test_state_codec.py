@@ -1,0 +1,67 @@
+"""Session states in Redis are plain data: round trips of the real stage states, and refusal of anything else."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from egoavatar.pipeline import state_codec
+from egoavatar.pipeline.stages import GeometryState, IKState
+
+
+def test_ik_state_round_trips():
+    st = IKState(np.linspace(0, 1, 54), np.full(54, 0.5), np.arange(75.0).reshape(25, 3), 2)
+    back = state_codec.decode(state_codec.encode(st))
+    assert isinstance(back, IKState) and back.jump_count == 2 and back.theta.dtype == np.float64
+    for f in ("theta", "velocity", "keypoints"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(st, f))
+    assert state_codec.decode(state_codec.encode(IKState())).theta is None
+
+
+def test_a_real_ego_deformer_state_round_trips():
+    mlp = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(), torch.nn.Linear(8, 3))
+    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3, weight_decay=1e-4)
+    mlp(torch.randn(16, 3)).square().sum().backward()
+    opt.step()
+    refine = {"mlp": mlp.state_dict(), "opt": opt.state_dict(), "filter": np.ones((5, 3), np.float32), "frames": 7}
+    st = GeometryState([np.zeros(54, np.float32)] * 3, refine)
+    back = state_codec.decode(state_codec.encode(st))
+    assert len(back.history) == 3 and back.refine["frames"] == 7
+    mlp2 = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(), torch.nn.Linear(8, 3))
+    mlp2.load_state_dict(back.refine["mlp"])
+    opt2 = torch.optim.Adam(mlp2.parameters(), lr=1e-3, weight_decay=1e-4)
+    opt2.load_state_dict(back.refine["opt"])  # int keys, tuples (betas) and tensor steps survive
+    assert opt2.state_dict()["param_groups"][0]["betas"] == (0.9, 0.999)
+    for k, v in mlp.state_dict().items():
+        torch.testing.assert_close(mlp2.state_dict()[k], v, rtol=0, atol=0)
+    assert back.refine["filter"].dtype == np.float32
+
+
+def test_non_finite_floats_and_nested_containers():
+    st = {"a": [1, 2.5, float("nan"), float("-inf")], 3: (None, True, "x")}
+    back = state_codec.decode(state_codec.encode(st))
+    assert back[3] == (None, True, "x") and back["a"][:2] == [1, 2.5]
+    assert np.isnan(back["a"][2]) and back["a"][3] == float("-inf")
+
+
+class Unregistered:
+    pass
+
+
+def test_refuses_what_it_cannot_store_or_read():
+    with pytest.raises(TypeError, match="Unregistered"):
+        state_codec.encode({"x": Unregistered()})
+    with pytest.raises(TypeError, match="object arrays"):
+        state_codec.encode(np.array([object()]))
+    # a pickle (an earlier version's state, or a hostile one) is never unpickled
+    with pytest.raises(state_codec.StateFormatError, match="not an egoavatar session state"):
+        state_codec.decode(pickle.dumps(IKState()))
+    blob = state_codec.encode(IKState(np.zeros(54)))
+    with pytest.raises(state_codec.StateFormatError):
+        state_codec.decode(blob[:-20])  # truncated
+    bad = blob.replace(b'"IKState"', b'"OsState"')
+    with pytest.raises(state_codec.StateFormatError, match="unknown type"):
+        state_codec.decode(bad)
