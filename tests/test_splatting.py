@@ -460,3 +460,29 @@ def test_gsplat_backend_wiring(monkeypatch):
     colors, alphas, meta = rasterization(*args, **kwargs)
     assert meta["backend"] == "gsplat" and colors.shape == (2, 29, 37, 3) and alphas.shape == (2, 29, 37, 1)
     assert calls == {"isect": (16, 3, 2, False), "raster": ((2, 60, 3), (2, 60, 3), (2, 60), (2, 2, 3))}
+
+
+def test_tile_binning_lists_every_overlap_depth_sorted_ties_by_index():
+    from egoavatar.splatting.rasterize import TILE_SIZE, bin_tiles, tile_grid
+
+    rng = np.random.default_rng(3)
+    C, N, W, H = 2, 300, 70, 50
+    means2d = rng.uniform(-10, 80, (C, N, 2))
+    radii = rng.integers(0, 12, (C, N, 2)).astype(np.int32)
+    depths = rng.choice([1.0, 2.0, 3.0], (C, N))  # many ties
+    offsets, ids = bin_tiles(means2d, radii, depths, W, H)
+    tx, ty = tile_grid(W, H)
+    for c in range(C):
+        for t in range(tx * ty):
+            x, y = t % tx, t // tx
+            got = ids[offsets[c * tx * ty + t]:offsets[c * tx * ty + t + 1]]
+            assert ((got // N) == c).all()
+            g = got % N
+            want = [k for k in range(N) if radii[c, k].min() > 0
+                    and np.floor((means2d[c, k, 0] - radii[c, k, 0]) / TILE_SIZE) <= x
+                    < np.ceil((means2d[c, k, 0] + radii[c, k, 0]) / TILE_SIZE)
+                    and np.floor((means2d[c, k, 1] - radii[c, k, 1]) / TILE_SIZE) <= y
+                    < np.ceil((means2d[c, k, 1] + radii[c, k, 1]) / TILE_SIZE)]
+            assert sorted(g.tolist()) == want
+            key = [(depths[c, k], k) for k in g]
+            assert key == sorted(key)

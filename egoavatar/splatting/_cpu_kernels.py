@@ -112,7 +112,9 @@ def tile_rects(means2d, radii, tile_size, tiles_x, tiles_y):  # [C, N, 2], [C, N
 
 
 @njit(cache=True)
-def _count_and_fill(rect, tiles_x, tiles_y):  # [C, N, 4] -> offsets [C*T + 1], ids [M] (index order per tile)
+def bin_gaussians(rect, depths, tiles_x, tiles_y):  # [C, N, 4], [C, N] -> offsets [C*T + 1], ids [M]
+    """Per-tile lists of Gaussians (ids c·N + g), each sorted by depth, ties by index: one stable depth sort
+    per camera, then every tile is filled in that order (no per-tile sorts)."""
     C, N = rect.shape[0], rect.shape[1]
     n_tiles = tiles_x * tiles_y
     offsets = np.zeros(C * n_tiles + 1, np.int64)
@@ -126,28 +128,14 @@ def _count_and_fill(rect, tiles_x, tiles_y):  # [C, N, 4] -> offsets [C*T + 1], 
     fill = offsets[:-1].copy()
     ids = np.empty(offsets[-1], np.int64)
     for c in range(C):
-        for g in range(N):
+        order = np.argsort(depths[c], kind="mergesort")
+        for k in range(N):
+            g = order[k]
             for ty in range(rect[c, g, 2], rect[c, g, 3]):
                 for tx in range(rect[c, g, 0], rect[c, g, 1]):
                     t = c * n_tiles + ty * tiles_x + tx
                     ids[fill[t]] = c * N + g
                     fill[t] += 1
-    return offsets, ids
-
-
-@njit(cache=True, parallel=True)
-def bin_gaussians(rect, depths, tiles_x, tiles_y):  # [C, N, 4], [C, N] -> offsets [C*T + 1], ids [M]
-    """Per-tile lists of Gaussians (ids c·N + g), each sorted by depth, ties by index (a stable sort per tile)."""
-    offsets, ids = _count_and_fill(rect, tiles_x, tiles_y)
-    N = depths.shape[1]
-    for t in prange(offsets.shape[0] - 1):
-        seg = ids[offsets[t]:offsets[t + 1]]
-        if seg.shape[0] > 1:
-            c = seg[0] // N
-            keys = np.empty(seg.shape[0], depths.dtype)
-            for k in range(seg.shape[0]):
-                keys[k] = depths[c, seg[k] - c * N]
-            seg[:] = seg[np.argsort(keys, kind="mergesort")]
     return offsets, ids
 
 
