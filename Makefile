@@ -129,7 +129,7 @@ paper: setup
 pose-data: setup
 	$(BIN)/egoavatar studio capture --subject s1 --sequence train_hmd --views 0 --out data/s1_train_hmd
 	$(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views 0 --out data/s1_test_hmd_ego
-	$(BIN)/egoavatar studio generic --out data/generic --people 32 --frames 120 --seed 0
+	$(BIN)/egoavatar studio generic --out data/generic --people 40 --frames 240 --seed 0
 
 pose-detector: pose-data
 	$(BIN)/egoavatar pose pretrain --data data/generic

@@ -24,6 +24,18 @@ SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.37317633
          1.445305721320277, -0.5900435899266435)
 
 
+def left_multiply(A: Tensor, X: Tensor) -> Tensor:  # [C, m, k], [C, N, k, n] -> [C, N, m, n]
+    """A[c] @ X[c, i] for all i as one GEMM per camera (a batched matmul over N tiny matrices is ~7× slower)."""
+    C, N, k, n = X.shape
+    return (X.transpose(-1, -2).reshape(C, N * n, k) @ A.transpose(-1, -2)).reshape(C, N, n, -1).transpose(-1, -2)
+
+
+def right_multiply(X: Tensor, A: Tensor) -> Tensor:  # [C, N, m, k], [C, k, n] -> [C, N, m, n]
+    """X[c, i] @ A[c] for all i as one GEMM per camera."""
+    C, N, m, k = X.shape
+    return (X.reshape(C, N * m, k) @ A).reshape(C, N, m, -1)
+
+
 def quat_to_rotmat(quats: Tensor) -> Tensor:  # [..., 4] (w, x, y, z) -> [..., 3, 3]
     """Rotation matrices of (not necessarily unit) quaternions (w, x, y, z)."""
     w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
@@ -71,7 +83,7 @@ def _pinhole_jacobian(means_c: Tensor, Ks: Tensor, width: int, height: int) -> T
     rz = 1.0 / z
     zero = torch.zeros_like(z)
     dp = torch.stack([rz, zero, -ux * rz, zero, rz, -uy * rz], dim=-1).reshape(*z.shape, 2, 3)
-    return Ks[:, None, :2, :2] @ dp
+    return left_multiply(Ks[:, :2, :2], dp)
 
 
 def _fisheye_jacobian(means_c: Tensor, Ks: Tensor, coeffs: Tensor) -> Tensor:  # [C, N, 3], [C, 3, 3], [C, 4]
@@ -104,7 +116,7 @@ def _fisheye_jacobian(means_c: Tensor, Ks: Tensor, coeffs: Tensor) -> Tensor:  #
     dtheta_d = P + 2 * t2 * dP
     dz = -dtheta_d / rho2
     dp = torch.stack([s + q * x * x, q * x * y, dz * x, q * x * y, s + q * y * y, dz * y], dim=-1)
-    return Ks[:, None, :2, :2] @ dp.reshape(*z.shape, 2, 3)
+    return left_multiply(Ks[:, :2, :2], dp.reshape(*z.shape, 2, 3))
 
 
 def project_points(means_c: Tensor, Ks: Tensor, camera_model: str, coeffs: Tensor | None) -> Tensor:
@@ -147,7 +159,7 @@ def project_gaussians(
             radial_coeffs = torch.zeros(Ks.shape[0], 4, dtype=means.dtype, device=means.device)
         J = _fisheye_jacobian(safe, Ks, radial_coeffs)
     means2d = project_points(safe, Ks, camera_model, radial_coeffs)
-    A = J @ R[:, None] @ covariance_factor(quats, scales)[None]  # [C, N, 2, 3]; Σ2d = A Aᵀ
+    A = right_multiply(J, R) @ covariance_factor(quats, scales)[None]  # [C, N, 2, 3]; Σ2d = A Aᵀ
     a = (A[..., 0, :] * A[..., 0, :]).sum(-1) + eps2d
     b = (A[..., 0, :] * A[..., 1, :]).sum(-1)
     c = (A[..., 1, :] * A[..., 1, :]).sum(-1) + eps2d
