@@ -27,13 +27,13 @@ SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.37317633
 def left_multiply(A: Tensor, X: Tensor) -> Tensor:  # [C, m, k], [C, N, k, n] -> [C, N, m, n]
     """A[c] @ X[c, i] for all i as one GEMM per camera (a batched matmul over N tiny matrices is ~7× slower)."""
     C, N, k, n = X.shape
-    return (X.transpose(-1, -2).reshape(C, N * n, k) @ A.transpose(-1, -2)).reshape(C, N, n, -1).transpose(-1, -2)
+    return (X.transpose(-1, -2).reshape(C, N * n, k) @ A.transpose(-1, -2)).reshape(C, N, n, A.shape[1]).transpose(-1, -2)
 
 
 def right_multiply(X: Tensor, A: Tensor) -> Tensor:  # [C, N, m, k], [C, k, n] -> [C, N, m, n]
     """X[c, i] @ A[c] for all i as one GEMM per camera."""
     C, N, m, k = X.shape
-    return (X.reshape(C, N * m, k) @ A).reshape(C, N, m, -1)
+    return (X.reshape(C, N * m, k) @ A).reshape(C, N, m, A.shape[2])
 
 
 def quat_to_rotmat(quats: Tensor) -> Tensor:  # [..., 4] (w, x, y, z) -> [..., 3, 3]
