@@ -132,6 +132,6 @@ pose-data: setup
 	$(BIN)/egoavatar studio generic --out data/generic --people 40 --frames 240 --seed 0
 
 pose-detector: pose-data
-	$(BIN)/egoavatar pose pretrain --data data/generic
-	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1
+	$(BIN)/egoavatar pose pretrain --data data/generic --minutes 65
+	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 16
 	$(BIN)/egoavatar eval pose --dataset data/s1_test_hmd_ego --avatar s1 --json runs/pose/eval_s1.json
