@@ -134,9 +134,10 @@ def holdout_selection(data, frames: int) -> tuple[list[Camera], np.ndarray]:
 
 
 def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.ndarray]], frames: int = 12,
-               component: str = "gaussian_predictor", timing: bool = False) -> dict[str, dict[str, float]]:
+               component: str = "gaussian_predictor", timing: bool = False, data=None) -> dict[str, dict[str, float]]:
     """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]); with ``timing``, also
-    the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``)."""
+    the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``). ``data``: the
+    dataset's ViewDataset when the caller has it open already."""
     from egoavatar.bundle import AvatarBundle
     from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
     from egoavatar.metrics import masked_psnr_ssim
@@ -146,7 +147,7 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
     if component not in bundle.manifest["components"]:
         raise NotFoundError(f"avatar {bundle.subject} has no {component}")
     gp = GaussianPredictor(bundle.character(), bundle.path(component))
-    data = ViewDataset(dataset)
+    data = data if data is not None else ViewDataset(dataset)
     cams, idx = holdout_selection(data, frames)
     targets = {(int(f), c.name): data.image(c, int(f)) for f in idx for c in cams}
     out = {}
@@ -184,7 +185,7 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     rows = {"pipeline": (geo["theta"]["full"], geo["vertices"]["full"]),
             "gt_motion": (geo["theta"]["w/ GT motion"], geo["vertices"]["w/ GT motion"]),
             "gt_geometry": (data.theta, data.vertices)}
-    app = appearance(avatar, dataset, rows, frames, timing=True)
+    app = appearance(avatar, dataset, rows, frames, timing=True, data=data)
     cams, idx = holdout_selection(data, frames)
     out = {"avatar": str(avatar), "dataset": str(dataset), "frames": len(idx), "views": [c.name for c in cams]}
     for row, suffix in (("pipeline", ""), ("gt_motion", "_gt_motion"), ("gt_geometry", "_gt_geometry")):
@@ -218,9 +219,13 @@ def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames:
     if not needed <= set(comps):
         out["table3"] = out["table1"] = {"missing": f"bundle lacks {sorted(needed - set(comps))}"}
         return out
+    from egoavatar.training.gaussian_predictor import ViewDataset
+
     geo = geometry_and_motion(subject, dataset, every, log)
     rows = ROWS if table3 else ("full",)
-    app = appearance(subject, dataset, {r: (geo["theta"][r], geo["vertices"][r]) for r in rows}, appearance_frames)
+    data = ViewDataset(dataset)  # read once for both appearance models
+    app = appearance(subject, dataset, {r: (geo["theta"][r], geo["vertices"][r]) for r in rows}, appearance_frames,
+                     data=data)
     log(f"appearance: {app} ({time.perf_counter() - t0:.0f} s)")
     if table3:
         out["table3"] = {r: {"mpjpe_cm": geo["mpjpe_cm"][r], "p2sd_cm": geo["p2sd_cm"][r], **app[r]} for r in ROWS}
@@ -229,7 +234,8 @@ def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames:
     if "texture_predictor" in comps:
         out["table1"]["ddc_baseline"] = appearance(subject, dataset, {"full": (geo["theta"]["full"],
                                                                                geo["vertices"]["full"])},
-                                                   appearance_frames, component="texture_predictor")["full"]
+                                                   appearance_frames, component="texture_predictor",
+                                                   data=data)["full"]
     else:
         out["table1"]["ddc_baseline"] = {"missing": "no texture_predictor (DDC-style baseline) in the bundle"}
     out["seconds"] = time.perf_counter() - t0

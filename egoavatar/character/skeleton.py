@@ -216,6 +216,17 @@ KEYPOINT_NAMES: tuple[str, ...] = tuple(k.name for k in KEYPOINTS)
 NUM_KEYPOINTS = len(KEYPOINTS)
 assert NUM_KEYPOINTS == 25
 
+
+def _mirror(name: str) -> str:
+    for a, b in (("left_", "right_"), ("right_", "left_")):
+        if name.startswith(a):
+            return b + name[len(a):]
+    return name
+
+
+# index of each keypoint's left/right counterpart (itself on the midline): a mirrored body's keypoints
+KEYPOINT_MIRROR: tuple[int, ...] = tuple(KEYPOINT_NAMES.index(_mirror(n)) for n in KEYPOINT_NAMES)
+
 # Body parts (per-vertex labels). The five ARAP parts of the EgoDeformer are head, hands and feet.
 PARTS: tuple[str, ...] = (
     "torso", "head", "left_arm", "right_arm", "left_hand", "right_hand",

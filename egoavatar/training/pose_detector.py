@@ -165,15 +165,9 @@ def to_batch(fs: FrameSet, idx: np.ndarray) -> dict[str, Tensor]:
 
 def mirror_permutation() -> np.ndarray:
     """[25] joint index of each joint's left/right counterpart (itself for the neck)."""
-    from egoavatar.character.skeleton import KEYPOINT_NAMES
+    from egoavatar.character.skeleton import KEYPOINT_MIRROR
 
-    swap = {"left_": "right_", "right_": "left_"}
-    names = list(KEYPOINT_NAMES)
-    out = []
-    for n in names:
-        side = next((k for k in swap if n.startswith(k)), None)
-        out.append(names.index(swap[side] + n[len(side):]) if side else names.index(n))
-    return np.asarray(out)
+    return np.asarray(KEYPOINT_MIRROR)
 
 
 def mirror_is_exact(crop_camera: Camera, tol_px: float = 1e-3) -> bool:
