@@ -486,3 +486,62 @@ def test_tile_binning_lists_every_overlap_depth_sorted_ties_by_index():
             assert sorted(g.tolist()) == want
             key = [(depths[c, k], k) for k in g]
             assert key == sorted(key)
+
+
+# ----------------------------------------------------------------------------- graph-free (numba) projection
+@pytest.mark.parametrize("camera", ["pinhole", "fisheye", "fisheye_kb"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_graph_free_projection_equals_the_torch_definition(camera, dtype):
+    """Renders without a graph take the fused numba projection; it must be the torch projection's function,
+    culling included (points behind the camera, beyond the far plane, outside the image)."""
+    from egoavatar.splatting.projection import project_gaussians, project_gaussians_torch
+
+    args, kw = make_scene(31, N=300, C=2, camera=camera, dtype=dtype)
+    means, quats, scales, opacities, _, viewmats, Ks, W, H = args
+    means[:10, 2] = -1.0  # behind both cameras
+    means[10:15] *= 40.0  # far outside the image
+    means[15, 2] = 0.005  # nearer than the near plane
+    call = (means, quats, scales, opacities, viewmats, Ks, W, H, kw["camera_model"], kw.get("radial_coeffs"),
+            0.01, 50.0, 0.3)
+    with torch.no_grad():
+        fast, ref = project_gaussians(*call), project_gaussians_torch(*call)
+    assert (ref["radii"][..., 0] == 0).sum() >= 15 and (ref["radii"][..., 0] > 0).sum() >= 100
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    for k in ("means2d", "conics", "depths"):
+        assert fast[k].dtype == dtype
+        torch.testing.assert_close(fast[k], ref[k], atol=tol, rtol=tol)
+    valid = ref["radii"] > 0
+    if dtype == torch.float64:
+        assert torch.equal(fast["radii"], ref["radii"])
+    else:  # float32 rounding may move a ceil() by one pixel, never the culling decision
+        assert torch.equal(fast["radii"] > 0, valid) and (fast["radii"] - ref["radii"]).abs().max() <= 1
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_graph_free_sh_colours_equal_the_torch_definition(degree):
+    from egoavatar.splatting.projection import view_dependent_colors, view_dependent_colors_torch
+
+    args, _ = make_scene(5, N=200, C=2, sh_degree=3)
+    means, coeffs, viewmats = args[0], args[4], args[5]
+    with torch.no_grad():
+        fast = view_dependent_colors(means, coeffs, viewmats, degree)
+    torch.testing.assert_close(fast, view_dependent_colors_torch(means, coeffs, viewmats, degree), atol=1e-13, rtol=0)
+    assert fast.std() > 0.01  # view-dependent colours, not a constant
+
+
+def test_graph_is_kept_when_an_input_requires_grad():
+    args, kw = make_scene(2, N=40)
+    means = args[0].clone().requires_grad_(True)
+    colors, alphas, meta = rasterization(means, *args[1:], **kw)
+    assert meta["means2d"].requires_grad and colors.requires_grad
+    (colors.sum() + alphas.sum()).backward()
+    assert means.grad is not None and means.grad.abs().sum() > 0
+
+
+def test_radix_argsort_is_numpys_stable_argsort():
+    from egoavatar.splatting._cpu_kernels import stable_argsort
+
+    rng = np.random.default_rng(0)
+    for x in (rng.normal(size=5000), np.repeat(rng.uniform(1, 3, 50), 40), np.array([2.0]), np.zeros(0),
+              np.array([3.0, -1.0, 0.5, -1.0, 1e300, -1e-300, 7.0])):
+        np.testing.assert_array_equal(stable_argsort(x), np.argsort(x, kind="stable"))

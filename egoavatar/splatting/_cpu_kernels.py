@@ -21,19 +21,8 @@ T_MIN = 1e-4  # a pixel is done once its transmittance would fall to this (gspla
 
 @njit(cache=True, inline="always")
 def _exp_neg(s):
-    """exp(-s) for 0 <= s <= 6 (clamped outside) to ~1e-15: Taylor of exp(-s/16), squared 4 times.
-
-    Plain arithmetic, so forward and backward compute bit-identical values and no libm call is made;
-    beyond s = 6 the true value times any opacity <= 1 is below 1/255 anyway and the result is unused.
-    """
-    x = -min(max(s, 0.0), 6.0) * 0.0625
-    p = 1.0 + x * (1.0 + x * (1.0 / 2 + x * (1.0 / 6 + x * (1.0 / 24 + x * (1.0 / 120 + x * (1.0 / 720 + x * (
-        1.0 / 5040 + x * (1.0 / 40320 + x * (1.0 / 362880 + x * (1.0 / 3628800 + x * (1.0 / 39916800 + x * (
-            1.0 / 479001600))))))))))))
-    p = p * p
-    p = p * p
-    p = p * p
-    return p * p
+    """exp(-s), s clamped to [0, 6]: beyond 6 the value times any opacity <= 1 is below 1/255 and unused."""
+    return math.exp(-min(max(s, 0.0), 6.0))
 
 
 @njit(cache=True, inline="always")
@@ -112,6 +101,36 @@ def tile_rects(means2d, radii, tile_size, tiles_x, tiles_y):  # [C, N, 2], [C, N
 
 
 @njit(cache=True)
+def stable_argsort(x):  # [n] float64 -> [n] int64
+    """np.argsort(x, kind="stable") for finite floats, as an LSD radix sort on the 64-bit keys (8 bits a pass;
+    passes where every key has the same byte are skipped): ~10× numba's mergesort at 20k keys."""
+    n = x.shape[0]
+    bits = x.view(np.uint64)
+    keys = np.empty(n, np.uint64)
+    for i in range(n):  # order-preserving map of IEEE doubles to unsigned integers
+        b = bits[i]
+        keys[i] = ~b if b >> np.uint64(63) else b | (np.uint64(1) << np.uint64(63))
+    order = np.arange(n)
+    tmp = np.empty(n, np.int64)
+    count = np.empty(257, np.int64)
+    for shift in range(0, 64, 8):
+        sh = np.uint64(shift)
+        count[:] = 0
+        for i in range(n):
+            count[((keys[order[i]] >> sh) & np.uint64(255)) + 1] += 1
+        if count.max() == n:
+            continue
+        for d in range(256):
+            count[d + 1] += count[d]
+        for i in range(n):
+            d = (keys[order[i]] >> sh) & np.uint64(255)
+            tmp[count[d]] = order[i]
+            count[d] += 1
+        order, tmp = tmp, order
+    return order
+
+
+@njit(cache=True)
 def bin_gaussians(rect, depths, tiles_x, tiles_y):  # [C, N, 4], [C, N] -> offsets [C*T + 1], ids [M]
     """Per-tile lists of Gaussians (ids c·N + g), each sorted by depth, ties by index: one stable depth sort
     per camera, then every tile is filled in that order (no per-tile sorts)."""
@@ -128,8 +147,9 @@ def bin_gaussians(rect, depths, tiles_x, tiles_y):  # [C, N, 4], [C, N] -> offse
     fill = offsets[:-1].copy()
     ids = np.empty(offsets[-1], np.int64)
     for c in range(C):
-        order = np.argsort(depths[c], kind="mergesort")
-        for k in range(N):
+        visible = np.nonzero((rect[c, :, 1] > rect[c, :, 0]) & (rect[c, :, 3] > rect[c, :, 2]))[0]
+        order = visible[stable_argsort(depths[c][visible])]
+        for k in range(order.shape[0]):
             g = order[k]
             for ty in range(rect[c, g, 2], rect[c, g, 3]):
                 for tx in range(rect[c, g, 0], rect[c, g, 1]):
@@ -155,6 +175,7 @@ def rasterize_fwd(means2d, conics, colors, opacities, backgrounds, offsets, ids,
         acc = np.zeros((npix, D))
         last = np.full(npix, -1, np.int64)
         done = np.zeros(npix, np.bool_)
+        col = np.empty(D)  # this Gaussian's colour, loaded once (not per pixel)
         n_done = 0
         for k in range(offsets[tile], offsets[tile + 1]):
             if n_done == npix:
@@ -163,24 +184,33 @@ def rasterize_fwd(means2d, conics, colors, opacities, backgrounds, offsets, ids,
             mx, my, ca, cb, cc, o, tau, det, i0, i1 = _load(means2d, conics, opacities, c, g, y0, y1)
             if tau < 0.0:
                 continue
+            for ch in range(D):
+                col[ch] = colors[c, g, ch]
             inv_ca, two_a_tau = 1.0 / ca, 2.0 * ca * tau
             for i in range(i0, i1):
                 j0, j1 = _row_span(mx, my, inv_ca, cb, det, two_a_tau, i, x0, x1)
+                row = (i - y0) * tw - x0
                 for j in range(j0, j1):
-                    p = (i - y0) * tw + (j - x0)
+                    p = row + j
                     if done[p]:
                         continue
                     alpha, _, _, _, ok = _gauss_eval(mx, my, ca, cb, cc, o, j + 0.5, i + 0.5)
                     if not ok:
                         continue
-                    next_T = T[p] * (1.0 - alpha)
+                    Tp = T[p]
+                    next_T = Tp * (1.0 - alpha)
                     if next_T <= T_MIN:
                         done[p] = True
                         n_done += 1
                         continue
-                    w = alpha * T[p]
-                    for ch in range(D):
-                        acc[p, ch] += w * colors[c, g, ch]
+                    w = alpha * Tp
+                    if D == 3:  # the common case, unrolled
+                        acc[p, 0] += w * col[0]
+                        acc[p, 1] += w * col[1]
+                        acc[p, 2] += w * col[2]
+                    else:
+                        for ch in range(D):
+                            acc[p, ch] += w * col[ch]
                     T[p] = next_T
                     last[p] = k
         for i in range(y0, y1):

@@ -1,6 +1,8 @@
 """The differentiable projection stage in torch: 3D Gaussians -> 2D means, conics, depths, radii, colours.
 
-Autograd differentiates everything here; only the per-pixel compositing is a custom kernel.
+Autograd differentiates everything here; only the per-pixel compositing is a custom kernel. A render that
+needs no gradient (CPU tensors, grad mode off or no input requiring grad) takes the fused numba kernels of
+``_cpu_project`` instead, which compute the same functions (``*_torch`` here remain their definition).
 Conventions: quaternions (w, x, y, z), normalised here; ``viewmats`` are row-major world_to_camera
 4×4 (OpenCV camera: x right, y down, z forward); pixel (i, j) is sampled at (j + 0.5, i + 0.5) in K's
 coordinates, as gsplat does.
@@ -8,6 +10,7 @@ coordinates, as gsplat does.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -130,6 +133,13 @@ def project_points(means_c: Tensor, Ks: Tensor, camera_model: str, coeffs: Tenso
     return torch.stack(out)
 
 
+def _graph_free(*tensors: Tensor | None) -> bool:
+    """Whether no autograd graph is wanted through these CPU tensors (then the numba kernels serve)."""
+    ts = [t for t in tensors if t is not None]
+    return all(t.device.type == "cpu" for t in ts) and not (
+        torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+
+
 def project_gaussians(
     means: Tensor,  # [N, 3]
     quats: Tensor,  # [N, 4] (w, x, y, z)
@@ -146,6 +156,28 @@ def project_gaussians(
     eps2d: float = 0.3,
 ) -> dict[str, Tensor]:
     """EWA-project Gaussians into C cameras: means2d [C,N,2], conics [C,N,3], depths [C,N], radii [C,N,2] (int32)."""
+    if not _graph_free(means, quats, scales, opacities, viewmats, Ks, radial_coeffs):
+        return project_gaussians_torch(means, quats, scales, opacities, viewmats, Ks, width, height, camera_model,
+                                       radial_coeffs, near_plane, far_plane, eps2d)
+    from egoavatar.splatting import _cpu_project
+    from egoavatar.splatting.rasterize import _as
+    from egoavatar.splatting.rasterize import _f64 as f64
+
+    C, N = viewmats.shape[0], means.shape[0]
+    coeffs = np.zeros((C, 4)) if radial_coeffs is None else f64(radial_coeffs)
+    out = {"means2d": np.empty((C, N, 2)), "conics": np.empty((C, N, 3)), "depths": np.empty((C, N)),
+           "radii": np.empty((C, N, 2), np.int32)}
+    _cpu_project.project_fwd(f64(means), f64(quats), f64(scales), f64(opacities), f64(viewmats), f64(Ks), coeffs,
+                             camera_model == "fisheye", width, height, near_plane, far_plane, eps2d,
+                             out["means2d"], out["conics"], out["depths"], out["radii"])
+    return {k: torch.from_numpy(v) if k == "radii" else _as(v, means.dtype) for k, v in out.items()}
+
+
+def project_gaussians_torch(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmats: Tensor,
+                            Ks: Tensor, width: int, height: int, camera_model: str = "pinhole",
+                            radial_coeffs: Tensor | None = None, near_plane: float = 0.01, far_plane: float = 1e10,
+                            eps2d: float = 0.3) -> dict[str, Tensor]:
+    """``project_gaussians`` in differentiable torch (the definition the numba kernel follows)."""
     R, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
     means_c = means[None] @ R.transpose(1, 2) + t[:, None]  # [C, N, 3]
     depths = means_c[..., 2]
@@ -189,6 +221,18 @@ def camera_centres(viewmats: Tensor) -> Tensor:  # [C, 4, 4] world_to_camera -> 
 
 def view_dependent_colors(means: Tensor, coeffs: Tensor, viewmats: Tensor, degree: int) -> Tensor:
     """Colours [C, N, 3] from SH coefficients [N, K, 3] seen from each camera: clamp_min(SH(dir) + 0.5, 0) as 3DGS."""
+    if not _graph_free(means, coeffs, viewmats):
+        return view_dependent_colors_torch(means, coeffs, viewmats, degree)
+    from egoavatar.splatting import _cpu_project
+    from egoavatar.splatting.rasterize import _as, _f64
+
+    out = np.empty((viewmats.shape[0], means.shape[0], 3))
+    _cpu_project.sh_colors(_f64(means), _f64(coeffs), _f64(camera_centres(viewmats)), degree, out)
+    return _as(out, means.dtype)
+
+
+def view_dependent_colors_torch(means: Tensor, coeffs: Tensor, viewmats: Tensor, degree: int) -> Tensor:
+    """``view_dependent_colors`` in differentiable torch."""
     dirs = means[None] - camera_centres(viewmats)[:, None]  # camera centre -> Gaussian
     return torch.clamp_min(spherical_harmonics(degree, dirs, coeffs[None].expand(dirs.shape[0], -1, -1, -1)) + 0.5,
                            0.0)

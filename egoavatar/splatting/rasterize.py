@@ -72,8 +72,15 @@ def bin_tiles(
 
 
 def _f64(t: Tensor) -> np.ndarray:
-    """A contiguous float64 numpy copy (the kernels are compiled for float64 only: one compilation)."""
-    return t.detach().to(torch.float64, copy=True).contiguous().numpy()
+    """A contiguous float64 numpy copy (the kernels are compiled for float64 only: one compilation). In numpy:
+    torch's conversion wakes its thread pool (~0.1 ms a call on a shared machine against ~20 µs)."""
+    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64).copy() if t.dtype != torch.float64 \
+        else t.detach().cpu().numpy().copy()
+
+
+def _as(a: np.ndarray, dtype: torch.dtype) -> Tensor:
+    """A float64 kernel output as a tensor of ``dtype`` (converted in numpy, see ``_f64``)."""
+    return torch.from_numpy(a if dtype == torch.float64 else a.astype(torch.empty(0, dtype=dtype).numpy().dtype))
 
 
 class _RasterizeCPU(torch.autograd.Function):
@@ -96,7 +103,7 @@ class _RasterizeCPU(torch.autograd.Function):
         ctx.arrays = (*arrays, offsets, ids, tiles_x, final_T, last)
         ctx.work = work
         ctx.dtype = dtype
-        return torch.from_numpy(out_color).to(dtype), torch.from_numpy(out_alpha).to(dtype)
+        return _as(out_color, dtype), _as(out_alpha, dtype)
 
     @staticmethod
     @once_differentiable

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -62,6 +63,11 @@ def rasterization(
 
 
 # ----------------------------------------------------------------------------- validation
+def _values(t: Tensor) -> np.ndarray:
+    """A numpy view (CPU) or copy (other devices) of a tensor's values, for the input checks."""
+    return t.detach().numpy() if t.device.type == "cpu" else t.detach().cpu().numpy()
+
+
 def _fail(message: str) -> None:
     raise InvalidInputError(message)
 
@@ -79,9 +85,17 @@ def _tensor(name: str, t: Any, shape: tuple[int | None, ...], like: Tensor | Non
         _fail(f"{name} has dtype {t.dtype} but means has {like.dtype}")
     if like is not None and t.device != like.device:
         _fail(f"{name} is on {t.device} but means is on {like.device}")
-    if not bool(torch.isfinite(t.detach()).all()):
+    if not _all_finite(t):
         _fail(f"{name} contains NaN or infinite values")
     return t
+
+
+def _all_finite(t: Tensor) -> bool:
+    """torch.isfinite(t).all() — in numpy for CPU tensors: torch wakes its thread pool for a 60k-element
+    check, which costs ~0.5 ms a call on a shared 2-core machine against ~10 µs in numpy."""
+    if t.device.type == "cpu":
+        return bool(np.isfinite(t.detach().numpy()).all())
+    return bool(torch.isfinite(t.detach()).all())
 
 
 def _number(name: str, v: Any, low: float, *, strict: bool) -> float:
@@ -131,11 +145,12 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
     if backgrounds is not None:
         _tensor("backgrounds", backgrounds, (C, colors.shape[-1]), means)
     with torch.no_grad():
-        if N and bool((torch.linalg.vector_norm(quats, dim=-1) == 0).any()):
+        q, sc, op = (_values(t) for t in (quats, scales, opacities))
+        if N and bool((np.abs(q).sum(-1) == 0).any()):
             _fail("quats contains a zero quaternion")
-        if N and bool((scales < 0).any()):
+        if N and bool((sc < 0).any()):
             _fail("scales must be non-negative")
-        if N and bool(((opacities < 0) | (opacities > 1)).any()):
+        if N and bool(((op < 0) | (op > 1)).any()):
             _fail("opacities must lie in [0, 1] (apply the sigmoid first)")
         bottom = viewmats.new_tensor([0.0, 0.0, 0.0, 1.0])
         R = viewmats[:, :3, :3]
