@@ -70,13 +70,26 @@ def _tile_box(tile, per_cam, tiles_x, tile_size, W, H):
     return c, x0, y0, min(x0 + tile_size, W), min(y0 + tile_size, H)
 
 
+@njit(cache=True, parallel=True)
+def supports(conics, opacities):  # [C, N, 3], [C, N] -> [C, N, 3]
+    """(τ, y half-extent, det) of every Gaussian's ellipse (``_support``), once per render instead of once per
+    tile it touches; forward and backward read the same values."""
+    C, N = opacities.shape
+    out = np.empty((C, N, 3))
+    for g in prange(N):
+        for c in range(C):
+            out[c, g, 0], out[c, g, 1], out[c, g, 2] = _support(conics[c, g, 0], conics[c, g, 1], conics[c, g, 2],
+                                                                opacities[c, g])
+    return out
+
+
 @njit(cache=True, inline="always")
-def _load(means2d, conics, opacities, c, g, y0, y1):
+def _load(means2d, conics, opacities, sup, c, g, y0, y1):
     """-> (mx, my, a, b, c, o, τ, det, rows [i0, i1)) of Gaussian g in camera c, rows clipped to [y0, y1)."""
-    mx, my = float(means2d[c, g, 0]), float(means2d[c, g, 1])
-    ca, cb, cc = float(conics[c, g, 0]), float(conics[c, g, 1]), float(conics[c, g, 2])
-    o = float(opacities[c, g])
-    tau, ext_y, det = _support(ca, cb, cc, o)
+    mx, my = means2d[c, g, 0], means2d[c, g, 1]
+    ca, cb, cc = conics[c, g, 0], conics[c, g, 1], conics[c, g, 2]
+    o = opacities[c, g]
+    tau, ext_y, det = sup[c, g, 0], sup[c, g, 1], sup[c, g, 2]
     i0 = max(y0, math.ceil(my - ext_y - 0.5))
     i1 = min(y1, math.floor(my + ext_y - 0.5) + 1)
     return mx, my, ca, cb, cc, o, tau, det, i0, i1
@@ -160,7 +173,7 @@ def bin_gaussians(rect, depths, tiles_x, tiles_y):  # [C, N, 4], [C, N] -> offse
 
 
 @njit(cache=True, parallel=True)
-def rasterize_fwd(means2d, conics, colors, opacities, backgrounds, offsets, ids, tile_size, tiles_x,
+def rasterize_fwd(means2d, conics, colors, opacities, backgrounds, sup, offsets, ids, tile_size, tiles_x,
                   out_color, out_alpha, out_T, out_last):
     """Front-to-back alpha compositing per pixel; writes colour, alpha, final transmittance and last contributor."""
     C, H, W, D = out_color.shape
@@ -181,7 +194,7 @@ def rasterize_fwd(means2d, conics, colors, opacities, backgrounds, offsets, ids,
             if n_done == npix:
                 break
             g = ids[k] - c * N
-            mx, my, ca, cb, cc, o, tau, det, i0, i1 = _load(means2d, conics, opacities, c, g, y0, y1)
+            mx, my, ca, cb, cc, o, tau, det, i0, i1 = _load(means2d, conics, opacities, sup, c, g, y0, y1)
             if tau < 0.0:
                 continue
             for ch in range(D):
@@ -224,7 +237,7 @@ def rasterize_fwd(means2d, conics, colors, opacities, backgrounds, offsets, ids,
 
 
 @njit(cache=True, parallel=True)
-def rasterize_bwd(means2d, conics, colors, opacities, backgrounds, offsets, ids, tile_size, tiles_x,
+def rasterize_bwd(means2d, conics, colors, opacities, backgrounds, sup, offsets, ids, tile_size, tiles_x,
                   final_T, last_ids, v_color, v_alpha, grads):
     """Back-to-front pass: per (tile, Gaussian) gradients in ``grads`` [M, 6 + D] = (mean2d 2, conic 3, opacity, colour D)."""
     C, H, W, D = v_color.shape
@@ -258,7 +271,7 @@ def rasterize_bwd(means2d, conics, colors, opacities, backgrounds, offsets, ids,
         gcol = np.zeros(D)
         for k in range(k_max, start - 1, -1):
             g = ids[k] - c * N
-            mx, my, ca, cb, cc, o, tau, det, i0, i1 = _load(means2d, conics, opacities, c, g, y0, y1)
+            mx, my, ca, cb, cc, o, tau, det, i0, i1 = _load(means2d, conics, opacities, sup, c, g, y0, y1)
             if tau < 0.0:
                 continue
             gmx = gmy = ga = gb = gc = go = 0.0

@@ -99,8 +99,11 @@ class _RasterizeCPU(torch.autograd.Function):
         last = np.empty((C, height, width), np.int64)
         with _kernel_threads(work):
             offsets, ids = bin_tiles(arrays[0], radii.contiguous().numpy(), _f64(depths), width, height)
-            K.rasterize_fwd(*arrays, offsets, ids, TILE_SIZE, tiles_x, out_color, out_alpha[..., 0], final_T, last)
-        ctx.arrays = (*arrays, offsets, ids, tiles_x, final_T, last)
+            with numba.parallel_chunksize(0):  # one cheap iteration per Gaussian (see bin_tiles)
+                sup = K.supports(arrays[1], arrays[3])
+            K.rasterize_fwd(*arrays, sup, offsets, ids, TILE_SIZE, tiles_x, out_color, out_alpha[..., 0], final_T,
+                            last)
+        ctx.arrays = (*arrays, sup, offsets, ids, tiles_x, final_T, last)
         ctx.work = work
         ctx.dtype = dtype
         return _as(out_color, dtype), _as(out_alpha, dtype)
@@ -108,12 +111,12 @@ class _RasterizeCPU(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, v_color, v_alpha):
-        means2d, conics, colors, opacities, backgrounds, offsets, ids, tiles_x, final_T, last = ctx.arrays
+        means2d, conics, colors, opacities, backgrounds, sup, offsets, ids, tiles_x, final_T, last = ctx.arrays
         C, N, D = colors.shape
         v_color, v_alpha = _f64(v_color), _f64(v_alpha[..., 0])  # unused outputs' grads arrive as zeros
         grads = np.zeros((ids.shape[0], 6 + D))
         with _kernel_threads(ctx.work):
-            K.rasterize_bwd(means2d, conics, colors, opacities, backgrounds, offsets, ids, TILE_SIZE, tiles_x,
+            K.rasterize_bwd(means2d, conics, colors, opacities, backgrounds, sup, offsets, ids, TILE_SIZE, tiles_x,
                             final_T, last, v_color, v_alpha, grads)
         total = np.zeros((C * N, 6 + D))
         K.scatter_grads(ids, grads, total)
