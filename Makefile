@@ -10,7 +10,7 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik avatar paper
+.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -121,9 +121,18 @@ avatar: setup
 	$(BIN)/egoavatar gaussians export --checkpoint runs/texture_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
 	@du -sh assets/avatars/$(SUBJECT)
 
-# the paper's tables on the studio benchmark (needs each subject's test_hmd capture, see `make avatar`)
+# the paper's tables on the studio benchmark: `make paper-data` (the test captures, ~25 min) then `make paper`
+# (~15 min): Tables 2 (s1, s2, s3), 3 and 1 (s1; s2/s3 once their bundles are trained) and the outdoor variant
+paper-data: setup
+	test -f data/s1_test_hmd/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views holdout --size 256 --out data/s1_test_hmd --force
+	test -f data/s2_test_hmd/dataset.json || $(BIN)/egoavatar studio capture --subject s2 --sequence test_hmd --views 0 --out data/s2_test_hmd --force
+	test -f data/s3_test_hmd/dataset.json || $(BIN)/egoavatar studio capture --subject s3 --sequence test_hmd --views 0 --out data/s3_test_hmd --force
+	test -f data/s1_test_hmd_outdoor/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views holdout --size 256 --outdoor --out data/s1_test_hmd_outdoor --force
+
 paper: setup
-	$(BIN)/egoavatar eval paper --subject s1 --json runs/paper_s1.json --markdown runs/paper_s1.md
+	$(BIN)/egoavatar eval paper --all-subjects --outdoor data/s1_test_hmd_outdoor --json runs/paper/paper_all.json \
+		--markdown runs/paper/paper_all.md
+	@echo "tables: runs/paper/paper_all.md; outdoor contact sheet: runs/paper/robustness_s1.png"
 
 # the EgoPoseDetector: data, generic pretraining, personalisation, evaluation
 pose-data: setup
