@@ -331,3 +331,54 @@ def test_a_frame_that_outlasts_the_lease_keeps_its_partition(url):
         assert bus.r.xlen(bus.dlq) == 0
     finally:
         topo.close()
+
+
+def test_partition_changing_hands_does_not_dead_letter_a_healthy_frame(url):
+    """Rescaling or a slow replacement moves a partition several times: every take-over claims and
+    re-reads its pending entries (Redis's delivery count grows each time), but nobody has tried them."""
+    bus = RedisBus.from_url(url)
+    bus.ensure_groups("ik")
+    f = next(frames("moved", 1))
+    f2 = pb.PoseDetections()
+    f2.header.CopyFrom(f.header)
+    bus.publish("ik", "PoseDetections", "moved", 0, f2.SerializeToString())
+    stream = bus.in_stream("ik", "moved")
+    assert bus.read("ik", "w0", [stream], 10, 100)
+    for k in range(1, 6):  # five take-overs by as many workers, none of which processed it
+        bus.claim_idle("ik", f"w{k}", stream, 0)
+        bus.read_own_pending("ik", f"w{k}", stream)
+    entry = bus.read_own_pending("ik", "w5", stream)[0]
+    assert bus.deliveries("ik", entry) > WorkerConfig().max_deliveries  # the count the old check used
+    topo = Topology(url)
+    try:
+        res = ResultReader(bus, "moved").collect(1, 20)
+        assert res[0].WhichOneof("result") == "frame", res[0].error
+        assert bus.r.xlen(bus.dlq) == 0
+        assert bus.r.hlen(bus.attempts_key("ik")) == 0  # the ack cleared its attempt count
+    finally:
+        topo.close()
+
+
+def test_frame_that_workers_died_on_is_dead_lettered(url):
+    """Three workers began this frame and died (their attempts are counted in Redis before processing):
+    the fourth dead-letters it with the reason instead of dying too; the session's next frame is served."""
+    bus = RedisBus.from_url(url)
+    bus.ensure_groups("pose")
+    for f in frames("poison", 2):
+        submit(bus, f)
+    stream = bus.stage_streams("pose")[0]
+    first = bus.read("pose", "dead-0", [stream], 1, 100)[0]
+    for _ in range(WorkerConfig().max_deliveries):
+        assert bus.begin_attempt("pose", first) >= 1
+    cfg = WorkerConfig(block_ms=50, lease_ms=600, claim_idle_ms=300)
+    time.sleep(0.35)  # the dead consumer's entry is idle: the new worker claims it
+    topo = Topology(url, cfg=cfg)
+    try:
+        res = ResultReader(bus, "poison").collect(2, 20)
+        assert [result_header(r).seq for r in res] == [0, 1]
+        assert res[0].WhichOneof("result") == "error" and res[0].error.code == "dead_letter"
+        assert "processing began 3 times" in res[0].error.message
+        assert res[1].WhichOneof("result") == "frame"
+        assert bus.r.xlen(bus.dlq) == 1
+    finally:
+        topo.close()

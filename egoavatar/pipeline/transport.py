@@ -8,7 +8,11 @@ Layout (prefix ``ea``):
 - ``ea:state:<stage>:<session>`` and ``ea:next:<stage>:<session>``: a stateful stage's session
   state and next expected sequence number, written atomically with the output;
 - ``ea:out:<session>``: the session's results (FrameResult), exactly one per input frame;
-- ``ea:dlq``: entries delivered more than ``max_deliveries`` times, or undecodable;
+- ``ea:dlq``: entries whose processing began more than ``max_deliveries`` times (each time a worker died
+  on them), or undecodable;
+- ``ea:attempts:<stage>``: per pending entry, how many times a worker began processing it (cleared by its
+  ack). Redis's own delivery count also grows when a partition merely changes hands (a take-over claims
+  and re-reads every pending entry), which under load or rescaling would dead-letter healthy frames;
 - ``ea:done:<stage>:<session>:<seq>``: dedupe marks, so that a redelivered entry never produces a
   second output (at-least-once transport, exactly-once output).
 Entries carry ``k`` (message kind), ``s`` (session), ``q`` (seq) and ``p`` (serialised protobuf).
@@ -38,7 +42,10 @@ if ARGV[10] == '1' then
   redis.call('SET', KEYS[4], ARGV[9], 'EX', ARGV[1])
   redis.call('SET', KEYS[5], ARGV[11], 'EX', ARGV[1])
 end
-if ARGV[4] ~= '' then redis.call('XACK', KEYS[3], ARGV[3], ARGV[4]) end
+if ARGV[4] ~= '' then
+  redis.call('XACK', KEYS[3], ARGV[3], ARGV[4])
+  redis.call('HDEL', KEYS[7], ARGV[15])
+end
 if fresh then return 1 else return 0 end
 """
 
@@ -48,6 +55,10 @@ if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) else return 0 end
 """
+
+
+def _attempt_field(entry: Entry) -> str:
+    return f"{entry.stream}|{entry.id}"
 
 
 class LeaseLostError(Exception):
@@ -140,17 +151,30 @@ class RedisBus:
         p = self.partition(session)
         keys = [f"{self.prefix}:done:{stage}:{session}:{seq}", dest, entry.stream if entry else dest,
                 f"{self.prefix}:state:{stage}:{session}", f"{self.prefix}:next:{stage}:{session}",
-                self.lease_key(stage, p)]
+                self.lease_key(stage, p), self.attempts_key(stage)]
         args = [self.ttl, self.maxlen, stage, entry.id if entry else "", payload, kind, session, seq,
                 state or b"", "1" if state is not None else "0", next_seq if next_seq is not None else 0,
-                "1" if is_out else "0", lease_owner or "", lease_ms]
+                "1" if is_out else "0", lease_owner or "", lease_ms, _attempt_field(entry) if entry else ""]
         done = int(self._commit(keys=keys, args=args))
         if done < 0:
             raise LeaseLostError(stage, p)
         return bool(done)
 
     def ack(self, entry: Entry, stage: str) -> None:
-        self.r.xack(entry.stream, stage, entry.id)
+        pipe = self.r.pipeline(transaction=True)
+        pipe.xack(entry.stream, stage, entry.id)
+        pipe.hdel(self.attempts_key(stage), _attempt_field(entry))
+        pipe.execute()
+
+    def attempts_key(self, stage: str) -> str:
+        return f"{self.prefix}:attempts:{stage}"
+
+    def begin_attempt(self, stage: str, entry: Entry) -> int:
+        """Count one more start of processing ``entry`` -> how many there have been (1 the first time)."""
+        pipe = self.r.pipeline(transaction=True)
+        pipe.hincrby(self.attempts_key(stage), _attempt_field(entry), 1)
+        pipe.expire(self.attempts_key(stage), self.ttl)
+        return int(pipe.execute()[0])
 
     def dead_letter(self, stage: str, entry: Entry, reason: str, ack: bool = True) -> None:
         self.r.xadd(self.dlq, {"stage": stage, "stream": entry.stream, "id": entry.id, "k": entry.kind, "s": entry.session,
@@ -185,6 +209,7 @@ class RedisBus:
             start = nxt
 
     def deliveries(self, stage: str, entry: Entry) -> int:
+        """Redis's delivery count (reads and claims, including those of partition take-overs)."""
         info = self.r.xpending_range(entry.stream, stage, min=entry.id, max=entry.id, count=1)
         return int(info[0]["times_delivered"]) if info else 0
 

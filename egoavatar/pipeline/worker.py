@@ -7,8 +7,10 @@ partition they claim all its pending entries at once, so a crashed owner's in-fl
 continued by the new owner from the session state in Redis. Within a session, frames are
 processed strictly in sequence order (out-of-order arrivals wait in a stash, unacknowledged).
 Errors never crash the worker: a failing frame becomes a FrameError that travels down the
-pipeline (so later stages keep their sequence) and ends up as that frame's result; an entry
-delivered more than ``max_deliveries`` times goes to the dead-letter stream.
+pipeline (so later stages keep their sequence) and ends up as that frame's result; an entry whose
+processing began more than ``max_deliveries`` times (workers died on it) goes to the dead-letter stream.
+Those starts are counted in Redis (``RedisBus.begin_attempt``), not read from the stream's delivery
+count, which also grows each time a partition changes hands.
 """
 
 from __future__ import annotations
@@ -68,7 +70,6 @@ class StageWorker:
         self._stash: dict[str, dict[int, Entry]] = defaultdict(dict)
         self._stash_since: dict[str, float] = {}
         self._last_claim = 0.0
-        self._poison: set[str] = set()
         self._replay: set[int] = set()  # owned partitions whose pending entries must be read again
         self.resets = 0
 
@@ -146,10 +147,7 @@ class StageWorker:
             if now - self._last_claim > self.cfg.claim_idle_ms / 2000:
                 self._last_claim = now
                 for s in self.bus.stage_streams(self.stage.name):
-                    for e in self.bus.claim_idle(self.stage.name, self.consumer, s, self.cfg.claim_idle_ms):
-                        if self.bus.deliveries(self.stage.name, e) > self.cfg.max_deliveries:
-                            self._poison.add(e.id)
-                        entries.append(e)
+                    entries += self.bus.claim_idle(self.stage.name, self.consumer, s, self.cfg.claim_idle_ms)
             entries += self.bus.read(self.stage.name, self.consumer, self.bus.stage_streams(self.stage.name),
                                      self.cfg.batch, self.cfg.block_ms)
             for e, msg in self._drop_stale(entries):
@@ -194,11 +192,7 @@ class StageWorker:
         """A newly leased partition: claim every pending entry (any consumer) and replay them in order."""
         stream = self.bus.stage_streams(self.stage.name)[p]
         self.bus.claim_idle(self.stage.name, self.consumer, stream, 0)
-        pending = self.bus.read_own_pending(self.stage.name, self.consumer, stream)
-        for e in pending:
-            if self.bus.deliveries(self.stage.name, e) > self.cfg.max_deliveries:
-                self._poison.add(e.id)
-        self._stateful_entries(pending)
+        self._stateful_entries(self.bus.read_own_pending(self.stage.name, self.consumer, stream))
 
     def _lose(self, p: int) -> None:
         self.owned.discard(p)
@@ -279,7 +273,7 @@ class StageWorker:
 
     def _frame(self, e: Entry):
         """The decoded input frame, or None for what is not one (an upstream error, a poison or malformed entry)."""
-        if e.kind != self.stage.input_type.__name__ or e.id in self._poison:
+        if e.kind != self.stage.input_type.__name__:
             return None
         return self._decode(e)[0]
 
@@ -329,9 +323,12 @@ class StageWorker:
         """Process one entry (in order, for stateful stages), ``msg`` its payload if already decoded; returns
         the new session state."""
         FRAMES_IN.labels(self.stage.name).inc()
-        if e.id in self._poison:
-            self._poison.discard(e.id)
-            self._dead(e, f"delivered more than {self.cfg.max_deliveries} times", state)
+        # a poison entry is one that workers died on: count starts of processing, not Redis deliveries
+        # (a partition changing hands re-delivers every pending entry without anyone having tried it)
+        attempt = self.bus.begin_attempt(self.stage.name, e)
+        if attempt > self.cfg.max_deliveries:
+            self._dead(e, f"processing began {attempt - 1} times and never finished (max_deliveries "
+                          f"{self.cfg.max_deliveries}): every worker that took it died", state)
             return state
         if e.kind not in (self.stage.input_type.__name__, "FrameError"):
             self._dead(e, f"stage {self.stage.name} got a {e.kind or 'untyped'} entry", state)
