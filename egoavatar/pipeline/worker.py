@@ -272,7 +272,7 @@ class StageWorker:
                 self._drain(session)
 
     def _frame(self, e: Entry):
-        """The decoded input frame, or None for what is not one (an upstream error, a poison or malformed entry)."""
+        """The decoded input frame, or None for what is not one (an upstream error or a malformed entry)."""
         if e.kind != self.stage.input_type.__name__:
             return None
         return self._decode(e)[0]

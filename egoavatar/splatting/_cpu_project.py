@@ -15,13 +15,7 @@ import numpy as np
 from numba import njit, prange
 
 from egoavatar.splatting._cpu_kernels import ALPHA_MIN
-
-MAX_EXTEND = 3.33  # gsplat's bound on the radius in standard deviations (projection.MAX_EXTEND)
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-         1.445305721320277, -0.5900435899266435)
+from egoavatar.splatting.projection import MAX_EXTEND, SH_C0, SH_C1, SH_C2, SH_C3
 
 
 @njit(cache=True, inline="always")

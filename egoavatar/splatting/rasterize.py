@@ -74,8 +74,7 @@ def bin_tiles(
 def _f64(t: Tensor) -> np.ndarray:
     """A contiguous float64 numpy copy (the kernels are compiled for float64 only: one compilation). In numpy:
     torch's conversion wakes its thread pool (~0.1 ms a call on a shared machine against ~20 µs)."""
-    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64).copy() if t.dtype != torch.float64 \
-        else t.detach().cpu().numpy().copy()
+    return np.array(t.detach().cpu().numpy(), dtype=np.float64, order="C")  # always a copy
 
 
 def _as(a: np.ndarray, dtype: torch.dtype) -> Tensor:

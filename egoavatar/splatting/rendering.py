@@ -65,7 +65,7 @@ def rasterization(
 # ----------------------------------------------------------------------------- validation
 def _values(t: Tensor) -> np.ndarray:
     """A numpy view (CPU) or copy (other devices) of a tensor's values, for the input checks."""
-    return t.detach().numpy() if t.device.type == "cpu" else t.detach().cpu().numpy()
+    return t.detach().cpu().numpy()
 
 
 def _fail(message: str) -> None:
