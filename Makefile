@@ -104,7 +104,8 @@ datasets: setup
 
 # A whole avatar bundle for one subject (assets/avatars/$(SUBJECT)), every component registered in its
 # manifest: `make avatar SUBJECT=s2`. CPU time on 2 cores: roughly 4-5 h (captures ~1 h, detector
-# personalisation 20 min, MotionDeformer 55 min, GaussianPredictor 50 min, texture baseline 20 min);
+# personalisation 20 min, MotionDeformer 55 min, GaussianPredictor 70 min on the 32 dome views at 256² of
+# train_nohmd + 12 min body fine-tuning on train_hmd (the paper's scheme), texture baseline 12 min);
 # the generic detector (assets/models) is shared by every subject: `make pose-generic`.
 AVATAR_DATA := data/$(SUBJECT)
 avatar: setup
@@ -115,9 +116,12 @@ avatar: setup
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out $(AVATAR_DATA)_test_hmd
 	$(BIN)/egoavatar pose personalize --data $(AVATAR_DATA)_train_hmd --subject $(SUBJECT) --run runs/pose/default/$(SUBJECT)
 	$(BIN)/egoavatar geometry train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/motion_deformer/$(SUBJECT) --avatar $(SUBJECT) --export
-	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/gp_$(SUBJECT) --avatar $(SUBJECT) --minutes 50
-	$(BIN)/egoavatar gaussians export --checkpoint runs/gp_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
-	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/texture_$(SUBJECT) --avatar $(SUBJECT) --minutes 20 --width 0.125 --texture-only
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views train --size 256 --stride 4 --out $(AVATAR_DATA)_train_nohmd_256
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views train --size 256 --stride 8 --out $(AVATAR_DATA)_train_hmd_256
+	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/gp_$(SUBJECT) --avatar $(SUBJECT) --minutes 70
+	$(BIN)/egoavatar gaussians finetune --init runs/gp_$(SUBJECT)/checkpoint.pt --dataset $(AVATAR_DATA)_train_hmd_256 --out runs/gp_$(SUBJECT)_body --avatar $(SUBJECT) --minutes 12
+	$(BIN)/egoavatar gaussians export --checkpoint runs/gp_$(SUBJECT)_body/checkpoint.pt --avatar $(SUBJECT)
+	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/texture_$(SUBJECT) --avatar $(SUBJECT) --minutes 12 --width 0.125 --texture-only
 	$(BIN)/egoavatar gaussians export --checkpoint runs/texture_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
 	@du -sh assets/avatars/$(SUBJECT)
 

@@ -133,26 +133,42 @@ def holdout_selection(data, frames: int) -> tuple[list[Camera], np.ndarray]:
     return cams, np.linspace(0, len(data) - 1, min(frames, len(data))).round().astype(int)
 
 
+def _head_zeroed(img: np.ndarray, head: np.ndarray) -> np.ndarray:
+    return img * (~head)[..., None]
+
+
+PERCEPTUAL_SKIPPED = ("LPIPS and FID skipped: no --lpips-model / --fid-model given (their pretrained weights "
+                      "cannot be downloaded here; see egoavatar.perceptual for the accepted files)")
+
+
 def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.ndarray]], frames: int = 12,
-               component: str = "gaussian_predictor", timing: bool = False, data=None) -> dict[str, dict[str, float]]:
+               component: str = "gaussian_predictor", timing: bool = False, data=None,
+               lpips_model: Path | None = None, fid_model: Path | None = None) -> dict[str, dict[str, float]]:
     """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]); with ``timing``, also
     the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``). ``data``: the
-    dataset's ViewDataset when the caller has it open already."""
+    dataset's ViewDataset when the caller has it open already. With user-supplied networks, also ``lpips``
+    (mean over the views) and ``fid`` (rendered vs. real hold-out images), head zeroed in both."""
     from egoavatar.bundle import AvatarBundle
     from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
     from egoavatar.metrics import masked_psnr_ssim
+    from egoavatar.perceptual import fid, inception_features, load_network, lpips_distance
     from egoavatar.training.gaussian_predictor import ViewDataset
 
     bundle = AvatarBundle.open(avatar)
     if component not in bundle.manifest["components"]:
         raise NotFoundError(f"avatar {bundle.subject} has no {component}")
+    lp = load_network(lpips_model, "LPIPS") if lpips_model else None
+    fm = load_network(fid_model, "FID") if fid_model else None
     gp = GaussianPredictor(bundle.character(), bundle.path(component))
     data = data if data is not None else ViewDataset(dataset)
     cams, idx = holdout_selection(data, frames)
     targets = {(int(f), c.name): data.image(c, int(f)) for f in idx for c in cams}
+    real_feats = None
+    if fm is not None:
+        real_feats = inception_features(fm, [_head_zeroed(t.numpy(), h.numpy()) for t, _, h in targets.values()])
     out = {}
     for row, (theta, verts) in rows.items():
-        ps, ss, tp, tr = [], [], [], []
+        ps, ss, tp, tr, lps, fakes = [], [], [], [], [], []
         for f in idx:
             t = time.perf_counter()
             g = gp.predict(verts[f], root_position(theta[f], gp.char))
@@ -165,17 +181,28 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
                 p, s = masked_psnr_ssim(rgb.numpy(), target.numpy(), body.numpy(), head.numpy())
                 ps.append(p)
                 ss.append(s)
+                if lp is not None:
+                    lps.append(lpips_distance(lp, _head_zeroed(rgb.numpy(), head.numpy()),
+                                              _head_zeroed(target.numpy(), head.numpy())))
+                if fm is not None:
+                    fakes.append(_head_zeroed(rgb.numpy(), head.numpy()))
         out[row] = {"psnr": float(np.nanmean(ps)), "ssim": float(np.nanmean(ss))}
+        if lp is not None:
+            out[row]["lpips"] = float(np.mean(lps))
+        if fm is not None:
+            out[row]["fid"] = fid(real_feats, inception_features(fm, fakes))
         if timing:
             out[row] |= {"ms_predict": 1e3 * float(np.mean(tp)), "ms_render": 1e3 * float(np.mean(tr))}
     return out
 
 
-def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int = 8, log: Log = lambda m: None) -> dict:
+def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int = 8, log: Log = lambda m: None,
+                      lpips_model: Path | None = None, fid_model: Path | None = None) -> dict:
     """``egoavatar eval appearance``: PSNR / SSIM (hold-out views, head excluded) of the full pipeline (detector,
     IK, MotionDeformer, realtime EgoDeformer, GaussianPredictor: ``psnr``, ``ssim``), of ground-truth θ through
     the same avatar (``*_gt_motion``) and of the studio's ground-truth surface (``*_gt_geometry``: the
-    appearance model alone), with the per-frame ms of prediction and rendering."""
+    appearance model alone), with the per-frame ms of prediction and rendering; LPIPS / FID with the user's
+    networks (``lpips*``, ``fid*``), otherwise a ``perceptual`` note saying why they are absent."""
     from egoavatar.bundle import AvatarBundle
     from egoavatar.training.gaussian_predictor import ViewDataset
 
@@ -185,11 +212,18 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     rows = {"pipeline": (geo["theta"]["full"], geo["vertices"]["full"]),
             "gt_motion": (geo["theta"]["w/ GT motion"], geo["vertices"]["w/ GT motion"]),
             "gt_geometry": (data.theta, data.vertices)}
-    app = appearance(avatar, dataset, rows, frames, timing=True, data=data)
+    app = appearance(avatar, dataset, rows, frames, timing=True, data=data, lpips_model=lpips_model,
+                     fid_model=fid_model)
     cams, idx = holdout_selection(data, frames)
     out = {"avatar": str(avatar), "dataset": str(dataset), "frames": len(idx), "views": [c.name for c in cams]}
     for row, suffix in (("pipeline", ""), ("gt_motion", "_gt_motion"), ("gt_geometry", "_gt_geometry")):
-        out[f"psnr{suffix}"], out[f"ssim{suffix}"] = app[row]["psnr"], app[row]["ssim"]
+        for metric in ("psnr", "ssim", "lpips", "fid"):
+            if metric in app[row]:
+                out[f"{metric}{suffix}"] = app[row][metric]
+    if lpips_model is None or fid_model is None:
+        out["perceptual"] = PERCEPTUAL_SKIPPED if lpips_model is None and fid_model is None else (
+            f"{'LPIPS' if lpips_model is None else 'FID'} skipped: no model file given")
+        log(out["perceptual"])
     out["ms_predict"] = float(np.mean([a["ms_predict"] for a in app.values()]))
     out["ms_render"] = float(np.mean([a["ms_render"] for a in app.values()]))
     out["mpjpe_cm"], out["p2sd_cm"] = geo["mpjpe_cm"]["full"], geo["p2sd_cm"]

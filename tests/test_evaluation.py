@@ -64,3 +64,50 @@ def test_masked_psnr_ssim_excludes_the_head_and_crops_to_the_body():
     psnr2, ssim2 = masked_psnr_ssim(pred, gt, body, head)
     assert 30 < psnr2 < 60 and ssim2 < 1.0
     assert all(np.isnan(masked_psnr_ssim(pred, gt, np.zeros_like(body), head)))
+
+
+def test_appearance_scores_lpips_and_fid_with_user_networks(tmp_path):
+    """The LPIPS / FID plumbing of `eval appearance` with locally made networks (no pretrained weights here)."""
+    import subprocess
+    import sys
+    import warnings
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from egoavatar.evaluation import appearance
+    from egoavatar.training.gaussian_predictor import ViewDataset
+
+    class Features(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 4, 7, stride=8)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.conv(x / 255).mean(dim=(2, 3))
+
+    class L1Distance(torch.nn.Module):
+        def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            return (x - y).abs().mean(dim=(1, 2, 3))
+
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(Features()).save(str(tmp_path / "fid.pt"))
+        torch.jit.script(L1Distance()).save(str(tmp_path / "lpips.pt"))
+    ds = tmp_path / "test"
+    subprocess.run([sys.executable, "-m", "egoavatar.cli.main", "studio", "capture", "--subject", "s1", "--sequence",
+                    "test_hmd", "--frames", "3", "--views", "holdout", "--size", "64", "--out", str(ds)],
+                   check=True, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
+    data = ViewDataset(ds)
+    rows = {"gt_geometry": (data.theta, data.vertices), "shifted": (data.theta, data.vertices + np.float32(0.05))}
+    plain = appearance("s1", ds, rows, frames=3, data=data)
+    assert set(plain["gt_geometry"]) == {"psnr", "ssim"}
+    scored = appearance("s1", ds, rows, frames=3, data=data, lpips_model=tmp_path / "lpips.pt",
+                        fid_model=tmp_path / "fid.pt")
+    good, bad = scored["gt_geometry"], scored["shifted"]
+    assert good["psnr"] == pytest.approx(plain["gt_geometry"]["psnr"])
+    assert 0 < good["lpips"] < bad["lpips"] and np.isfinite(good["fid"]) and good["fid"] >= 0
+    with pytest.raises(InvalidInputError):
+        appearance("s1", ds, rows, frames=3, data=data, lpips_model=tmp_path / "missing.pt")

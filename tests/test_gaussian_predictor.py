@@ -133,6 +133,48 @@ def test_tiny_training_lowers_the_loss_and_resumes(tiny_dataset, tmp_path):
         train("s1", tiny_dataset, tmp_path / "run", GaussianConfig(uv_resolution=32, width=0.125), TrainConfig())
 
 
+def test_body_finetune_keeps_the_head_of_the_nohmd_model(s1, tiny_dataset, tmp_path):
+    """The paper's training scheme: the body fine-tuned on train_hmd, the head held to the train_nohmd model."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from egoavatar.errors import InvalidInputError
+    from egoavatar.training.gaussian_predictor import TrainConfig, load_net, train
+
+    hmd = tmp_path / "hmd"
+    subprocess.run([sys.executable, "-m", "egoavatar.cli.main", "studio", "capture", "--subject", "s1", "--sequence",
+                    "train_hmd", "--frames", "4", "--views", "2", "--size", "64", "--out", str(hmd)],
+                   check=True, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
+    gcfg = GaussianConfig(uv_resolution=64, width=0.125)
+    small = dict(views_per_step=2, eval_every=10, checkpoint_every=10, val_fraction=0.25, val_pairs=2)
+    train("s1", tiny_dataset, tmp_path / "nohmd", gcfg, TrainConfig(minutes=5, max_steps=10, **small))
+    init = tmp_path / "nohmd" / "checkpoint.pt"
+    with pytest.raises(InvalidInputError, match="needs init"):
+        train("s1", hmd, tmp_path / "x", gcfg, TrainConfig(body_only=True))
+    with pytest.raises(InvalidInputError, match="trained with"):
+        train("s1", hmd, tmp_path / "x", GaussianConfig(uv_resolution=32, width=0.125), TrainConfig(init=str(init)))
+    table = TexelTable.build(s1, 64)
+    v = torch.from_numpy(np.load(hmd / "meshes.npz")["template_vertices"][:1])
+    nmap = normal_map(texel_geometry(v, s1.template.faces, table)[1], table)
+    idx = table.rows * 64 + table.cols
+
+    def drift(w_anchor: float, name: str) -> tuple[float, float]:
+        """Mean |raw change| on the head texels and on the body texels after a body fine-tune."""
+        train("s1", hmd, tmp_path / name, gcfg, TrainConfig(minutes=5, max_steps=12, lr=3e-3, lr_base=3e-2,
+                                                            init=str(init), body_only=True, w_head_anchor=w_anchor,
+                                                            **small))
+        a, b = load_net(init), load_net(tmp_path / name / "checkpoint.pt")
+        with torch.no_grad():
+            d = (b(nmap, torch.zeros(1, 3)) - a(nmap, torch.zeros(1, 3))).abs().flatten(2)[0][:, idx].mean(0)
+        return float(d[table.is_head].mean()), float(d[~table.is_head].mean())
+
+    head_free, body_free = drift(0.0, "free")
+    head_anchored, body_anchored = drift(20.0, "anchored")
+    assert body_anchored > 0.2 * body_free  # the body still learns
+    assert head_anchored < 0.5 * head_free, (head_anchored, head_free)  # the head stays the nohmd model's
+
+
 def test_onnx_export_parity(s1, tmp_path):
     cfg = GaussianConfig(uv_resolution=64, width=0.125)
     net = GaussianPredictorNet(cfg).eval()

@@ -65,13 +65,21 @@ def geometry(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_
 @handle_errors
 def appearance(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
                frames: Annotated[int, typer.Option(help="Frames evaluated (evenly spread).")] = 40,
-               every: Annotated[int, typer.Option(help="P2SD (reported beside) on every N-th frame")] = 8) -> None:
+               every: Annotated[int, typer.Option(help="P2SD (reported beside) on every N-th frame")] = 8,
+               lpips_model: Annotated[Path | None, typer.Option(
+                   envvar="EGOAVATAR_LPIPS_MODEL", help="An LPIPS network (TorchScript or torch.export .pt2, "
+                   "(x, y) in [-1, 1] -> distance): adds lpips*. Skipped without.")] = None,
+               fid_model: Annotated[Path | None, typer.Option(
+                   envvar="EGOAVATAR_FID_MODEL", help="An FID feature network (TorchScript or .pt2, [B, 3, 299, "
+                   "299] in [0, 255] -> [B, D], e.g. inception-2015-12-05.pt): adds fid*. Skipped without.")] = None,
+               ) -> None:
     """PSNR/SSIM on the hold-out views (head excluded): the full pipeline (psnr, ssim), ground-truth θ through
-    the avatar (*_gt_motion) and the studio's ground-truth surface (*_gt_geometry), with ms per frame."""
+    the avatar (*_gt_motion) and the studio's ground-truth surface (*_gt_geometry), with ms per frame; LPIPS
+    and FID when their networks are given."""
     from egoavatar.evaluation import appearance_report
 
-    _emit(appearance_report(avatar, dataset, frames, every, log=lambda m: console.print(m, highlight=False)),
-          json_out)
+    _emit(appearance_report(avatar, dataset, frames, every, log=lambda m: console.print(m, highlight=False),
+                            lpips_model=lpips_model, fid_model=fid_model), json_out)
 
 
 @app.command()

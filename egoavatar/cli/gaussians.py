@@ -29,20 +29,51 @@ def train(
     seed: Annotated[int, typer.Option()] = 0,
     texture_only: Annotated[bool, typer.Option("--texture-only", help="Train the DDC-style baseline (a "
                                                "view-independent dynamic texture) instead.")] = False,
+    idmrf_weights: Annotated[Path | None, typer.Option(help="A torchvision VGG19 state dict: turns the ID-MRF "
+                                                       "loss on (off without: no weights offline).")] = None,
 ) -> None:
-    """Train on multi-view images with L1 + SSIM (ID-MRF needs VGG weights: off here)."""
-    from rich.progress import Progress
-
+    """Train on multi-view images with L1 + SSIM, + ID-MRF when VGG19 weights are given."""
     from egoavatar.gaussian_predictor import GaussianConfig
     from egoavatar.training.gaussian_predictor import TrainConfig
+
+    _run_training("training", avatar, dataset, out,
+                  GaussianConfig(uv_resolution=uv, width=width, texture_only=texture_only),
+                  TrainConfig(minutes=minutes, views_per_step=views_per_step, seed=seed,
+                              idmrf_weights=str(idmrf_weights) if idmrf_weights else None))
+
+
+def _run_training(label: str, avatar: str, dataset: Path, out: Path, gcfg, tcfg) -> None:
+    """The training loop under a progress bar (step, loss), then its metadata printed."""
+    from rich.progress import Progress
+
     from egoavatar.training.gaussian_predictor import train as run
 
     with Progress(console=console) as bar:
-        task = bar.add_task("training", total=None)
-        meta = run(avatar, dataset, out, GaussianConfig(uv_resolution=uv, width=width, texture_only=texture_only),
-                   TrainConfig(minutes=minutes, views_per_step=views_per_step, seed=seed),
-                   progress=lambda s, loss: bar.update(task, description=f"step {s} loss {loss:.4f}"))
+        task = bar.add_task(label, total=None)
+        meta = run(avatar, dataset, out, gcfg, tcfg,
+                   progress=lambda s, loss: bar.update(task, description=f"{label}: step {s} loss {loss:.4f}"))
     console.print(json.dumps(meta, indent=1))
+
+
+@app.command()
+@handle_errors
+def finetune(
+    init: Annotated[Path, typer.Option(help="The train_nohmd checkpoint.pt (its head is kept).")],
+    dataset: Annotated[Path, typer.Option(help="Studio dataset with dome views of the train_hmd sequence.")],
+    out: Annotated[Path, typer.Option(help="Run directory (checkpoint, loss.png, train.json); resumes if present.")],
+    avatar: Annotated[str, typer.Option()] = "s1",
+    minutes: Annotated[float, typer.Option(help="Wall-clock budget.")] = 12.0,
+    lr: Annotated[float, typer.Option(help="UNet learning rate (the per-texel base map: 15x).")] = 3e-4,
+    views_per_step: Annotated[int, typer.Option()] = 3,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Fine-tune the body Gaussians on train_hmd (paper "Training Scheme"): head and headset pixels out of
+    the loss, the head texels held to the train_nohmd model's outputs."""
+    from egoavatar.training.gaussian_predictor import TrainConfig, checkpoint_config
+
+    _run_training("fine-tuning", avatar, dataset, out, checkpoint_config(init),
+                  TrainConfig(minutes=minutes, views_per_step=views_per_step, seed=seed, init=str(init),
+                              body_only=True, lr=lr, lr_base=15 * lr))
 
 
 @app.command()

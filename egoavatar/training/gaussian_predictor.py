@@ -1,8 +1,16 @@
 """Training the GaussianPredictor on a studio dataset's multi-view images (L1 + SSIM; ID-MRF pluggable).
 
+The paper's training scheme: all Gaussians are trained on ``train_nohmd``; the body Gaussians are then
+fine-tuned on ``train_hmd`` (``TrainConfig.init`` + ``body_only``), where the headset hides the face. There
+the head and headset pixels are left out of the image loss, and the head texels' raw outputs are held
+to the ``train_nohmd`` model's (an L1 anchor, ``w_head_anchor``), so that one network carries the
+``train_nohmd`` head and the fine-tuned body: the assembly happens in training, and inference runs a
+single UNet instead of two (deliberate: a second UNet would double the predictor's per-frame cost).
+
 ID-MRF needs pretrained VGG features, which cannot be downloaded here: ``--idmrf-weights PATH``
-loads a user-supplied torchvision VGG19 state dict; without it the term is off and the run's
-metadata says so.
+loads a user-supplied torchvision VGG19 state dict (``egoavatar.perceptual``); without it the term is
+off and the run's metadata says so. Its weight ``w_idmrf`` (0.02 against L1 1, SSIM 0.2) is a starting
+point we could not tune without the weights.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from kornia.losses import ssim_loss
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
+from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.gaussian_predictor import (
     GaussianConfig,
     GaussianPredictorNet,
@@ -28,6 +37,7 @@ from egoavatar.gaussian_predictor import (
     render_gaussians,
     texel_geometry,
 )
+from egoavatar.perceptual import IDMRFLoss, VGG19Features
 
 
 @dataclass
@@ -46,6 +56,10 @@ class TrainConfig:
     val_fraction: float = 0.1  # the last frames of the sequence (unseen motion), contiguous
     val_pairs: int = 6  # fixed (frame, view) pairs evaluated every ``eval_every`` steps
     idmrf_weights: str | None = None
+    w_idmrf: float = 0.02
+    init: str | None = None  # warm start: a checkpoint.pt whose weights (and GaussianConfig) this run starts from
+    body_only: bool = False  # fine-tune the body: head/headset pixels out of the loss, head texels anchored to init
+    w_head_anchor: float = 1.0
 
 
 class ViewDataset:
@@ -56,7 +70,7 @@ class ViewDataset:
         cams = json.loads((root / "cameras.json").read_text())["cameras"]
         self.cameras = [Camera.from_json(c) for c in cams if c["name"] != "ego"]
         if not self.cameras:
-            raise ValueError(f"{root} has no studio views (capture with --views N)")
+            raise InvalidInputError(f"{root} has no studio views (capture with --views N)")
         meshes = np.load(root / "meshes.npz")
         self.vertices = meshes["template_vertices"]
         self.theta = np.load(root / "motion.npz")["theta"]
@@ -84,22 +98,40 @@ def plot_curve(path: Path, history: list[dict], title: str = "") -> None:
 
 
 def frame_gaussians(net: GaussianPredictorNet, data: ViewDataset, f: int, table: TexelTable, faces: torch.Tensor,
-                    root_rest: np.ndarray, gcfg: GaussianConfig) -> dict[str, torch.Tensor]:
-    """One training frame's Gaussians (ground-truth template mesh, the UNet's root input as at inference)."""
+                    root_rest: np.ndarray, gcfg: GaussianConfig, teacher: GaussianPredictorNet | None = None
+                    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """One training frame's Gaussians (ground-truth template mesh, the UNet's root input as at inference)
+    and the head anchor: mean |raw − teacher's raw| over the head texels (0 without a teacher)."""
     v = torch.from_numpy(data.vertices[f : f + 1])
     pos, n, q = texel_geometry(v, faces, table)
     root = torch.from_numpy((data.theta[f : f + 1, :3] + root_rest).astype(np.float32))
-    raw = net(normal_map(n, table), root)
-    return {k: x[0] for k, x in assemble(raw, table, pos, q, gcfg).items()}
+    nmap = normal_map(n, table)
+    raw = net(nmap, root)
+    anchor = raw.new_zeros(())
+    if teacher is not None:
+        with torch.no_grad():
+            ref = teacher(nmap, root)
+        R = table.resolution
+        idx = (table.rows * R + table.cols)[table.is_head]
+        anchor = (raw.flatten(2)[:, :, idx] - ref.flatten(2)[:, :, idx]).abs().mean()
+    return {k: x[0] for k, x in assemble(raw, table, pos, q, gcfg).items()}, anchor
 
 
-def view_loss(g: dict[str, torch.Tensor], cam: Camera, target: torch.Tensor, tcfg: TrainConfig
+def view_loss(g: dict[str, torch.Tensor], cam: Camera, target: torch.Tensor, tcfg: TrainConfig,
+              exclude: torch.Tensor | None = None, idmrf: IDMRFLoss | None = None
               ) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> (weighted L1 + SSIM loss, mse) of one rendered view against its target image."""
+    """-> (weighted L1 + SSIM (+ ID-MRF) loss, mse) of one rendered view against its target image [H, W, 3];
+    ``exclude`` [H, W] bool: pixels left out (both images black there)."""
     rgb, _ = render_gaussians(g, cam)
+    if exclude is not None:
+        keep = (~exclude).to(rgb.dtype)[..., None]
+        rgb, target = rgb * keep, target * keep
     l1 = (rgb - target).abs().mean()
     ss = ssim_loss(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], window_size=7)
-    return tcfg.w_l1 * l1 + tcfg.w_ssim * ss, (rgb - target).square().mean()
+    loss = tcfg.w_l1 * l1 + tcfg.w_ssim * ss
+    if idmrf is not None:
+        loss = loss + tcfg.w_idmrf * idmrf(rgb, target)
+    return loss, (rgb - target).square().mean()
 
 
 def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: TrainConfig, progress=None) -> dict:
@@ -114,6 +146,19 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
     faces = char.template.faces
     root_rest = char.joint_centers[0].numpy()
     net = GaussianPredictorNet(gcfg)
+    teacher = None
+    if tcfg.init:
+        init = load_net(Path(tcfg.init))
+        if init.cfg != gcfg:
+            raise InvalidInputError(f"--init {tcfg.init} was trained with {asdict(init.cfg)}, not {asdict(gcfg)}")
+        net.load_state_dict(init.state_dict())
+        if tcfg.body_only:  # batch statistics as the student's, running statistics frozen (momentum 0)
+            teacher = init.requires_grad_(False).train()
+            for m in teacher.modules():
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                    m.momentum = 0.0
+    elif tcfg.body_only:
+        raise InvalidInputError("body_only fine-tuning needs init (the train_nohmd checkpoint whose head it keeps)")
     groups = [{"params": list(net.unet.parameters()), "lr": tcfg.lr, "base_lr": tcfg.lr}]
     if net.base is not None:
         groups.append({"params": [net.base], "lr": tcfg.lr_base, "base_lr": tcfg.lr_base})
@@ -131,14 +176,13 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
     if ckpt.is_file():  # resume
         state = torch.load(ckpt, weights_only=False)
         if GaussianConfig.from_dict(state.get("gcfg", {})) != gcfg:  # fields added later take their defaults
-            raise ValueError(f"{ckpt} was trained with {state.get('gcfg')}, not {asdict(gcfg)}: use another --out")
+            raise InvalidInputError(f"{ckpt} was trained with {state.get('gcfg')}, not {asdict(gcfg)}: use another --out")
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
         for gr, lr in zip(opt.param_groups, [tcfg.lr, tcfg.lr_base], strict=False):  # this run's rates
             gr["base_lr"] = lr
         losses, history, step, spent = state["losses"], state.get("history", []), state["step"], state.get("seconds", 0.0)
-    if tcfg.idmrf_weights:
-        raise NotImplementedError("ID-MRF with user-supplied VGG weights is not wired in this version")
+    idmrf = IDMRFLoss(VGG19Features.from_file(tcfg.idmrf_weights)) if tcfg.idmrf_weights else None
 
     def save() -> None:
         torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "losses": losses, "history": history,
@@ -151,8 +195,9 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
             ls, ps = [], []
             for f, ci in val_pairs:
                 cam = data.cameras[ci]
-                target, _, _ = data.image(cam, f)
-                loss, mse = view_loss(frame_gaussians(net, data, f, table, faces, root_rest, gcfg), cam, target, tcfg)
+                target, _, head = data.image(cam, f)
+                g, _ = frame_gaussians(net, data, f, table, faces, root_rest, gcfg)
+                loss, mse = view_loss(g, cam, target, tcfg, head if tcfg.body_only else None)
                 ls.append(float(loss))
                 ps.append(10 * math.log10(1.0 / max(float(mse), 1e-10)))
         net.train()
@@ -171,10 +216,13 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
         for gr in opt.param_groups:
             gr["lr"] = gr["base_lr"] * (tcfg.lr_final_fraction + (1 - tcfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * p)))
         f = int(rng.integers(n_train))
-        g = frame_gaussians(net, data, f, table, faces, root_rest, gcfg)
+        g, anchor = frame_gaussians(net, data, f, table, faces, root_rest, gcfg, teacher)
         k = min(tcfg.views_per_step, len(data.cameras))
-        loss = sum(view_loss(g, data.cameras[int(ci)], data.image(data.cameras[int(ci)], f)[0], tcfg)[0]
-                   for ci in rng.choice(len(data.cameras), size=k, replace=False)) / k
+        loss = tcfg.w_head_anchor * anchor
+        for ci in rng.choice(len(data.cameras), size=k, replace=False):
+            target, _, head = data.image(data.cameras[int(ci)], f)
+            loss = loss + view_loss(g, data.cameras[int(ci)], target, tcfg, head if tcfg.body_only else None,
+                                    idmrf)[0] / k
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -190,14 +238,26 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
     if not history or history[-1]["step"] != step:
         history.append(validate())
     save()
+    idmrf_note = (f"on: VGG19 {tcfg.idmrf_weights}, weight {tcfg.w_idmrf}" if idmrf is not None
+                  else "off (no VGG19 weights given: --idmrf-weights)")
     meta = {"steps": step, "final_loss": float(np.mean(losses[-20:])) if losses else None,
             "val_psnr": history[-1]["val_psnr"], "seconds": spent, "dataset": str(dataset), "config": asdict(gcfg),
-            "train": asdict(tcfg), "idmrf": "off (no VGG weights available offline)"}
+            "train": asdict(tcfg), "idmrf": idmrf_note,
+            "val_psnr_region": "body, head and headset excluded" if tcfg.body_only else "whole image"}
     (out / "train.json").write_text(json.dumps(meta, indent=1))
     return meta
 
 
+def checkpoint_config(checkpoint: Path) -> GaussianConfig:
+    """The GaussianConfig a checkpoint was trained with."""
+    if not Path(checkpoint).is_file():
+        raise NotFoundError(f"no checkpoint at {checkpoint}")
+    return GaussianConfig.from_dict(torch.load(checkpoint, weights_only=False).get("gcfg", {}))
+
+
 def load_net(checkpoint: Path) -> GaussianPredictorNet:
+    if not Path(checkpoint).is_file():
+        raise NotFoundError(f"no checkpoint at {checkpoint}")
     state = torch.load(checkpoint, weights_only=False)
     net = GaussianPredictorNet(GaussianConfig.from_dict(state["gcfg"]))
     net.load_state_dict(state["net"])
