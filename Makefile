@@ -101,11 +101,13 @@ datasets: setup
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --stride 2 --out data/$(SUBJECT)_train_nohmd_geo --force
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out data/$(SUBJECT)_test_hmd --force
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views 0 --out data/$(SUBJECT)_train_hmd --force
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views train --size 256 --stride 4 --out data/$(SUBJECT)_train_nohmd_256 --force
+	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views train --size 256 --stride 8 --out data/$(SUBJECT)_train_hmd_256 --force
 
 # A whole avatar bundle for one subject (assets/avatars/$(SUBJECT)), every component registered in its
 # manifest: `make avatar SUBJECT=s2`. CPU time on 2 cores: roughly 4-5 h (captures ~1 h, detector
-# personalisation 20 min, MotionDeformer 55 min, GaussianPredictor 70 min on the 32 dome views at 256² of
-# train_nohmd + 12 min body fine-tuning on train_hmd (the paper's scheme), texture baseline 12 min);
+# personalisation 20 min, MotionDeformer 55 min, GaussianPredictor 55 min on the 32 dome views at 256² of
+# train_nohmd + 12 min body fine-tuning on train_hmd (the paper's scheme), texture baseline 10 min);
 # the generic detector (assets/models) is shared by every subject: `make pose-generic`.
 AVATAR_DATA := data/$(SUBJECT)
 avatar: setup
@@ -118,10 +120,10 @@ avatar: setup
 	$(BIN)/egoavatar geometry train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/motion_deformer/$(SUBJECT) --avatar $(SUBJECT) --export
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views train --size 256 --stride 4 --out $(AVATAR_DATA)_train_nohmd_256
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views train --size 256 --stride 8 --out $(AVATAR_DATA)_train_hmd_256
-	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/gp_$(SUBJECT) --avatar $(SUBJECT) --minutes 70
+	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/gp_$(SUBJECT) --avatar $(SUBJECT) --minutes 55
 	$(BIN)/egoavatar gaussians finetune --init runs/gp_$(SUBJECT)/checkpoint.pt --dataset $(AVATAR_DATA)_train_hmd_256 --out runs/gp_$(SUBJECT)_body --avatar $(SUBJECT) --minutes 12
 	$(BIN)/egoavatar gaussians export --checkpoint runs/gp_$(SUBJECT)_body/checkpoint.pt --avatar $(SUBJECT)
-	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/texture_$(SUBJECT) --avatar $(SUBJECT) --minutes 12 --width 0.125 --texture-only
+	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/texture_$(SUBJECT) --avatar $(SUBJECT) --minutes 10 --width 0.125 --texture-only
 	$(BIN)/egoavatar gaussians export --checkpoint runs/texture_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
 	@du -sh assets/avatars/$(SUBJECT)
 
