@@ -4,7 +4,8 @@ head excluded, ground-truth geometry) — the figures of docs/BENCHMARKS.md, "Se
   free-map   fit free per-texel 59-channel maps (no UNet) by Adam, on a training dataset's dome views
              (--train DIR) or on one test frame's own hold-out views (--train test), and report the
              hold-out PSNR every 100 steps
-  checkpoint the hold-out PSNR / SSIM of a GaussianPredictor training checkpoint (torch, no export)
+  checkpoint the hold-out PSNR / SSIM of a GaussianPredictor training checkpoint (torch, no export),
+             optionally with its SH colour truncated to a lower degree (--sh-degree)
 
 Run: .venv/bin/python benchmarks/gp_diagnosis.py free-map --train data/s1_train_nohmd_256 --steps 301
 """
@@ -95,11 +96,16 @@ def checkpoint(args, char, test: ViewDataset) -> None:
 
     def gaussians(f: int) -> dict:
         pos, n, q = texel_geometry(torch.from_numpy(test.vertices[f][None]), char.template.faces, table)
-        raw = net(normal_map(n, table), torch.from_numpy(root_position(test.theta[f], char)[None]))
-        return {k: x[0] for k, x in assemble(raw, table, pos, q, net.cfg).items()}
+        with torch.no_grad():
+            raw = net(normal_map(n, table), torch.from_numpy(root_position(test.theta[f], char)[None]))
+        g = {k: x[0] for k, x in assemble(raw, table, pos, q, net.cfg).items()}
+        if args.sh_degree is not None:  # view dependence truncated: higher SH bands zeroed
+            g["sh"] = g["sh"].clone()
+            g["sh"][:, (args.sh_degree + 1) ** 2:] = 0
+        return g
 
     psnr, ssim = holdout_scores(test, gaussians)
-    print({"psnr_gt_geometry": psnr, "ssim_gt_geometry": ssim})
+    print({"psnr_gt_geometry": psnr, "ssim_gt_geometry": ssim, "sh_degree": args.sh_degree})
 
 
 def main() -> None:
@@ -113,6 +119,7 @@ def main() -> None:
     fm.add_argument("--uv", type=int, default=128)
     ck = sub.add_parser("checkpoint")
     ck.add_argument("checkpoint")
+    ck.add_argument("--sh-degree", type=int, default=None, help="truncate the SH colour to this degree")
     args = p.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(1 if args.cmd == "free-map" else 2)
