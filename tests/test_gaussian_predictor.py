@@ -261,3 +261,21 @@ def test_the_body_stays_opaque_at_four_times_the_resolution(s1):
     inside = cv2.erode(inside.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # away from the contour
     assert inside.sum() > 2000
     assert a_hi.numpy()[inside].mean() > 0.9, a_hi.numpy()[inside].mean()
+
+
+def test_training_with_user_vgg19_weights_turns_id_mrf_on(tiny_dataset, tmp_path):
+    from egoavatar.errors import NotFoundError
+    from egoavatar.perceptual import VGG19Features
+    from egoavatar.training.gaussian_predictor import TrainConfig, train
+
+    vgg = tmp_path / "vgg19.pth"
+    torch.save({f"features.{k}": v for k, v in VGG19Features().features.state_dict().items()}, vgg)
+    gcfg = GaussianConfig(uv_resolution=32, width=0.125)
+    small = dict(minutes=5, max_steps=2, views_per_step=1, eval_every=2, checkpoint_every=2, val_fraction=0.25,
+                 val_pairs=1)
+    plain = train("s1", tiny_dataset, tmp_path / "plain", gcfg, TrainConfig(**small))
+    with_idmrf = train("s1", tiny_dataset, tmp_path / "idmrf", gcfg, TrainConfig(idmrf_weights=str(vgg), **small))
+    assert plain["idmrf"].startswith("off") and with_idmrf["idmrf"].startswith("on")
+    assert with_idmrf["final_loss"] > plain["final_loss"]  # same seed and steps: the extra term adds to the loss
+    with pytest.raises(NotFoundError):
+        train("s1", tiny_dataset, tmp_path / "x", gcfg, TrainConfig(idmrf_weights=str(tmp_path / "none.pth"), **small))
