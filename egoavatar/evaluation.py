@@ -204,9 +204,13 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     appearance model alone), with the per-frame ms of prediction and rendering; LPIPS / FID with the user's
     networks (``lpips*``, ``fid*``), otherwise a ``perceptual`` note saying why they are absent."""
     from egoavatar.bundle import AvatarBundle
+    from egoavatar.perceptual import load_network
     from egoavatar.training.gaussian_predictor import ViewDataset
 
     dataset = _require_dataset(dataset, AvatarBundle.open(avatar).subject)
+    for path, what in ((lpips_model, "LPIPS"), (fid_model, "FID")):  # fail before minutes of geometry, not after
+        if path is not None:
+            load_network(path, what)
     geo = geometry_and_motion(avatar, dataset, every, log, rows=("full", "w/ GT motion"))
     data = ViewDataset(dataset)
     rows = {"pipeline": (geo["theta"]["full"], geo["vertices"]["full"]),

@@ -42,6 +42,9 @@ def test_eval_appearance_refuses_an_unfinished_dataset(tmp_path):
 
     with pytest.raises(InvalidInputError, match="not a finished studio dataset"):
         appearance_report("s1", tmp_path)
+    (tmp_path / "dataset.json").write_text("{}")  # looks finished: the bad network file is reported first
+    with pytest.raises(InvalidInputError, match="no LPIPS model"):
+        appearance_report("s1", tmp_path, lpips_model=tmp_path / "missing.pt")
 
 
 def test_masked_psnr_ssim_excludes_the_head_and_crops_to_the_body():
