@@ -143,7 +143,8 @@ PERCEPTUAL_SKIPPED = ("LPIPS and FID skipped: no --lpips-model / --fid-model giv
 
 def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.ndarray]], frames: int = 12,
                component: str = "gaussian_predictor", timing: bool = False, data=None,
-               lpips_model: Path | None = None, fid_model: Path | None = None) -> dict[str, dict[str, float]]:
+               lpips_model: Path | torch.nn.Module | None = None, fid_model: Path | torch.nn.Module | None = None
+               ) -> dict[str, dict[str, float]]:
     """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]); with ``timing``, also
     the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``). ``data``: the
     dataset's ViewDataset when the caller has it open already. With user-supplied networks, also ``lpips``
@@ -157,8 +158,8 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
     bundle = AvatarBundle.open(avatar)
     if component not in bundle.manifest["components"]:
         raise NotFoundError(f"avatar {bundle.subject} has no {component}")
-    lp = load_network(lpips_model, "LPIPS") if lpips_model else None
-    fm = load_network(fid_model, "FID") if fid_model else None
+    lp = load_network(lpips_model, "LPIPS") if lpips_model is not None else None
+    fm = load_network(fid_model, "FID") if fid_model is not None else None
     gp = GaussianPredictor(bundle.character(), bundle.path(component))
     data = data if data is not None else ViewDataset(dataset)
     cams, idx = holdout_selection(data, frames)
@@ -208,16 +209,16 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     from egoavatar.training.gaussian_predictor import ViewDataset
 
     dataset = _require_dataset(dataset, AvatarBundle.open(avatar).subject)
-    for path, what in ((lpips_model, "LPIPS"), (fid_model, "FID")):  # fail before minutes of geometry, not after
-        if path is not None:
-            load_network(path, what)
+    # loaded (and a bad file reported) before the minutes of geometry, then handed on as loaded networks
+    lpips_net = load_network(lpips_model, "LPIPS") if lpips_model is not None else None
+    fid_net = load_network(fid_model, "FID") if fid_model is not None else None
     geo = geometry_and_motion(avatar, dataset, every, log, rows=("full", "w/ GT motion"))
     data = ViewDataset(dataset)
     rows = {"pipeline": (geo["theta"]["full"], geo["vertices"]["full"]),
             "gt_motion": (geo["theta"]["w/ GT motion"], geo["vertices"]["w/ GT motion"]),
             "gt_geometry": (data.theta, data.vertices)}
-    app = appearance(avatar, dataset, rows, frames, timing=True, data=data, lpips_model=lpips_model,
-                     fid_model=fid_model)
+    app = appearance(avatar, dataset, rows, frames, timing=True, data=data, lpips_model=lpips_net,
+                     fid_model=fid_net)
     cams, idx = holdout_selection(data, frames)
     out = {"avatar": str(avatar), "dataset": str(dataset), "frames": len(idx), "views": [c.name for c in cams]}
     for row, suffix in (("pipeline", ""), ("gt_motion", "_gt_motion"), ("gt_geometry", "_gt_geometry")):

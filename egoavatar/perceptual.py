@@ -127,11 +127,14 @@ class IDMRFLoss(nn.Module):
         return sum(id_mrf(fr[k], ft[k].detach()) for k in IDMRF_LAYERS)
 
 
-def load_network(path: str | Path, what: str) -> torch.nn.Module:
+def load_network(path: str | Path | torch.nn.Module, what: str) -> torch.nn.Module:
     """A user-supplied network (LPIPS, FID features) on the CPU: a ``torch.export`` program (``.pt2``) or,
-    as the published LPIPS / Inception files are, TorchScript (any other suffix)."""
+    as the published LPIPS / Inception files are, TorchScript (any other suffix); one already loaded is
+    returned as it is."""
     import warnings
 
+    if isinstance(path, torch.nn.Module):
+        return path
     path = Path(path)
     if not path.is_file():
         raise NotFoundError(f"no {what} model at {path}")

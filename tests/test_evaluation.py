@@ -73,32 +73,18 @@ def test_appearance_scores_lpips_and_fid_with_user_networks(tmp_path):
     """The LPIPS / FID plumbing of `eval appearance` with locally made networks (no pretrained weights here)."""
     import subprocess
     import sys
-    import warnings
     from pathlib import Path
 
     import numpy as np
     import torch
+    from perceptual_nets import L1Distance, TinyFeatures, save_torchscript
 
     from egoavatar.evaluation import appearance
     from egoavatar.training.gaussian_predictor import ViewDataset
 
-    class Features(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.conv = torch.nn.Conv2d(3, 4, 7, stride=8)
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return self.conv(x / 255).mean(dim=(2, 3))
-
-    class L1Distance(torch.nn.Module):
-        def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-            return (x - y).abs().mean(dim=(1, 2, 3))
-
     torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.jit.script(Features()).save(str(tmp_path / "fid.pt"))
-        torch.jit.script(L1Distance()).save(str(tmp_path / "lpips.pt"))
+    save_torchscript(TinyFeatures(), tmp_path / "fid.pt")
+    save_torchscript(L1Distance(), tmp_path / "lpips.pt")
     ds = tmp_path / "test"
     subprocess.run([sys.executable, "-m", "egoavatar.cli.main", "studio", "capture", "--subject", "s1", "--sequence",
                     "test_hmd", "--frames", "3", "--views", "holdout", "--size", "64", "--out", str(ds)],

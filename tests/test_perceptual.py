@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from perceptual_nets import L1Distance, TinyFeatures, save_torchscript
 
 from egoavatar.errors import ArtifactError, NotFoundError
 from egoavatar.perceptual import (
@@ -85,29 +86,11 @@ def test_frechet_distance_of_gaussians_in_closed_form():
     assert fid(a, a + np.array([2.0, 0.0, 0.0])) == pytest.approx(4.0, abs=1e-6)
 
 
-class _TinyFeatures(torch.nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.conv = torch.nn.Conv2d(3, 8, 5, stride=4)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv(x / 255).mean(dim=(2, 3))
-
-
-class _TinyLPIPS(torch.nn.Module):
-    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return (x - y).abs().mean(dim=(1, 2, 3))
-
-
 def test_lpips_and_fid_networks_load_and_score(tmp_path):
-    import warnings
-
     torch.manual_seed(3)
     x = torch.rand(1, 3, 32, 32)  # exported for one 32² pair (a user exports with dynamic shapes)
-    torch.export.save(torch.export.export(_TinyLPIPS(), (x, torch.rand_like(x))), str(tmp_path / "lpips.pt2"))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.jit.script(_TinyFeatures()).save(str(tmp_path / "feat.pt"))  # the published files' format
+    torch.export.save(torch.export.export(L1Distance(), (x, torch.rand_like(x))), str(tmp_path / "lpips.pt2"))
+    save_torchscript(TinyFeatures(), tmp_path / "feat.pt")  # the published files' format
     feat, lp = load_network(tmp_path / "feat.pt", "FID"), load_network(tmp_path / "lpips.pt2", "LPIPS")
     rng = np.random.default_rng(1)
     imgs = [rng.random((32, 32, 3)).astype(np.float32) for _ in range(20)]
