@@ -63,7 +63,7 @@ def finetune(
     out: Annotated[Path, typer.Option(help="Run directory (checkpoint, loss.png, train.json); resumes if present.")],
     avatar: Annotated[str, typer.Option()] = "s1",
     minutes: Annotated[float, typer.Option(help="Wall-clock budget.")] = 12.0,
-    lr: Annotated[float, typer.Option(help="UNet learning rate (the per-texel base map's keeps train's ratio).")] = 3e-4,
+    lr: Annotated[float, typer.Option(help="UNet learning rate (the per-texel base map's rate keeps the train command's ratio).")] = 3e-4,
     views_per_step: Annotated[int, typer.Option()] = 3,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
