@@ -334,9 +334,16 @@ def test_training_resumes_deterministically_and_evaluates(tmp_path):
     assert (tmp_path / "a" / "curves.png").is_file() and cv2.imread(str(tmp_path / "a" / "curves.png")) is not None
     # export, personalise from the exported weights, evaluate through a bundle
     gen = T.export_onnx(best_a, tmp_path / "models" / "generic.onnx", tmp_path / "models" / "generic.safetensors")
-    pcfg = T.TrainConfig(epochs=1, batch=4, lr=1e-4, warmup_steps=0, size=64, threads=1, augment=False)
-    best_p = T.train(pcfg, [datasets[0]], tmp_path / "p", init=tmp_path / "models" / "generic.safetensors",
-                     log=lambda s: None, stage="personalize")
+    pcfg = T.TrainConfig(epochs=1, batch=4, lr=1e-4, warmup_steps=0, size=64, threads=1, augment=False,
+                         rehearsal_frames=12)
+    with pytest.raises(InvalidInputError, match="rehearsal"):  # rehearsal frames asked for, no data to draw from
+        T.train(pcfg, [test_ds], tmp_path / "p0", init=tmp_path / "models" / "generic.safetensors",
+                log=lambda s: None, stage="personalize")
+    lines: list[str] = []
+    best_p = T.train(pcfg, [test_ds], tmp_path / "p", init=tmp_path / "models" / "generic.safetensors",
+                     log=lines.append, stage="personalize", rehearsal=tmp_path / "generic")
+    # 5 of the subject's 6 frames train (1 validates); 24 generic frames, every 2nd -> 12 rehearsal frames
+    assert any("+ 12 rehearsal frames" in m for m in lines) and any("17 train / 1 val" in m for m in lines)
     bundle = tmp_path / "bundle"
     bundle.mkdir()
     T.export_onnx(best_p, bundle / "pose_detector.onnx")

@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.errors import InvalidInputError
 
 app = typer.Typer(help="The EgoPoseDetector: generic pretraining, personalisation, ONNX export, evaluation.",
                   no_args_is_help=True)
@@ -68,6 +69,10 @@ def personalize(
     preset: PresetOpt = "default",
     epochs: EpochsOpt = None,
     minutes: MinutesOpt = None,
+    rehearsal: Annotated[Path | None, typer.Option(help="Generic data (`studio generic` output) to mix into the "
+                                                        "subject's frames: keeps the pretraining's pose variety.")] = None,
+    rehearsal_frames: Annotated[int | None, typer.Option(help="How many generic frames to mix in (default: as many "
+                                                              "as the subject's, with --rehearsal).")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
@@ -77,10 +82,16 @@ def personalize(
     from egoavatar.training import pose_detector as T
 
     bundle_dir = bundle or resolve_bundle_dir(subject)
-    cfg = T.preset(preset, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads)
+    datasets = T.find_datasets(data)
+    if rehearsal is not None and rehearsal_frames is None:
+        rehearsal_frames = sum(T.dataset_frames(d) for d in datasets)
+    if rehearsal is None and rehearsal_frames:
+        raise InvalidInputError("--rehearsal-frames needs --rehearsal DIR (the generic data)")
+    cfg = T.preset(preset, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads,
+                   rehearsal_frames=rehearsal_frames)
     init_path = init or T.generic_model_path(".safetensors")
-    best = T.train(cfg, T.find_datasets(data), run or Path("runs/pose") / subject, init=init_path, resume=resume,
-                   log=console.print, stage="personalize")
+    best = T.train(cfg, datasets, run or Path("runs/pose") / subject, init=init_path, resume=resume,
+                   log=console.print, stage="personalize", rehearsal=rehearsal)
     T.export_onnx(best, bundle_dir / "pose_detector.onnx")
     register_component(bundle_dir, "pose_detector", "pose_detector.onnx", _command(), subject)
     console.print(f"wrote {bundle_dir / 'pose_detector.onnx'} and registered it in {bundle_dir / 'manifest.json'}")

@@ -13,6 +13,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.errors import InvalidInputError
 from egoavatar.paths import assets_dir
 
 app = typer.Typer(help="The virtual capture studio: motion, clothing, cameras, ray-cast datasets.", no_args_is_help=True)
@@ -41,7 +42,6 @@ def capture(
     force: Annotated[bool, typer.Option(help="Overwrite an existing dataset directory.")] = False,
 ) -> None:
     """Render a studio dataset (ego fisheye video + dome views + ground truth)."""
-    from egoavatar.errors import InvalidInputError
     from egoavatar.studio.capture import CaptureConfig
     from egoavatar.studio.capture import capture as run_capture
 
@@ -78,15 +78,24 @@ def generic(
     seed: Annotated[int, typer.Option()] = 0,
     ego_scale: Annotated[float, typer.Option(help="Ego image scale of the native 1280×1024.")] = 0.25,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = 2,
+    pose_variety: Annotated[float, typer.Option(min=0.0, max=0.5, help=(
+        "New motions from the pool's clips: arms swapped in from other clips and smooth joint-angle offsets of "
+        "this fraction of each DoF's range (0 = the clips as captured)."))] = 0.0,
+    shard: Annotated[str, typer.Option(help="k/n: capture only people i with i % n == k (run n side by side, "
+                                            "--workers 1 each).")] = "0/1",
 ) -> None:
     """Ego-only datasets of random people for detector pretraining (resumable; needs the 'studio' extra)."""
     from egoavatar.studio.generic import capture_generic
 
+    try:
+        k, n = (int(x) for x in shard.split("/"))
+    except ValueError:
+        raise InvalidInputError(f"--shard must be k/n (e.g. 0/2), got {shard!r}") from None
     command = "egoavatar studio generic " + " ".join(shlex.quote(a) for a in sys.argv[3:])
     with _bar() as bar:
         task = bar.add_task("random people", total=people, rate="")
         capture_generic(out, people, frames, seed, ego_scale, workers,
-                        lambda d, t: bar.update(task, completed=d, total=t), command)
+                        lambda d, t: bar.update(task, completed=d, total=t), command, pose_variety, (k, n))
     console.print(f"wrote {people} people to {out}")
 
 

@@ -193,8 +193,9 @@ def _keypoint_visibility(char, body: np.ndarray, T_head, ego: Camera, joints: np
 
 # ----------------------------------------------------------------------------- the capture
 def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, char: Character | None = None,
-            look=None, lighting=None, style: str | None = None) -> dict:
-    """Write one dataset. ``char``/``look``/``lighting``/``style`` override the subject's (generic studio)."""
+            look=None, lighting=None, style: str | None = None, motion: tuple[np.ndarray, list[dict]] | None = None) -> dict:
+    """Write one dataset. ``char``/``look``/``lighting``/``style`` override the subject's and ``motion`` (θ [T, 54],
+    clip spans) the retargeted ``cfg.motion`` clips (generic studio: a perturbed motion built from them)."""
     if cfg.sequence not in SEQUENCES:
         raise InvalidInputError(f"unknown sequence {cfg.sequence!r}; known: {', '.join(SEQUENCES)}")
     if cfg.size < 16 or cfg.size > 4096:
@@ -207,7 +208,12 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
     from egoavatar.studio.mocap import sequence_clips
 
     clips = cfg.motion or sequence_clips(cfg.sequence)
-    theta, spans = sequence_motion(char, clips)
+    if motion is None:
+        theta, spans = sequence_motion(char, clips)
+    else:
+        theta, spans = np.asarray(motion[0], dtype=np.float32), motion[1]
+        if theta.ndim != 2 or theta.shape[1] != S.NUM_DOF or not np.isfinite(theta).all():
+            raise InvalidInputError(f"motion override must be a finite [T, {S.NUM_DOF}], got {theta.shape}")
     if cfg.frames is not None:
         if cfg.frames < 1:
             raise InvalidInputError("--frames must be ≥ 1")

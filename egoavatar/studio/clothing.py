@@ -63,9 +63,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """[V, 3], [F, 3] -> area-weighted unit vertex normals [V, 3]."""
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
+    idx = faces.ravel()  # each face's normal onto its three corners (bincount: far faster than np.add.at)
+    n = np.stack([np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=len(vertices)) for c in range(3)], 1)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
@@ -73,9 +72,9 @@ def _graph_smooth(values: np.ndarray, edges: np.ndarray, n: int, iterations: int
     deg = np.bincount(edges.ravel(), minlength=n).astype(np.float64)[:, None]
     out = values.astype(np.float64).copy()
     for _ in range(iterations):
-        acc = np.zeros_like(out)
-        np.add.at(acc, edges[:, 0], out[edges[:, 1]])
-        np.add.at(acc, edges[:, 1], out[edges[:, 0]])
+        acc = np.stack([np.bincount(edges[:, 0], weights=out[edges[:, 1], c], minlength=n)
+                        + np.bincount(edges[:, 1], weights=out[edges[:, 0], c], minlength=n)
+                        for c in range(out.shape[1])], 1)
         mean = np.where(deg > 0, acc / np.maximum(deg, 1), out)
         out = out + alpha * (mean - out)
     return out

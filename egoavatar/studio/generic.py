@@ -3,54 +3,144 @@
 Random anny phenotypes (built on the fly: needs the ``studio`` extra), random garment colours and
 patterns, random lighting and floors, random clips from the ``generic`` pool (never the test
 clips), ego camera only. One sub-dataset per person: ``DIR/person_NNN/``.
+
+Pose variety. The pool holds 24 CMU clips; a detector trained on them alone learns those poses (it
+fits held-out frames of its training motions three times better than unseen motions). So each
+person's motion is, with ``pose_variety`` > 0, a new one built from the clips (``perturb_motion``):
+either arm may come from another pool clip at another time (the legs, root and spine stay with the
+clip, so the feet keep their contacts), and every joint angle but the root's gets a smooth random
+offset (a sum of two low-frequency sinusoids per DoF, amplitude ``pose_variety`` × the DoF's range),
+clipped to the skeleton's limits — motions nobody performed but the body can.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from egoavatar.studio.appearance import random_lighting, random_look
-from egoavatar.studio.capture import CaptureConfig, capture, sequence_motion
-from egoavatar.subjects import random_subject
+from egoavatar.character import skeleton as S
+from egoavatar.errors import InvalidInputError
+from egoavatar.studio.appearance import Lighting, Look, random_lighting, random_look
+from egoavatar.studio.capture import FPS, CaptureConfig, capture, sequence_motion
+from egoavatar.subjects import Subject, random_subject
+
+ARM_DOFS = {side: np.array([i for i, n in enumerate(S.DOF_NAMES) if n.startswith(f"{side}_") and
+                            n.split("_")[1] in ("clavicle", "shoulder", "elbow", "forearm", "wrist")])
+            for side in ("left", "right")}
 
 
-def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scale: float = 0.25, workers: int = 2,
-                    progress: Callable[[int, int], None] | None = None, command: str = "") -> dict:
-    from egoavatar.character.build import build_character
+def perturb_motion(
+    theta: np.ndarray, donors: list[np.ndarray], rng: np.random.Generator,  # [T, 54], each [T_k, 54]
+    variety: float = 0.08, arm_swap: float = 0.35, fps: float = FPS,
+) -> np.ndarray:  # [T, 54] float32
+    """A new motion from ``theta``: arms swapped in from ``donors`` and smooth per-DoF offsets, within the limits."""
+    theta = np.array(theta, dtype=np.float32, copy=True)
+    T = len(theta)
+    _j, _a, lo, hi = S.dof_tables()
+    for idx in ARM_DOFS.values():
+        if donors and rng.random() < arm_swap:
+            d = donors[int(rng.integers(len(donors)))]
+            start = int(rng.integers(len(d)))
+            theta[:, idx] = d[(start + np.arange(T)) % len(d)][:, idx]
+    if variety > 0:
+        t = np.arange(T, dtype=np.float64)[:, None] / fps  # seconds
+        joints = np.arange(6, S.NUM_DOF)
+        offset = np.zeros((T, len(joints)))
+        for _ in range(2):
+            freq = rng.uniform(0.05, 0.4, len(joints))  # Hz: slower than the motion itself
+            phase = rng.uniform(0, 2 * np.pi, len(joints))
+            offset += rng.uniform(0.3, 1.0, len(joints)) * np.sin(2 * np.pi * freq * t + phase)
+        offset *= 0.5 * variety * (hi[joints] - lo[joints])
+        # within the limits (a clip's own angle beyond a limit is kept, not pulled in)
+        cur = theta[:, joints]
+        theta[:, joints] = np.clip(cur + offset, np.minimum(lo[joints], cur), np.maximum(hi[joints], cur))
+    return theta.astype(np.float32)
+
+
+
+@dataclass(frozen=True)
+class PersonPlan:
+    """Everything random about one generic person, drawn up front (so shards and resumes agree)."""
+
+    index: int
+    subject: Subject
+    style: str  # whose clothing layout and dynamics
+    clips: list[str]  # from the generic pool
+    donor_clips: list[str]  # other pool clips the arms may come from (pose variety)
+    look: Look
+    lighting: Lighting
+    outdoor: bool
+    hmd: bool
+    motion_rng: dict  # the state perturb_motion's generator continues from (after choosing the donors)
+    capture_seed: int  # the capture's (cloth noise)
+
+    @property
+    def name(self) -> str:
+        return f"person_{self.index:03d}"
+
+
+def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
+    """The ``people`` random people of a generic capture with ``seed``, in order (pure: no files, no meshes)."""
     from egoavatar.studio.mocap import sequence_clips
 
     rng = np.random.default_rng(seed)
     pool = sequence_clips("generic")
-    out.mkdir(parents=True, exist_ok=True)
-    done = []
+    plans = []
     for i in range(people):
-        target = out / f"person_{i:03d}"
         subject, style = random_subject(rng, f"generic{i:03d}")
         clips = [str(c) for c in rng.choice(pool, size=min(3, len(pool)), replace=False)]
         look, lighting = random_look(rng), random_lighting(rng)
         outdoor = bool(rng.random() < 0.3)
         hmd = bool(rng.random() < 0.7)
-        if (target / "dataset.json").is_file():  # resume: finished people are kept
-            done.append(target.name)
-            if progress:
-                progress(i + 1, people)
-            continue
-        char = build_character(subject, command)
-        # the person's ``frames`` are spread evenly over all of its clips (every k-th 25 fps frame), not
-        # the first seconds of the first one: pose variety is what pretraining needs
-        total = len(sequence_motion(char, clips)[0])
-        stride = max(1, total // frames)
-        cfg = CaptureConfig(subject=subject.name, sequence="generic", motion=clips, frames=min(total, stride * frames),
-                            views="0", ego_scale=ego_scale, outdoor=outdoor, seed=int(rng.integers(1 << 31)),
-                            workers=workers, hmd=hmd, stride=stride, command=command)
-        capture(cfg, target, None, char=char, look=look, lighting=lighting, style=style)
-        done.append(target.name)
+        prng = np.random.default_rng(int(rng.integers(1 << 31)))
+        donor_clips = [str(c) for c in prng.choice([c for c in pool if c not in clips], size=2, replace=False)]
+        plans.append(PersonPlan(i, subject, style, clips, donor_clips, look, lighting, outdoor, hmd,
+                                prng.bit_generator.state, int(rng.integers(1 << 31))))
+    return plans
+
+
+def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scale: float = 0.25, workers: int = 2,
+                    progress: Callable[[int, int], None] | None = None, command: str = "",
+                    pose_variety: float = 0.0, shard: tuple[int, int] = (0, 1)) -> dict:
+    """Capture people 0..people-1 (those with ``i % shard[1] == shard[0]``: run n shards side by side, each with
+    ``workers=1``, to keep both cores busy through the single-threaded cloth simulation). Resumable: finished
+    people are kept; every person is drawn up front (``plan_people``), so a resumed or sharded run makes
+    exactly the people of one uninterrupted run."""
+    k, n = shard
+    if not (n >= 1 and 0 <= k < n):
+        raise InvalidInputError(f"shard must be k/n with 0 ≤ k < n, got {k}/{n}")
+    from egoavatar.character.build import build_character
+
+    out.mkdir(parents=True, exist_ok=True)
+    mine = [p for p in plan_people(people, seed) if p.index % n == k]
+    for done, plan in enumerate(mine, 1):
+        target = out / plan.name
+        if not (target / "dataset.json").is_file():  # resume: finished people are kept
+            char = build_character(plan.subject, command)
+            # the person's ``frames`` are spread evenly over all of its clips (every k-th 25 fps frame), not
+            # the first seconds of the first one: pose variety is what pretraining needs
+            theta, spans = sequence_motion(char, plan.clips)
+            if pose_variety > 0:
+                prng = np.random.default_rng()
+                prng.bit_generator.state = plan.motion_rng
+                donors = [sequence_motion(char, [c])[0] for c in plan.donor_clips]
+                theta = perturb_motion(theta, donors, prng, variety=pose_variety)
+            total = len(theta)
+            stride = max(1, total // frames)
+            cfg = CaptureConfig(subject=plan.subject.name, sequence="generic", motion=plan.clips,
+                                frames=min(total, stride * frames), views="0", ego_scale=ego_scale,
+                                outdoor=plan.outdoor, seed=plan.capture_seed, workers=workers, hmd=plan.hmd,
+                                stride=stride, command=command)
+            capture(cfg, target, None, char=char, look=plan.look, lighting=plan.lighting, style=plan.style,
+                    motion=(theta, spans))
         if progress:
-            progress(i + 1, people)
-    index = {"people": done, "frames_per_person": frames, "seed": seed, "command": command}
+            progress(done, len(mine))
+    finished = sorted(p.name for p in out.glob("person_*") if (p / "dataset.json").is_file())  # every shard's
+    index = {"people": finished, "frames_per_person": frames, "seed": seed, "pose_variety": pose_variety,
+             "command": command}
     (out / "generic.json").write_text(json.dumps(index, indent=1))
     return index

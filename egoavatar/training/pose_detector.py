@@ -308,6 +308,9 @@ class TrainConfig:
     rotate_deg: float = 10.0
     mirror: bool = True  # left-right flips (only used when the crop camera makes them exact)
     max_minutes: float | None = None  # training-time budget over all resumes
+    # personalisation: frames of the generic set mixed into the subject's training frames ("rehearsal": the
+    # subject's few motions alone pull the detector away from the pose variety pretraining gave it)
+    rehearsal_frames: int = 0
     seed: int = 0
     threads: int = 2
     net: NetConfig = field(default_factory=NetConfig)
@@ -403,22 +406,48 @@ def load_weights(path: Path) -> tuple[dict[str, Tensor], NetConfig, dict]:
 
 
 def train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | None = None, resume: bool = True,
-          log: Log = print, stage: str = "pretrain") -> Path:
-    """Train (or resume) into ``out_dir``; returns the best checkpoint's path."""
+          log: Log = print, stage: str = "pretrain", rehearsal: Path | None = None) -> Path:
+    """Train (or resume) into ``out_dir``; returns the best checkpoint's path. ``rehearsal``: a generic data
+    directory, ``cfg.rehearsal_frames`` of whose frames join the training frames (never the validation)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
-        return _train(cfg, datasets, Path(out_dir), init, resume, log, stage)
+        return _train(cfg, datasets, Path(out_dir), init, resume, log, stage, rehearsal)
     finally:
         torch.set_num_threads(threads)
 
 
+def dataset_frames(dataset: Path) -> int:
+    """How many frames a studio dataset holds."""
+    try:
+        return int(json.loads((Path(dataset) / "dataset.json").read_text())["frames"])
+    except (OSError, KeyError, ValueError) as exc:
+        raise InvalidInputError(f"{dataset}: cannot read dataset.json ({exc})") from None
+
+
+def load_rehearsal(root: Path, frames: int, cfg: TrainConfig, crop_cam: Camera) -> FrameSet:
+    """About ``frames`` frames spread evenly over every dataset under ``root`` (same ego rig as ``crop_cam``)."""
+    datasets = find_datasets(root)
+    counts = [dataset_frames(d) for d in datasets]
+    every = max(1, sum(counts) // max(1, frames))
+    fs, cam = load_many(datasets, cfg.size, cfg.crop_fraction, every)
+    if not (np.allclose(cam.K, crop_cam.K, atol=1e-3) and np.allclose(cam.D, crop_cam.D)):
+        raise InvalidInputError(f"rehearsal data {root}: its ego camera differs from the subject's")
+    return fs
+
+
 def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | None, resume: bool, log: Log,
-           stage: str) -> Path:
+           stage: str, rehearsal: Path | None = None) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     t_load = time.perf_counter()
     train_fs, val_fs, crop_cam = split_train_val(
         datasets, lambda ds: load_many(ds, cfg.size, cfg.crop_fraction, cfg.every, cfg.limit), cfg)
+    if cfg.rehearsal_frames > 0:
+        if rehearsal is None:
+            raise InvalidInputError("rehearsal_frames > 0 needs the generic data (--rehearsal DIR)")
+        extra = load_rehearsal(rehearsal, cfg.rehearsal_frames, cfg, crop_cam)
+        log(f"{stage}: + {len(extra)} rehearsal frames of {rehearsal}")
+        train_fs = FrameSet.concat([train_fs, extra])
     log(f"{stage}: {len(train_fs)} train / {len(val_fs)} val frames from {len(datasets)} dataset(s) "
         f"in {time.perf_counter() - t_load:.0f} s")
     net_cfg = replace(cfg.net, size=cfg.size)

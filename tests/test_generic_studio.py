@@ -1,0 +1,89 @@
+"""The generic studio's motions and people: new poses within the skeleton's limits, plans shards agree on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from egoavatar.character import skeleton as S
+from egoavatar.errors import InvalidInputError
+from egoavatar.studio.generic import ARM_DOFS, capture_generic, perturb_motion, plan_people
+from egoavatar.studio.mocap import sequence_clips
+
+_J, _A, LO, HI = S.dof_tables()
+
+
+def _motion(T: int, seed: int) -> np.ndarray:
+    """A smooth in-limit motion [T, 54] (the root wanders freely)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, T)[:, None]
+    mid, half = (LO + HI) / 2, (HI - LO) / 2
+    theta = mid + 0.6 * half * np.sin(2 * np.pi * (t * rng.uniform(0.5, 2, S.NUM_DOF) + rng.uniform(0, 1, S.NUM_DOF)))
+    theta[:, :6] = rng.normal(size=(T, 6)) * 0.1
+    return theta.astype(np.float32)
+
+
+def test_no_variety_no_swap_is_the_clip():
+    theta = _motion(50, 0)
+    out = perturb_motion(theta, [_motion(40, 1)], np.random.default_rng(0), variety=0.0, arm_swap=0.0)
+    np.testing.assert_array_equal(out, theta)
+
+
+def test_offsets_are_smooth_within_limits_and_leave_the_root():
+    theta = _motion(250, 0)
+    out = perturb_motion(theta, [], np.random.default_rng(3), variety=0.2)
+    np.testing.assert_array_equal(out[:, :6], theta[:, :6])
+    assert (out[:, 6:] >= LO[6:] - 1e-6).all() and (out[:, 6:] <= HI[6:] + 1e-6).all()
+    offset = out[:, 6:] - theta[:, 6:]
+    assert np.abs(offset).max() > 0.05  # it does move the joints (radians)
+    # at most 0.4 Hz on ±0.2·range: per 25 fps frame the offset changes by far less than it spans
+    assert np.abs(np.diff(offset, axis=0)).max() < 0.1 * np.abs(offset).max() + 1e-6
+
+
+def test_a_clip_angle_beyond_a_limit_is_not_pulled_in():
+    theta = _motion(30, 0)
+    k = S.DOF_NAMES.index("left_knee_x")
+    theta[:, k] = HI[k] + 0.2  # a retargeted clip slightly over the limit
+    out = perturb_motion(theta, [], np.random.default_rng(1), variety=0.1)
+    assert (out[:, k] <= theta[:, k] + 1e-6).all() and (out[:, k] >= LO[k]).all()
+
+
+def test_arm_swap_takes_a_donor_arm_and_keeps_the_rest():
+    theta, donor = _motion(60, 0), _motion(80, 1)
+    out = perturb_motion(theta, [donor], np.random.default_rng(0), variety=0.0, arm_swap=1.0)
+    arms = np.concatenate(list(ARM_DOFS.values()))
+    rest = np.setdiff1d(np.arange(S.NUM_DOF), arms)
+    np.testing.assert_array_equal(out[:, rest], theta[:, rest])
+    for idx in ARM_DOFS.values():
+        # the donor's arm, a contiguous (looped) stretch of it from some start frame
+        start = int(np.argmin(np.abs(donor[:, idx] - out[0, idx]).sum(1)))
+        np.testing.assert_array_equal(out[:, idx], donor[(start + np.arange(60)) % 80][:, idx])
+
+
+def test_perturbation_is_seeded():
+    theta, donor = _motion(40, 0), _motion(40, 1)
+    a = perturb_motion(theta, [donor], np.random.default_rng(7), variety=0.1)
+    b = perturb_motion(theta, [donor], np.random.default_rng(7), variety=0.1)
+    c = perturb_motion(theta, [donor], np.random.default_rng(8), variety=0.1)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_plans_do_not_depend_on_how_many_people_or_which_shard():
+    """Person i is the same whether 5 or 9 people are asked for: a resumed, grown or sharded run agrees."""
+    short, long = plan_people(5, seed=2), plan_people(9, seed=2)
+    for a, b in zip(short, long, strict=False):
+        assert (a.subject, a.clips, a.donor_clips, a.look, a.lighting, a.capture_seed) == \
+               (b.subject, b.clips, b.donor_clips, b.look, b.lighting, b.capture_seed)
+        assert a.motion_rng == b.motion_rng
+    pool = set(sequence_clips("generic"))
+    for p in long:
+        assert set(p.clips) <= pool and set(p.donor_clips) <= pool and not set(p.clips) & set(p.donor_clips)
+    assert len({p.capture_seed for p in long}) == len(long)
+    assert plan_people(5, seed=3)[0].subject != short[0].subject
+
+
+@pytest.mark.parametrize("shard", [(2, 2), (-1, 2), (0, 0)])
+def test_a_bad_shard_is_a_clear_error(tmp_path, shard):
+    with pytest.raises(InvalidInputError, match="shard"):
+        capture_generic(tmp_path / "g", 2, 4, shard=shard)
