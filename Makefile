@@ -47,7 +47,12 @@ demo: setup
 		--avatar s1 --views front,orbit --out $(DEMO_OUT)/s1_demo.mp4 --contact-sheet $(DEMO_OUT)/s1_demo.png
 	@echo "demo: $(DEMO_OUT)/s1_demo.mp4 (egocentric input | front | orbit) and $(DEMO_OUT)/s1_demo.png"
 
-setup: $(VENV)/.installed protos
+# numba kernels compiled once and cached (__pycache__), so the first `make demo` runs at the warm rate
+$(VENV)/.kernels: $(VENV)/.installed egoavatar/v1/egoavatar_pb2.py
+	$(BIN)/python -m egoavatar.warmup
+	touch $@
+
+setup: $(VENV)/.installed protos $(VENV)/.kernels
 	@$(BIN)/egoavatar --help > /dev/null && echo "egoavatar installed in $(VENV)"
 
 test: setup
@@ -110,13 +115,14 @@ datasets: setup
 # train_nohmd + 12 min body fine-tuning on train_hmd (the paper's scheme), texture baseline 10 min);
 # the generic detector (assets/models) is shared by every subject: `make pose-generic`.
 AVATAR_DATA := data/$(SUBJECT)
-avatar: setup
+avatar: setup data/generic_pv/generic.json
 	$(BIN)/egoavatar character build --subject $(SUBJECT)
 	$(BIN)/egoavatar ik build --subject $(SUBJECT)
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views 8 --size 128 --stride 2 --out $(AVATAR_DATA)_train_nohmd_geo
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views 0 --out $(AVATAR_DATA)_train_hmd
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --out $(AVATAR_DATA)_test_hmd
-	$(BIN)/egoavatar pose personalize --data $(AVATAR_DATA)_train_hmd --subject $(SUBJECT) --run runs/pose/default/$(SUBJECT)
+	$(BIN)/egoavatar pose personalize --data $(AVATAR_DATA)_train_hmd --subject $(SUBJECT) --run runs/pose/default/$(SUBJECT) \
+		--rehearsal data/generic_pv
 	$(BIN)/egoavatar geometry train --dataset $(AVATAR_DATA)_train_nohmd_geo --out runs/motion_deformer/$(SUBJECT) --avatar $(SUBJECT) --export
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_nohmd --views train --size 256 --stride 4 --out $(AVATAR_DATA)_train_nohmd_256
 	$(BIN)/egoavatar studio capture --subject $(SUBJECT) --sequence train_hmd --views train --size 256 --stride 8 --out $(AVATAR_DATA)_train_hmd_256
@@ -140,13 +146,24 @@ paper: setup
 		--markdown runs/paper/paper_all.md
 	@echo "tables: runs/paper/paper_all.md; outdoor contact sheet: runs/paper/robustness_s1.png"
 
-# the EgoPoseDetector: data, generic pretraining, personalisation, evaluation
+# the EgoPoseDetector: data, generic pretraining (two stages, 65 + 23 = 88 min), personalisation, evaluation.
+# Stage 1: 40 random people doing the pool's clips (41 min to capture); stage 2 continues from it on 24
+# other people doing new motions built from the clips (--pose-variety; two capture shards side by side, ~50 min).
 pose-data: setup
-	$(BIN)/egoavatar studio capture --subject s1 --sequence train_hmd --views 0 --out data/s1_train_hmd
-	$(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views 0 --out data/s1_test_hmd_ego
+	test -f data/s1_train_hmd/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence train_hmd --views 0 --out data/s1_train_hmd --force
+	test -f data/s1_test_hmd_ego/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views 0 --out data/s1_test_hmd_ego --force
 	$(BIN)/egoavatar studio generic --out data/generic --people 40 --frames 240 --seed 0
+	$(MAKE) data/generic_pv/generic.json
+
+# the pose-variety generic set (resumable): stage 2 of pretraining and every subject's rehearsal frames
+GENERIC_PV := --out data/generic_pv --people 24 --frames 240 --seed 1 --pose-variety 0.1 --workers 1
+data/generic_pv/generic.json: | $(VENV)/.installed
+	$(BIN)/egoavatar studio generic $(GENERIC_PV) --shard 0/2 & pid=$$!; \
+	$(BIN)/egoavatar studio generic $(GENERIC_PV) --shard 1/2 && wait $$pid
 
 pose-detector: pose-data
-	$(BIN)/egoavatar pose pretrain --data data/generic --minutes 65
-	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 16
+	$(BIN)/egoavatar pose pretrain --data data/generic --minutes 65 --run runs/pose/generic --out runs/pose/generic/stage1.onnx
+	$(BIN)/egoavatar pose pretrain --data data/generic_pv --init runs/pose/generic/stage1.safetensors --minutes 23 \
+		--lr 3e-4 --warmup-steps 50 --run runs/pose/generic_pv
+	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 16 --rehearsal data/generic_pv
 	$(BIN)/egoavatar eval pose --dataset data/s1_test_hmd_ego --avatar s1 --json runs/pose/eval_s1.json

@@ -43,6 +43,10 @@ def pretrain(
     epochs: EpochsOpt = None,
     minutes: MinutesOpt = None,
     size: SizeOpt = None,
+    init: Annotated[Path | None, typer.Option(help="Continue from these weights (.safetensors or .pt): a second "
+                                                   "pretraining stage on new data.")] = None,
+    lr: Annotated[float | None, typer.Option(help="Override the preset's peak learning rate.")] = None,
+    warmup_steps: Annotated[int | None, typer.Option(help="Override the preset's warm-up steps.")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
@@ -50,8 +54,9 @@ def pretrain(
     """Pretrain the generic detector on many random people; export it to ONNX."""
     from egoavatar.training import pose_detector as T
 
-    cfg = T.preset(preset, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads)
-    best = T.train(cfg, T.find_datasets(data), run, resume=resume, log=console.print, stage="pretrain")
+    cfg = T.preset(preset, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads,
+                   lr=lr, warmup_steps=warmup_steps)
+    best = T.train(cfg, T.find_datasets(data), run, init=init, resume=resume, log=console.print, stage="pretrain")
     onnx_path = out or T.generic_model_path()
     T.export_onnx(best, onnx_path, onnx_path.with_suffix(".safetensors"))
     console.print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB) and its .safetensors weights")

@@ -96,7 +96,9 @@ def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
         look, lighting = random_look(rng), random_lighting(rng)
         outdoor = bool(rng.random() < 0.3)
         hmd = bool(rng.random() < 0.7)
-        prng = np.random.default_rng(int(rng.integers(1 << 31)))
+        # the motion's own generator, seeded by (seed, person) rather than drawn from ``rng``: the people of
+        # a seed are the same with and without pose variety (and as before it existed)
+        prng = np.random.default_rng([seed, i])
         donor_clips = [str(c) for c in prng.choice([c for c in pool if c not in clips], size=2, replace=False)]
         plans.append(PersonPlan(i, subject, style, clips, donor_clips, look, lighting, outdoor, hmd,
                                 prng.bit_generator.state, int(rng.integers(1 << 31))))
@@ -142,5 +144,6 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
     finished = sorted(p.name for p in out.glob("person_*") if (p / "dataset.json").is_file())  # every shard's
     index = {"people": finished, "frames_per_person": frames, "seed": seed, "pose_variety": pose_variety,
              "command": command}
-    (out / "generic.json").write_text(json.dumps(index, indent=1))
+    if len(finished) >= people:  # the index marks a complete set: the last shard to finish writes it
+        (out / "generic.json").write_text(json.dumps(index, indent=1))
     return index

@@ -1,0 +1,95 @@
+"""EgoPoseDetector diagnosis on a test_hmd dataset (docs/BENCHMARKS.md, issue #4): camera-frame MPJPE per
+joint group and per clip, split into the direction error (the heatmap's 2D position, as the angle between
+the predicted and true rays times the true distance) and the distance error along the ray.
+
+Run: .venv/bin/python benchmarks/pose_diagnosis.py [--dataset data/s1_test_hmd_ego] [--model ONNX ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from egoavatar.bundle import AvatarBundle
+from egoavatar.character.skeleton import KEYPOINT_NAMES
+from egoavatar.pose_detector import EgoPoseDetector
+from egoavatar.training.pose_detector import generic_model_path, load_ego_camera, load_motion
+
+GROUPS = {
+    "neck/head": ("neck", "head"),
+    "shoulders": ("shoulder",),
+    "elbows": ("elbow",),
+    "wrists/hands": ("wrist", "_root"),
+    "hips": ("hip",),
+    "knees": ("knee",),
+    "ankles/toes": ("ankle", "toe"),
+}
+
+
+def group_of(name: str) -> str:
+    for g, keys in GROUPS.items():
+        if any(k in name for k in keys):
+            return g
+    return "other"
+
+
+def diagnose(model: Path, dataset: Path, every: int) -> dict:
+    det = EgoPoseDetector(model, threads=1, providers=["CPUExecutionProvider"])
+    cam = load_ego_camera(dataset)
+    joints_cam, _, c2w = load_motion(dataset)
+    meta = json.loads((dataset / "dataset.json").read_text())
+    stride = int(meta.get("stride", 1))
+    frames = np.arange(0, len(joints_cam), every)
+    pred = np.empty((len(frames), len(KEYPOINT_NAMES), 3))
+    for k, i in enumerate(frames):
+        bgr = cv2.imread(str(dataset / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
+        pred[k] = det.detect(np.ascontiguousarray(bgr[:, :, ::-1]), cam, c2w[i]).joints_cam
+    gt = joints_cam[frames].astype(np.float64)
+    err = np.linalg.norm(pred - gt, axis=-1) * 100  # [F, J] cm
+    d_gt, d_pr = np.linalg.norm(gt, axis=-1), np.linalg.norm(pred, axis=-1)
+    cos = np.clip((pred * gt).sum(-1) / np.maximum(d_gt * d_pr, 1e-9), -1, 1)
+    direction = np.arccos(cos) * d_gt * 100  # cm at the true distance
+    distance = np.abs(d_pr - d_gt) * 100
+    groups = {}
+    for g in [*GROUPS, "other"]:
+        idx = [j for j, n in enumerate(KEYPOINT_NAMES) if group_of(n) == g]
+        if idx:
+            groups[g] = {"mpjpe_cm": float(err[:, idx].mean()), "direction_cm": float(direction[:, idx].mean()),
+                         "distance_cm": float(distance[:, idx].mean())}
+    clips = {}
+    for c in meta.get("clips", []):
+        lo, hi = c["start"] // stride, (c["start"] + c["frames"]) // stride
+        m = (frames >= lo) & (frames < hi)
+        if m.any():
+            clips[c["clip"]] = float(err[m].mean())
+    return {"model": str(model), "frames": len(frames), "mpjpe_cm": float(err.mean()),
+            "direction_cm": float(direction.mean()), "distance_cm": float(distance.mean()),
+            "groups": groups, "clips": clips}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", type=Path, default=Path("data/s1_test_hmd_ego"))
+    p.add_argument("--model", type=Path, action="append", help="ONNX detector(s); default: generic + S1's")
+    p.add_argument("--every", type=int, default=2)
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    models = args.model or [generic_model_path(), AvatarBundle.open("s1").path("pose_detector")]
+    out = [diagnose(m, args.dataset, args.every) for m in models]
+    for r in out:
+        print(f"\n{r['model']}: MPJPE {r['mpjpe_cm']:.2f} cm (direction {r['direction_cm']:.2f}, "
+              f"distance {r['distance_cm']:.2f}) over {r['frames']} frames")
+        print("| joints | MPJPE | direction | distance |\n|---|---|---|---|")
+        for g, v in r["groups"].items():
+            print(f"| {g} | {v['mpjpe_cm']:.2f} | {v['direction_cm']:.2f} | {v['distance_cm']:.2f} |")
+        print("clips: " + ", ".join(f"{c} {v:.2f}" for c, v in r["clips"].items()))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
