@@ -39,7 +39,10 @@ ROW_THETA = {"w/o E_Reg": "w/o E_Reg", "w/o MotionDeformer": "full", "w/o EgoDef
              "w/ GT motion": "w/ GT motion"}
 
 
-def _stream_ik(solver, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
+def stream_ik(
+    solver, joints: np.ndarray, conf: np.ndarray,  # IKSolver, [T, 25, 3] world, [T, 25]
+) -> np.ndarray:  # [T, 54]
+    """θ of a whole sequence through one streaming IK session (warm start and temporal term, as served)."""
     sess = solver.session()
     return np.stack([sess.step(j, c).theta[0] for j, c in zip(joints, conf, strict=True)])
 
@@ -73,11 +76,11 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     log(f"detections: {time.perf_counter() - t0:.0f} s")
     solver = load_solver(avatar)
     sources = {ROW_THETA[r] for r in rows}  # only the θ the requested rows need
-    theta = {"full": _stream_ik(solver, det["joints_world"], det["confidence"])}
+    theta = {"full": stream_ik(solver, det["joints_world"], det["confidence"])}
     if "w/o E_Reg" in sources:
         no_reg = load_solver(avatar)
         no_reg.config = replace(no_reg.config, w_reg=0.0)
-        theta["w/o E_Reg"] = _stream_ik(no_reg, det["joints_world"], det["confidence"])
+        theta["w/o E_Reg"] = stream_ik(no_reg, det["joints_world"], det["confidence"])
     if "w/ GT motion" in sources:
         theta["w/ GT motion"] = motion["theta"].astype(np.float64)
     log(f"IK: {time.perf_counter() - t0:.0f} s")

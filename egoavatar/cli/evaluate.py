@@ -27,11 +27,13 @@ def _emit(res: dict, json_out: Path | None) -> None:
 
 @app.command()
 @handle_errors
-def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None) -> None:
+def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
+         generic: Annotated[Path | None, typer.Option(help="Generic ONNX to compare with (default "
+                                                          "assets/models/pose_detector_generic.onnx).")] = None) -> None:
     """EgoPoseDetector: MPJPE generic vs personalised, PA-MPJPE, silhouette IoU, ONNX ms/frame."""
     from egoavatar.training.pose_detector import eval_pose
 
-    _emit(eval_pose(avatar, dataset, json_out), None)
+    _emit(eval_pose(avatar, dataset, json_out, generic), None)
 
 
 @app.command()
