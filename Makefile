@@ -113,7 +113,7 @@ datasets: setup
 # manifest: `make avatar SUBJECT=s2`. CPU time on 2 cores: roughly 4-5 h (captures ~1 h, detector
 # personalisation 20 min, MotionDeformer 55 min, GaussianPredictor 55 min on the 32 dome views at 256² of
 # train_nohmd + 12 min body fine-tuning on train_hmd (the paper's scheme), texture baseline 10 min);
-# the generic detector (assets/models) is shared by every subject: `make pose-generic`.
+# the generic detector (assets/models) is shared by every subject: `make pose-detector`.
 AVATAR_DATA := data/$(SUBJECT)
 avatar: setup data/generic_pv/generic.json
 	$(BIN)/egoavatar character build --subject $(SUBJECT)

@@ -58,8 +58,7 @@ def perturb_motion(
         # within the limits (a clip's own angle beyond a limit is kept, not pulled in)
         cur = theta[:, joints]
         theta[:, joints] = np.clip(cur + offset, np.minimum(lo[joints], cur), np.maximum(hi[joints], cur))
-    return theta.astype(np.float32)
-
+    return theta
 
 
 @dataclass(frozen=True)

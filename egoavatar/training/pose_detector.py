@@ -135,6 +135,11 @@ def load_frames(dataset: Path, size: int, crop_fraction: float = CROP_FRACTION, 
     return FrameSet(images, sils, joints_cam[frames], uv, [f"{dataset}:{i}" for i in frames]), spec, cam
 
 
+def same_rig(a: Camera, b: Camera) -> bool:
+    """Two crop cameras of the same ego rig (intrinsics and distortion)."""
+    return bool(np.allclose(a.K, b.K, atol=1e-3) and np.allclose(a.D, b.D))
+
+
 def load_many(datasets: list[Path], size: int, crop_fraction: float = CROP_FRACTION, every: int = 1,
               limit: int | None = None) -> tuple[FrameSet, Camera]:
     """Several datasets of the same ego rig -> one FrameSet and the crop camera."""
@@ -142,7 +147,7 @@ def load_many(datasets: list[Path], size: int, crop_fraction: float = CROP_FRACT
     for d in datasets:
         fs, spec, cam = load_frames(d, size, crop_fraction, every, limit)
         cc = spec.crop_camera(cam)
-        if crop_cam is not None and not (np.allclose(cc.K, crop_cam.K, atol=1e-3) and np.allclose(cc.D, crop_cam.D)):
+        if crop_cam is not None and not same_rig(cc, crop_cam):
             raise InvalidInputError(f"{d}: its ego camera differs from the other datasets' (crop K {cc.K.tolist()})")
         crop_cam = crop_cam or cc
         sets.append(fs)
@@ -431,7 +436,7 @@ def load_rehearsal(root: Path, frames: int, cfg: TrainConfig, crop_cam: Camera) 
     counts = [dataset_frames(d) for d in datasets]
     every = max(1, sum(counts) // max(1, frames))
     fs, cam = load_many(datasets, cfg.size, cfg.crop_fraction, every)
-    if not (np.allclose(cam.K, crop_cam.K, atol=1e-3) and np.allclose(cam.D, crop_cam.D)):
+    if not same_rig(cam, crop_cam):
         raise InvalidInputError(f"rehearsal data {root}: its ego camera differs from the subject's")
     return fs
 
