@@ -58,6 +58,7 @@ services:
       interval: 10s
       timeout: 5s
       retries: 6
+      start_period: 300s  # the warm-up (EGOAVATAR_WARMUP) compiles the numba kernels into /tmp/numba
 
   ik:
     <<: *stage
@@ -71,6 +72,7 @@ services:
       interval: 10s
       timeout: 5s
       retries: 6
+      start_period: 300s  # the warm-up (EGOAVATAR_WARMUP) compiles the numba kernels into /tmp/numba
 
   geometry:
     <<: *stage
@@ -85,6 +87,7 @@ services:
       interval: 10s
       timeout: 5s
       retries: 6
+      start_period: 300s  # the warm-up (EGOAVATAR_WARMUP) compiles the numba kernels into /tmp/numba
 
   render:
     <<: *stage
@@ -98,6 +101,7 @@ services:
       interval: 10s
       timeout: 5s
       retries: 6
+      start_period: 300s  # the warm-up (EGOAVATAR_WARMUP) compiles the numba kernels into /tmp/numba
 
   # The only service with published ports: REST + web page (8000) and the Headset gRPC API (50051).
   # It refuses to start with the placeholder Redis password or without EGOAVATAR_TOKENS.

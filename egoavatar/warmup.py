@@ -1,4 +1,5 @@
-"""Compile and cache the numba kernels once, at install time (`make setup` runs ``python -m egoavatar.warmup``).
+"""Compile and cache the numba kernels once, at install time (`make setup` runs ``python -m egoavatar.warmup``),
+and warm a stage service up before it reports ready (``warm_stage``).
 
 The IK solver's, the silhouette renderer's and the splatting rasteriser's kernels are ``cache=True``
 numba functions: the first process that calls them compiles them (tens of seconds on 2 cores) and
@@ -6,6 +7,11 @@ writes the machine code next to the sources (``__pycache__``); every later proce
 this step the first `make demo` on a fresh clone spends that compile inside its first frames and
 reports a frame rate well below the warm one. The warm-up runs the embedded pipeline (realtime preset,
 pinhole and fisheye views, as the demo) over the first frames of the committed sample clip.
+
+A stage service runs the same frames through its upstream stages and its own stage object before its
+health check says SERVING (``EGOAVATAR_WARMUP``: the avatars to load, default ``s1``): the avatar's
+models are loaded and the kernels are in memory, so the first real frame does not pay seconds (or, on
+a machine without the cache, a minute of compilation) while a job's result timeout is running.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import numpy as np
 from egoavatar.paths import assets_dir
 
 SAMPLE = "samples/s1_test_hmd"
+VIEWS = ["front", "orbit", "ego"]  # pinhole and fisheye kernels, as the demo and the web page ask for
 
 
 def compile_kernels(frames: int = 3, avatar: str = "s1") -> float:
@@ -28,12 +35,38 @@ def compile_kernels(frames: int = 3, avatar: str = "s1") -> float:
     t0 = time.perf_counter()
     sample = assets_dir() / SAMPLE
     poses = read_head_pose_csv(sample / "head_pose.csv")
-    pipe = EmbeddedPipeline(avatar, ["front", "orbit", "ego"], "realtime")
+    pipe = EmbeddedPipeline(avatar, VIEWS, "realtime")
     root = np.array([0.0, 0.9, 0.0])
     for seq, (rgb, _fps) in enumerate(islice(read_video(sample / "ego.mp4"), frames)):
         res = pipe.frame(seq, rgb, poses[seq], root)
         if res.WhichOneof("result") != "frame":
             raise RuntimeError(f"warm-up frame {seq} failed: {res.error.message}")
+    return time.perf_counter() - t0
+
+
+def warm_stage(stage, avatars: list[str], frames: int = 2) -> float:
+    """Run ``frames`` sample frames per avatar through the stages before ``stage`` (made here, dropped after)
+    and through ``stage`` itself (the service's object: its avatar cache keeps the models) -> seconds taken.
+    Raises what the pipeline raises (an unknown avatar: NotFoundError)."""
+    from egoavatar.pipeline.embedded import EmbeddedPipeline, read_video
+    from egoavatar.pipeline.messages import STAGE_ORDER
+    from egoavatar.pipeline.stages import make_stage
+    from egoavatar.studio.capture import read_head_pose_csv
+
+    t0 = time.perf_counter()
+    sample = assets_dir() / SAMPLE
+    poses = read_head_pose_csv(sample / "head_pose.csv")
+    upstream = STAGE_ORDER[:STAGE_ORDER.index(stage.name)]
+    stages = {n: make_stage(n, max_avatars=1, ort_threads=1) for n in upstream} | {stage.name: stage}
+    root = np.array([0.0, 0.9, 0.0])
+    for avatar in avatars:
+        pipe = EmbeddedPipeline(avatar, VIEWS, "realtime", stages=stages)
+        for seq, (rgb, _fps) in enumerate(islice(read_video(sample / "ego.mp4"), frames)):
+            msg = pipe.ego_frame(seq, rgb, poses[seq], root)
+            msg.header.session_id = f"warmup-{avatar}"
+            _, err = pipe.run(msg)
+            if err is not None:
+                raise RuntimeError(f"warm-up frame {seq} of {avatar} failed at {err.error.stage}: {err.error.message}")
     return time.perf_counter() - t0
 
 

@@ -61,6 +61,12 @@ def browser(tmp_path_factory):
     driver.quit()
 
 
+def log_tails(logs: Path, lines: int = 15) -> str:
+    """The last lines of every service log (what a failed job's assertion shows)."""
+    return "\n".join(f"--- {p.name}\n" + "\n".join(p.read_text(errors="replace").splitlines()[-lines:])
+                     for p in sorted(logs.glob("*")) if p.is_file())
+
+
 def js(driver, script: str, *args):
     return driver.execute_script(script, *args)
 
@@ -87,7 +93,7 @@ def test_upload_progress_and_player(gw, browser):
     d.find_element(By.ID, "upload-button").click()
     WebDriverWait(d, 900).until(lambda d: d.find_element(By.ID, "job-status").get_attribute("data-state") in ("done", "failed"))
     status = d.find_element(By.ID, "job-status").text
-    assert d.find_element(By.ID, "job-status").get_attribute("data-state") == "done", status
+    assert d.find_element(By.ID, "job-status").get_attribute("data-state") == "done", f"{status}\n{log_tails(gw.logs)}"
     assert "300/300 frames" in status and "frames/s" in status
     assert float(d.find_element(By.ID, "upload-progress").get_attribute("value")) == 100
     assert float(d.find_element(By.ID, "job-progress").get_attribute("value")) == 100

@@ -349,7 +349,9 @@ def test_headset_stream_returns_every_frame_with_latency(gw, http):
     poses = read_head_pose_csv(SAMPLE / "head_pose.csv")
     stats = stream(gw.grpc_target, A, SAMPLE / "ego.mp4", poses, max_frames=40, views=("front", "orbit"))
     assert stats.sent == stats.received == 40
-    assert stats.delivered >= 30, stats.summary()  # at 25 fps (almost) nothing needs dropping
+    # every frame is answered: rendered, or dropped by a stage it would have reached late (the real stages on
+    # two cores render ~10 frames/s, the clip streams at 25)
+    assert stats.delivered + stats.dropped == 40 and stats.delivered >= 10, stats.summary()
     assert stats.views["front"] == stats.views["orbit"] == stats.delivered
     assert {"gateway", "pose", "ik", "geometry", "render"} <= set(stats.stage_ms)
     assert stats.percentiles()["p95_ms"] < 1000

@@ -4,6 +4,7 @@ keep them short; test_pipeline_services.py has the longer pass-through versions.
 
 from __future__ import annotations
 
+import logging
 import signal
 import socket
 import threading
@@ -209,3 +210,60 @@ def test_kill_9_of_stateful_and_render_workers_with_real_models(tmp_path):
     print(f"{n} frames, kill -9 of geometry + ik, then of render: all results {t_end - kills['geometry'][0]:.1f} s after "
           f"the first kill; frames in the victims' hands: {pending}; seconds from a kill to its replacement's "
           f"first frame (process start and model loading included): {recovery}")
+
+
+def _serve_in_thread(url: str, warmup: str):
+    from egoavatar.pipeline.service import ServiceSettings, serve
+    from egoavatar.pipeline.topology import free_port
+
+    port, stop = free_port(), threading.Event()
+    s = ServiceSettings(stage="render", redis_url=url, grpc_port=port, warmup=warmup, block_ms=50)
+    t = threading.Thread(target=serve, args=(s, stop), daemon=True)
+    t.start()
+    return port, stop, t
+
+
+def _first_serving(port: int, t: threading.Thread, timeout_s: float = 120.0) -> tuple[float, int]:
+    """-> (time of the first SERVING answer, how many NOT_SERVING/refused answers came before it)."""
+    not_yet, deadline = 0, time.monotonic() + timeout_s
+    while time.monotonic() < deadline and t.is_alive():
+        if check("127.0.0.1", port, timeout=0.5):
+            return time.time(), not_yet
+        not_yet += 1
+        time.sleep(0.05)
+    raise AssertionError("the render service never said SERVING")
+
+
+class _Records(logging.Handler):
+    """The service logger's records (serve() replaces the root logger's handlers, so not caplog)."""
+
+    def __init__(self):
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record):
+        self.records.append(record)
+
+
+def test_a_service_is_serving_only_after_its_warm_up():
+    log, rec = logging.getLogger("egoavatar.service"), _Records()
+    log.addHandler(rec)
+    try:
+        with redis_server() as url:
+            port, stop, t = _serve_in_thread(url, "s1")
+            try:
+                serving_at, before = _first_serving(port, t)
+                warm = [r for r in rec.records if r.getMessage().startswith("stage render warm in")]
+                assert warm and warm[0].created <= serving_at and before > 0
+            finally:
+                stop.set()
+                t.join(30)
+            port, stop, t = _serve_in_thread(url, "nosuch")  # a failed warm-up is logged; the service still serves
+            try:
+                _first_serving(port, t)
+                assert any("warm-up failed" in r.getMessage() and "nosuch" in r.getMessage() for r in rec.records)
+            finally:
+                stop.set()
+                t.join(30)
+    finally:
+        log.removeHandler(rec)

@@ -57,13 +57,25 @@ class StageTimes:
 class EmbeddedPipeline:
     """pose → ik → geometry → render for one session, in order, in this process."""
 
-    def __init__(self, avatar: str, views: list[str], preset: str = "realtime", outputs: tuple[str, ...] = ()):
+    def __init__(self, avatar: str, views: list[str], preset: str = "realtime", outputs: tuple[str, ...] = (),
+                 stages: dict | None = None):
+        """``stages``: the stage objects to run, in STAGE_ORDER (default: all four, made here); a prefix of
+        the order runs the pipeline up to that stage (the services' warm-up)."""
         self.avatar, self.views, self.preset, self.outputs = avatar, views, preset, outputs
-        self.stages = {name: make_stage(name, max_avatars=1, ort_threads=1, allow_paths=True) for name in STAGE_ORDER}
+        self.stages = stages if stages is not None else \
+            {name: make_stage(name, max_avatars=1, ort_threads=1, allow_paths=True) for name in STAGE_ORDER}
         self.states: dict[str, object] = {}
         self.times = StageTimes()
 
     def frame(self, seq: int, rgb: np.ndarray, camera_to_world: np.ndarray, root_hint: np.ndarray) -> pb.FrameResult:
+        cur, res = self.run(self.ego_frame(seq, rgb, camera_to_world, root_hint))
+        if res is None:
+            res = pb.FrameResult()
+            res.frame.CopyFrom(cur)
+        return res
+
+    def ego_frame(self, seq: int, rgb: np.ndarray, camera_to_world: np.ndarray, root_hint: np.ndarray) -> pb.EgoFrame:
+        """The pose stage's input for one RGB frame (what the gateway makes of an upload's frame)."""
         h, w = rgb.shape[:2]
         msg = pb.EgoFrame(image=np.ascontiguousarray(rgb).tobytes(), encoding="raw_rgb8", width=w, height=h)
         msg.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
@@ -80,8 +92,12 @@ class EmbeddedPipeline:
             else:
                 cam = preset_camera(name, root_hint, seq)
             camera_to_proto(cam, hd.views.add())
+        return msg
+
+    def run(self, msg: pb.EgoFrame):
+        """Run the stages in order -> (last stage's output, None), or (last input, FrameResult with the error)."""
         cur = msg
-        for name in STAGE_ORDER:
+        for name in (n for n in STAGE_ORDER if n in self.stages):
             stage = self.stages[name]
             t = time.perf_counter()
             try:
@@ -90,11 +106,9 @@ class EmbeddedPipeline:
                 res = pb.FrameResult()
                 res.error.header.CopyFrom(cur.header)
                 res.error.stage, res.error.code, res.error.message = name, "invalid_input", str(exc)
-                return res
+                return cur, res
             self.times.ms[name].append(1e3 * (time.perf_counter() - t))
-        res = pb.FrameResult()
-        res.frame.CopyFrom(cur)
-        return res
+        return cur, None
 
 
 def run_video(video: Path, avatar: str, views: list[str], preset: str, head_pose: Path | None = None,

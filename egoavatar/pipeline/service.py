@@ -54,6 +54,7 @@ class ServiceSettings(BaseSettings):
     torch_threads: int = 1
     passthrough: bool = False  # forward frames unchanged (transport overhead runs)
     passthrough_work_s: float = 0.0
+    warmup: str = "s1"  # avatars run through the stage on the sample clip before SERVING ("": none)
     log_level: str = "INFO"
 
 
@@ -134,6 +135,21 @@ def add_servicer(server: grpc.Server, stage: Stage) -> None:
     add(servicer, server)
 
 
+def warm_up(stage: Stage, settings: ServiceSettings, log: logging.Logger) -> None:
+    """Load the warm-up avatars and run the sample through the stage (egoavatar.warmup). A failure is
+    logged and the service goes on: the avatar is then loaded by its first frame, as without a warm-up."""
+    avatars = [a.strip() for a in settings.warmup.split(",") if a.strip()]
+    if settings.passthrough or not avatars:
+        return
+    from egoavatar.warmup import warm_stage
+
+    try:
+        log.info("stage %s warming up (%s)", settings.stage, ", ".join(avatars))
+        log.info("stage %s warm in %.1f s", settings.stage, warm_stage(stage, avatars))
+    except Exception as exc:
+        log.error("stage %s warm-up failed (%s: %s); serving without it", settings.stage, type(exc).__name__, exc)
+
+
 def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> None:
     import torch
 
@@ -150,6 +166,8 @@ def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> Non
         worker.stop = stop
     server = None
     health_servicer = health.HealthServicer()
+    for name in ("", SERVICE_NAMES[settings.stage]):  # the servicer starts SERVING; not before the warm-up
+        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
     port = DEFAULT_GRPC_PORTS[settings.stage] if settings.grpc_port < 0 else settings.grpc_port
     if port:
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
@@ -177,6 +195,7 @@ def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> Non
             for name in ("", SERVICE_NAMES[settings.stage]):
                 health_servicer.set(name, status)
 
+    warm_up(stage, settings, log)
     threading.Thread(target=readiness, daemon=True).start()
     log.info("stage %s serving (gRPC %s, redis %s)", settings.stage, port or "off", settings.redis_url.split("@")[-1])
     worker.run()
