@@ -40,7 +40,7 @@ class IKConfig:
     w_data: float = 1.0
     w_temporal: float = 0.1
     w_limit: float = 20.0
-    w_reg: float = 0.05
+    w_reg: float = 0.02
     coarse_iterations: int = 3
     fine_iterations: int = 6
     cold_iterations: int = 30  # first frame of a session / batch initialisation (no warm start)
@@ -50,6 +50,9 @@ class IKConfig:
     jump_threshold_m: float = 0.5  # median joint displacement in one frame that counts as a jump
     jump_patience: int = 5  # consecutive jump frames after which the new position is accepted
     extrapolate: bool = False  # when holding, continue the last velocity (damped) instead of freezing
+    # E_Temporal's target J(θ^{τ−1}) + β (J(θ^{τ−1}) − J(θ^{τ−2})): β = 0 is the paper's (pulls towards the last
+    # pose: lag on fast motion), β = 1 a constant-velocity prediction (docs/BENCHMARKS.md, IKSolver, session 7)
+    temporal_velocity: float = 1.0
 
     @classmethod
     def from_dict(cls, d: dict) -> IKConfig:
@@ -427,6 +430,7 @@ class IKSession:
     theta: np.ndarray | None = None
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
     keypoints: np.ndarray | None = None
+    keypoints_before: np.ndarray | None = None  # J(θ^{τ−2})
     jump_count: int = 0
 
     def step(self, joints: np.ndarray, conf: np.ndarray | None = None) -> IKResult:
@@ -454,7 +458,10 @@ class IKSession:
         if not valid:
             return self._hold(FLAG_HELD, targets, c)
         theta0 = self.theta[None] + (self.velocity[None] if cfg.extrapolate else 0.0)
-        th = self.solver._solve(theta0, targets, c, self.keypoints[None])
+        prev = self.keypoints
+        if cfg.temporal_velocity and self.keypoints_before is not None:
+            prev = prev + cfg.temporal_velocity * (self.keypoints - self.keypoints_before)
+        th = self.solver._solve(theta0, targets, c, prev[None])
         return self._finish(th, flags, targets, c)
 
     def _hold(self, flag: int, targets, c) -> IKResult:
@@ -469,6 +476,7 @@ class IKSession:
         if update:
             if self.theta is not None:
                 self.velocity = theta[0] - self.theta
+            self.keypoints_before = self.keypoints
             self.theta, self.keypoints = theta[0].copy(), kp[0].copy()
         err = np.linalg.norm(kp[0] - np.nan_to_num(targets[0]), axis=-1)
         data_err = np.array([err[c[0] > 0].mean() if (c[0] > 0).any() else np.nan])

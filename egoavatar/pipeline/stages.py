@@ -150,6 +150,7 @@ class IKState:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
     keypoints: np.ndarray | None = None
     jump_count: int = 0
+    keypoints_before: np.ndarray | None = None  # J(θ^{τ−2}), E_Temporal's velocity term
 
 
 class IKStage(Stage):
@@ -169,12 +170,13 @@ class IKStage(Stage):
         st = state or IKState()
         sess = solver.session()
         sess.theta, sess.velocity, sess.keypoints, sess.jump_count = st.theta, st.velocity, st.keypoints, st.jump_count
+        sess.keypoints_before = st.keypoints_before
         res = sess.step(joints.reshape(25, 3), conf)
         out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette, width=msg.width, height=msg.height)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = pack_floats(res.theta[0])
         out.camera_to_world[:] = list(msg.camera_to_world)
-        return out, IKState(sess.theta, sess.velocity, sess.keypoints, sess.jump_count)
+        return out, IKState(sess.theta, sess.velocity, sess.keypoints, sess.jump_count, sess.keypoints_before)
 
 
 # ----------------------------------------------------------------------------- geometry
