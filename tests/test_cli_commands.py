@@ -38,3 +38,14 @@ def test_manifest_commands_exist(component, command):
 
 def test_there_are_committed_manifests():
     assert len(commands()) >= 5
+
+
+def test_the_two_pose_evaluation_commands_take_the_same_options():
+    """`egoavatar pose eval` and `egoavatar eval pose` both take --dataset, --avatar, --json, --generic."""
+    for words in (["pose", "eval"], ["eval", "pose"]):
+        r = CliRunner().invoke(app, [*words, "--help"], terminal_width=200)
+        assert r.exit_code == 0, r.output
+        for opt in ("--dataset", "--avatar", "--json", "--generic"):
+            assert opt in r.output, (words, opt)
+    missing = CliRunner().invoke(app, ["pose", "eval", "--dataset", "/nonexistent/dir", "--json", "/tmp/x.json"])
+    assert missing.exit_code != 0 and "Traceback" not in missing.output

@@ -91,6 +91,23 @@ def test_temporal_term_lowers_jitter(char):
     assert jitter(IKConfig()) < 0.95 * without  # the default (0.1) trades some smoothing for less lag
 
 
+def test_a_velocity_prediction_in_the_temporal_term_lags_less(char):
+    """E_Temporal against J(θ^{τ−1}) pulls a fast motion back; against J(θ^{τ−1}) + (J(θ^{τ−1}) − J(θ^{τ−2}))
+    (temporal_velocity = 1) it does not pull a constant-velocity motion at all."""
+    theta = np.zeros((40, S.NUM_DOF))
+    theta[:, 0] = np.linspace(0.0, 1.6, 40)  # walking sideways at 1 m/s (25 fps), nothing else moving
+    joints = IKSolver(char).keypoints(theta)
+    conf = np.full(25, 0.5)
+
+    def lag(beta: float) -> float:
+        s = IKSolver(char, config=IKConfig(w_temporal=0.2, temporal_velocity=beta)).session()
+        kp = np.stack([s.step(j, conf).keypoints[0] for j in joints])
+        return float(np.linalg.norm(kp[5:] - joints[5:], axis=-1).mean())
+
+    paper, predicted = lag(0.0), lag(1.0)
+    assert predicted < 0.25 * paper and predicted < 0.005, (paper, predicted)
+
+
 def test_streaming_and_batch_agree(char):
     ik = IKSolver(char)
     theta = smooth_motion(char, 20, seed=3)

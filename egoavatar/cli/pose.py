@@ -119,9 +119,9 @@ def export(
 @app.command("eval")
 @handle_errors
 def evaluate(
-    data: Annotated[Path, typer.Option(help="A test_hmd studio dataset.")],
+    data: Annotated[Path, typer.Option("--dataset", "--data", help="A test_hmd studio dataset.")],
     avatar: Annotated[str, typer.Option(help="Avatar bundle name or directory.")] = "s1",
-    json_out: Annotated[Path | None, typer.Option(help="Write the metrics here.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", "--json-out", help="Write the metrics here.")] = None,
     generic: Annotated[Path | None, typer.Option(help="Generic ONNX (default assets/models/...).")] = None,
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
     every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
