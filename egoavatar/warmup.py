@@ -25,22 +25,30 @@ from egoavatar.paths import assets_dir
 
 SAMPLE = "samples/s1_test_hmd"
 VIEWS = ["front", "orbit", "ego"]  # pinhole and fisheye kernels, as the demo and the web page ask for
+ROOT = np.array([0.0, 0.9, 0.0])  # the root hint the embedded pipeline starts from
+
+
+def _run_sample(pipe, frames: int, session: str) -> None:
+    """The first ``frames`` frames of the committed sample through ``pipe`` (an EmbeddedPipeline)."""
+    from egoavatar.pipeline.embedded import read_video
+    from egoavatar.studio.capture import read_head_pose_csv
+
+    sample = assets_dir() / SAMPLE
+    poses = read_head_pose_csv(sample / "head_pose.csv")
+    for seq, (rgb, _fps) in enumerate(islice(read_video(sample / "ego.mp4"), frames)):
+        msg = pipe.ego_frame(seq, rgb, poses[seq], ROOT)
+        msg.header.session_id = session
+        _, err = pipe.run(msg)
+        if err is not None:
+            raise RuntimeError(f"warm-up frame {seq} of {pipe.avatar} failed at {err.error.stage}: {err.error.message}")
 
 
 def compile_kernels(frames: int = 3, avatar: str = "s1") -> float:
     """Run ``frames`` frames of the sample through the pipeline (pinhole and fisheye views) -> seconds taken."""
-    from egoavatar.pipeline.embedded import EmbeddedPipeline, read_video
-    from egoavatar.studio.capture import read_head_pose_csv
+    from egoavatar.pipeline.embedded import EmbeddedPipeline
 
     t0 = time.perf_counter()
-    sample = assets_dir() / SAMPLE
-    poses = read_head_pose_csv(sample / "head_pose.csv")
-    pipe = EmbeddedPipeline(avatar, VIEWS, "realtime")
-    root = np.array([0.0, 0.9, 0.0])
-    for seq, (rgb, _fps) in enumerate(islice(read_video(sample / "ego.mp4"), frames)):
-        res = pipe.frame(seq, rgb, poses[seq], root)
-        if res.WhichOneof("result") != "frame":
-            raise RuntimeError(f"warm-up frame {seq} failed: {res.error.message}")
+    _run_sample(EmbeddedPipeline(avatar, VIEWS, "realtime"), frames, f"warmup-{avatar}")
     return time.perf_counter() - t0
 
 
@@ -48,25 +56,15 @@ def warm_stage(stage, avatars: list[str], frames: int = 2) -> float:
     """Run ``frames`` sample frames per avatar through the stages before ``stage`` (made here, dropped after)
     and through ``stage`` itself (the service's object: its avatar cache keeps the models) -> seconds taken.
     Raises what the pipeline raises (an unknown avatar: NotFoundError)."""
-    from egoavatar.pipeline.embedded import EmbeddedPipeline, read_video
+    from egoavatar.pipeline.embedded import EmbeddedPipeline
     from egoavatar.pipeline.messages import STAGE_ORDER
     from egoavatar.pipeline.stages import make_stage
-    from egoavatar.studio.capture import read_head_pose_csv
 
     t0 = time.perf_counter()
-    sample = assets_dir() / SAMPLE
-    poses = read_head_pose_csv(sample / "head_pose.csv")
     upstream = STAGE_ORDER[:STAGE_ORDER.index(stage.name)]
     stages = {n: make_stage(n, max_avatars=1, ort_threads=1) for n in upstream} | {stage.name: stage}
-    root = np.array([0.0, 0.9, 0.0])
     for avatar in avatars:
-        pipe = EmbeddedPipeline(avatar, VIEWS, "realtime", stages=stages)
-        for seq, (rgb, _fps) in enumerate(islice(read_video(sample / "ego.mp4"), frames)):
-            msg = pipe.ego_frame(seq, rgb, poses[seq], root)
-            msg.header.session_id = f"warmup-{avatar}"
-            _, err = pipe.run(msg)
-            if err is not None:
-                raise RuntimeError(f"warm-up frame {seq} of {avatar} failed at {err.error.stage}: {err.error.message}")
+        _run_sample(EmbeddedPipeline(avatar, VIEWS, "realtime", stages=stages), frames, f"warmup-{avatar}")
     return time.perf_counter() - t0
 
 

@@ -166,8 +166,12 @@ def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> Non
         worker.stop = stop
     server = None
     health_servicer = health.HealthServicer()
-    for name in ("", SERVICE_NAMES[settings.stage]):  # the servicer starts SERVING; not before the warm-up
-        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+
+    def set_health(status) -> None:
+        for name in ("", SERVICE_NAMES[settings.stage]):
+            health_servicer.set(name, status)
+
+    set_health(health_pb2.HealthCheckResponse.NOT_SERVING)  # the servicer starts SERVING; not before the warm-up
     port = DEFAULT_GRPC_PORTS[settings.stage] if settings.grpc_port < 0 else settings.grpc_port
     if port:
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
@@ -192,15 +196,13 @@ def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> Non
         while not worker.stop.wait(0.5):
             ok = worker.connected and stage.ready()
             status = health_pb2.HealthCheckResponse.SERVING if ok else health_pb2.HealthCheckResponse.NOT_SERVING
-            for name in ("", SERVICE_NAMES[settings.stage]):
-                health_servicer.set(name, status)
+            set_health(status)
 
     warm_up(stage, settings, log)
     threading.Thread(target=readiness, daemon=True).start()
     log.info("stage %s serving (gRPC %s, redis %s)", settings.stage, port or "off", settings.redis_url.split("@")[-1])
     worker.run()
-    for name in ("", SERVICE_NAMES[settings.stage]):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
     if server is not None:
         server.stop(grace=2).wait()
     log.info("stage %s stopped", settings.stage)

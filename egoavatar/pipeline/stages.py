@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import cv2
@@ -146,6 +146,8 @@ class PoseStage(Stage):
 @state_codec.register
 @dataclass
 class IKState:
+    """An IKSession's state between frames (the same field names)."""
+
     theta: np.ndarray | None = None
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
     keypoints: np.ndarray | None = None
@@ -169,14 +171,14 @@ class IKStage(Stage):
             raise InvalidInputError(f"detections need 25 joints and 25 confidences, got {joints.size // 3} and {conf.size}")
         st = state or IKState()
         sess = solver.session()
-        sess.theta, sess.velocity, sess.keypoints, sess.jump_count = st.theta, st.velocity, st.keypoints, st.jump_count
-        sess.keypoints_before = st.keypoints_before
+        for f in fields(IKState):
+            setattr(sess, f.name, getattr(st, f.name))
         res = sess.step(joints.reshape(25, 3), conf)
         out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette, width=msg.width, height=msg.height)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = pack_floats(res.theta[0])
         out.camera_to_world[:] = list(msg.camera_to_world)
-        return out, IKState(sess.theta, sess.velocity, sess.keypoints, sess.jump_count, sess.keypoints_before)
+        return out, IKState(**{f.name: getattr(sess, f.name) for f in fields(IKState)})
 
 
 # ----------------------------------------------------------------------------- geometry
