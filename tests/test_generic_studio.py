@@ -7,7 +7,16 @@ import pytest
 
 from egoavatar.character import skeleton as S
 from egoavatar.errors import InvalidInputError
-from egoavatar.studio.generic import ARM_DOFS, capture_generic, perturb_motion, plan_people
+from egoavatar.studio.generic import (
+    ARM_DOFS,
+    FOOT_KEYPOINTS,
+    LEG_DOFS,
+    capture_generic,
+    character_keypoints,
+    ground_feet,
+    perturb_motion,
+    plan_people,
+)
 from egoavatar.studio.mocap import sequence_clips
 
 _J, _A, LO, HI = S.dof_tables()
@@ -58,6 +67,41 @@ def test_arm_swap_takes_a_donor_arm_and_keeps_the_rest():
         # the donor's arm, a contiguous (looped) stretch of it from some start frame
         start = int(np.argmin(np.abs(donor[:, idx] - out[0, idx]).sum(1)))
         np.testing.assert_array_equal(out[:, idx], donor[(start + np.arange(60)) % 80][:, idx])
+
+
+def test_without_leg_swap_the_motions_are_those_of_earlier_sets():
+    """leg_swap = 0 draws nothing more from the generator: the sets captured before it existed stay reproducible."""
+    theta, donor = _motion(60, 0), _motion(80, 1)
+    a = perturb_motion(theta, [donor], np.random.default_rng(5), variety=0.1)
+    b = perturb_motion(theta, [donor], np.random.default_rng(5), variety=0.1, leg_swap=0.0)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_leg_swap_takes_both_legs_from_one_donor_stretch():
+    theta, donor = _motion(60, 0), _motion(80, 1)
+    out = perturb_motion(theta, [donor], np.random.default_rng(0), variety=0.0, arm_swap=0.0, leg_swap=1.0)
+    rest = np.setdiff1d(np.arange(S.NUM_DOF), LEG_DOFS)
+    np.testing.assert_array_equal(out[:, rest], theta[:, rest])
+    start = int(np.argmin(np.abs(donor[:, LEG_DOFS] - out[0, LEG_DOFS]).sum(1)))
+    np.testing.assert_array_equal(out[:, LEG_DOFS], donor[(start + np.arange(60)) % 80][:, LEG_DOFS])
+
+
+def test_ground_feet_puts_the_lowest_foot_point_where_the_clip_had_it(s1):
+    """A swapped-in, bent pair of legs would float or sink; grounding restores the clip's foot height per frame."""
+    keypoints = character_keypoints(s1)
+    clip = np.zeros((4, S.NUM_DOF), np.float32)
+    clip[:, 1] = [0.0, 0.05, 0.2, 0.0]  # standing, a little up, a jump, standing
+    legs = clip.copy()
+    for side in ("left", "right"):
+        legs[:, S.DOF_NAMES.index(f"{side}_hip_x")] = np.deg2rad(-60)  # thighs forward
+        legs[:, S.DOF_NAMES.index(f"{side}_knee_x")] = np.deg2rad(90)  # shins back: a sit without a chair
+    low = lambda th: keypoints(th)[:, FOOT_KEYPOINTS, 1].min(axis=1)  # noqa: E731
+    assert np.abs(low(legs) - low(clip)).min() > 0.05  # the bent legs lift the feet: the case to fix
+    grounded = ground_feet(keypoints, legs, clip)
+    np.testing.assert_allclose(low(grounded), low(clip), atol=1e-5)
+    np.testing.assert_array_equal(np.delete(grounded, 1, axis=1), np.delete(legs, 1, axis=1))  # only root_ty moves
+    with pytest.raises(InvalidInputError, match="differ"):
+        ground_feet(keypoints, legs[:3], clip)
 
 
 def test_perturbation_is_seeded():

@@ -83,6 +83,9 @@ def generic(
         "this fraction of each DoF's range (0 = the clips as captured)."))] = 0.0,
     shard: Annotated[str, typer.Option(help="k/n: capture only people i with i % n == k (run n side by side, "
                                             "--workers 1 each).")] = "0/1",
+    leg_swap: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
+        "Chance that both legs come from another pool clip, the root then shifted so the feet stay on the floor "
+        "(0 = the legs stay with the clip, as in earlier sets)."))] = 0.0,
 ) -> None:
     """Ego-only datasets of random people for detector pretraining (resumable; needs the 'studio' extra)."""
     from egoavatar.studio.generic import capture_generic
@@ -95,7 +98,7 @@ def generic(
     with _bar() as bar:
         task = bar.add_task("random people", total=people, rate="")
         capture_generic(out, people, frames, seed, ego_scale, workers,
-                        lambda d, t: bar.update(task, completed=d, total=t), command, pose_variety, (k, n))
+                        lambda d, t: bar.update(task, completed=d, total=t), command, pose_variety, (k, n), leg_swap)
     console.print(f"wrote {people} people to {out}")
 
 

@@ -7,10 +7,15 @@ clips), ego camera only. One sub-dataset per person: ``DIR/person_NNN/``.
 Pose variety. The pool holds 24 CMU clips; a detector trained on them alone learns those poses (it
 fits held-out frames of its training motions three times better than unseen motions). So each
 person's motion is, with ``pose_variety`` > 0, a new one built from the clips (``perturb_motion``):
-either arm may come from another pool clip at another time (the legs, root and spine stay with the
-clip, so the feet keep their contacts), and every joint angle but the root's gets a smooth random
-offset (a sum of two low-frequency sinusoids per DoF, amplitude ``pose_variety`` × the DoF's range),
-clipped to the skeleton's limits — motions nobody performed but the body can.
+either arm may come from another pool clip at another time (the root and spine stay with the clip),
+and every joint angle but the root's gets a smooth random offset (a sum of two low-frequency sinusoids
+per DoF, amplitude ``pose_variety`` × the DoF's range), clipped to the skeleton's limits — motions
+nobody performed but the body can. With ``leg_swap`` > 0 both legs may come from another clip too
+(the lower body is where a detector trained on the clips errs most: knees and feet far from the
+camera), and ``ground_feet`` then shifts the root vertically, frame by frame, so that the lowest foot
+point is as high above the floor as the clip's was (no feet through the floor, contacts kept).
+Without it (``leg_swap`` = 0) the legs stay with the clip and the motions are those of earlier sets,
+bit for bit.
 """
 
 from __future__ import annotations
@@ -31,18 +36,24 @@ from egoavatar.subjects import Subject, random_subject
 ARM_DOFS = {side: np.array([i for i, n in enumerate(S.DOF_NAMES) if n.startswith(f"{side}_") and
                             n.split("_")[1] in ("clavicle", "shoulder", "elbow", "forearm", "wrist")])
             for side in ("left", "right")}
+LEG_DOFS = np.array([i for i, n in enumerate(S.DOF_NAMES) if n.split("_")[0] in ("left", "right") and
+                     n.split("_")[1] in ("hip", "knee", "ankle", "toes")])
+FOOT_KEYPOINTS = tuple(S.KEYPOINT_NAMES.index(f"{s}_{k}") for s in ("left", "right") for k in ("ankle", "toe"))
 
 
 def perturb_motion(
     theta: np.ndarray, donors: list[np.ndarray], rng: np.random.Generator,  # [T, 54], each [T_k, 54]
-    variety: float = 0.08, arm_swap: float = 0.35, fps: float = FPS,
+    variety: float = 0.08, arm_swap: float = 0.35, fps: float = FPS, leg_swap: float = 0.0,
 ) -> np.ndarray:  # [T, 54] float32
-    """A new motion from ``theta``: arms swapped in from ``donors`` and smooth per-DoF offsets, within the limits."""
+    """A new motion from ``theta``: arms (and, with ``leg_swap``, both legs) swapped in from ``donors`` and smooth
+    per-DoF offsets, within the limits. ``leg_swap`` = 0 draws nothing more from ``rng`` than before it existed."""
     theta = np.array(theta, dtype=np.float32, copy=True)
     T = len(theta)
     _j, _a, lo, hi = S.dof_tables()
-    for idx in ARM_DOFS.values():
-        if donors and rng.random() < arm_swap:
+    parts = list(ARM_DOFS.values()) + ([LEG_DOFS] if leg_swap > 0 else [])
+    chance = [arm_swap, arm_swap] + ([leg_swap] if leg_swap > 0 else [])
+    for idx, p in zip(parts, chance, strict=True):
+        if donors and rng.random() < p:
             d = donors[int(rng.integers(len(donors)))]
             start = int(rng.integers(len(d)))
             theta[:, idx] = d[(start + np.arange(T)) % len(d)][:, idx]
@@ -59,6 +70,31 @@ def perturb_motion(
         cur = theta[:, joints]
         theta[:, joints] = np.clip(cur + offset, np.minimum(lo[joints], cur), np.maximum(hi[joints], cur))
     return theta
+
+
+def ground_feet(
+    keypoints: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, reference: np.ndarray,  # [T, 54] each
+) -> np.ndarray:  # [T, 54] float32
+    """``theta`` with its root shifted vertically (y up) so that, in every frame, the lowest ankle/toe keypoint is as
+    high as in ``reference`` (the clip it was made from). ``keypoints``: θ [T, 54] -> world keypoints [T, 25, 3]."""
+    if theta.shape != reference.shape:
+        raise InvalidInputError(f"theta {theta.shape} and reference {reference.shape} differ")
+    low = keypoints(theta)[:, FOOT_KEYPOINTS, 1].min(axis=1)
+    ref = keypoints(reference)[:, FOOT_KEYPOINTS, 1].min(axis=1)
+    out = np.array(theta, dtype=np.float32, copy=True)
+    out[:, 1] += (ref - low).astype(np.float32)  # root_ty: the world translation's y
+    return out
+
+
+def character_keypoints(char) -> Callable[[np.ndarray], np.ndarray]:
+    """θ [T, 54] -> world keypoints [T, 25, 3] of a built character (numpy in, numpy out, batched)."""
+    import torch
+
+    def run(theta: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return np.concatenate([char.keypoints(torch.from_numpy(np.asarray(theta[i:i + 512], np.float32))).numpy()
+                                   for i in range(0, len(theta), 512)])
+    return run
 
 
 @dataclass(frozen=True)
@@ -106,7 +142,7 @@ def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
 
 def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scale: float = 0.25, workers: int = 2,
                     progress: Callable[[int, int], None] | None = None, command: str = "",
-                    pose_variety: float = 0.0, shard: tuple[int, int] = (0, 1)) -> dict:
+                    pose_variety: float = 0.0, shard: tuple[int, int] = (0, 1), leg_swap: float = 0.0) -> dict:
     """Capture people 0..people-1 (those with ``i % shard[1] == shard[0]``: run n shards side by side, each with
     ``workers=1``, to keep both cores busy through the single-threaded cloth simulation). Resumable: finished
     people are kept; every person is drawn up front (``plan_people``), so a resumed or sharded run makes
@@ -125,11 +161,14 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
             # the person's ``frames`` are spread evenly over all of its clips (every k-th 25 fps frame), not
             # the first seconds of the first one: pose variety is what pretraining needs
             theta, spans = sequence_motion(char, plan.clips)
-            if pose_variety > 0:
+            if pose_variety > 0 or leg_swap > 0:
                 prng = np.random.default_rng()
                 prng.bit_generator.state = plan.motion_rng
                 donors = [sequence_motion(char, [c])[0] for c in plan.donor_clips]
-                theta = perturb_motion(theta, donors, prng, variety=pose_variety)
+                clip = theta
+                theta = perturb_motion(theta, donors, prng, variety=pose_variety, leg_swap=leg_swap)
+                if leg_swap > 0:
+                    theta = ground_feet(character_keypoints(char), theta, clip)
             total = len(theta)
             stride = max(1, total // frames)
             cfg = CaptureConfig(subject=plan.subject.name, sequence="generic", motion=plan.clips,
@@ -142,7 +181,7 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
             progress(done, len(mine))
     finished = sorted(p.name for p in out.glob("person_*") if (p / "dataset.json").is_file())  # every shard's
     index = {"people": finished, "frames_per_person": frames, "seed": seed, "pose_variety": pose_variety,
-             "command": command}
+             **({"leg_swap": leg_swap} if leg_swap > 0 else {}), "command": command}
     if len(finished) >= people:  # the index marks a complete set: the last shard to finish writes it
         (out / "generic.json").write_text(json.dumps(index, indent=1))
     return index
