@@ -1,5 +1,9 @@
 """EgoPoseDetector speed: ONNX (onnxruntime, CPU) ms per 256² frame at 1 and 2 threads, and the full detect().
 
+``onnx_ms_256_t1`` is one network pass; ``flip_ms_256_t1`` the flip test's (the crop and its mirror as one
+batch of two, merged: what ``detect`` runs by default); ``detect_ms_*`` the whole call with the flip test
+and ``detect_ms_*_noflip`` without.
+
 Run: .venv/bin/python benchmarks/bench_pose_detector.py [MODEL.onnx]
 Without a model argument it uses S1's bundled detector, or else exports a randomly initialised one
 (the speed does not depend on the weights). Prints JSON; the target is ≤ 15 ms at 1 thread. On a shared machine wall times include waiting for a
@@ -65,7 +69,12 @@ def main() -> None:
         rows[f"onnx_ms_{det.size}_t{threads}"] = _median_ms(lambda d=det, x=x: d.run(x), 50)
         if threads == 1:  # CPU time of the process: the single-core cost even on a loaded machine
             rows[f"onnx_cpu_ms_{det.size}_t1"] = _median_ms(lambda d=det, x=x: d.run(x), 50, time.process_time)
+        rows[f"flip_ms_{det.size}_t{threads}"] = _median_ms(lambda d=det, x=x: d.infer(x), 50)
+        if threads == 1:
+            rows[f"flip_cpu_ms_{det.size}_t1"] = _median_ms(lambda d=det, x=x: d.infer(x), 50, time.process_time)
         rows[f"detect_ms_320x256_t{threads}"] = _median_ms(lambda d=det: d.detect(img, cam), 50)
+        one = EgoPoseDetector(path, threads=threads, providers=["CPUExecutionProvider"], flip_test=False)
+        rows[f"detect_ms_320x256_t{threads}_noflip"] = _median_ms(lambda d=one: d.detect(img, cam), 50)
         xb = np.repeat(x, 8, axis=0)
         rows[f"onnx_ms_per_frame_B8_t{threads}"] = _median_ms(lambda d=det, x=xb: d.run(x), 10) / 8
     json.dump({"pose_detector": rows}, sys.stdout, indent=1)

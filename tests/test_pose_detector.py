@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from egoavatar.cameras import Camera, project_fisheye_np
-from egoavatar.character.skeleton import KEYPOINT_NAMES
+from egoavatar.character.skeleton import KEYPOINT_MIRROR, KEYPOINT_NAMES
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.pose_detector import (
     HEATMAP_STRIDE,
@@ -171,6 +171,35 @@ def test_torch_and_onnx_outputs_agree(exported):
     assert onnx_path.stat().st_size < 4e6
     state, cfg, _ = T.load_weights(onnx_path.with_suffix(".safetensors"))
     assert cfg == net.cfg and all(torch.equal(state[k], v) for k, v in net.state_dict().items())
+
+
+def test_the_flip_test_makes_the_detector_exactly_mirror_equivariant(exported):
+    """Detecting the mirrored crop gives the mirrored detections (x negated, left/right swapped, silhouette
+    flipped); one network pass is not (random weights), so this fails if the merge is wrong or skipped."""
+    _, onnx_path, _ = exported
+    x = np.random.default_rng(6).random((2, 3, 128, 128), dtype=np.float32)
+    perm = np.asarray(KEYPOINT_MIRROR)
+
+    def mirrored(o):
+        uv = o["uv"][:, perm].copy()
+        uv[..., 0] = 127 - uv[..., 0]
+        return {"joints_cam": o["joints_cam"][:, perm] * [-1, 1, 1], "confidence": o["confidence"][:, perm],
+                "silhouette": o["silhouette"][..., ::-1], "uv": uv, "distance": o["distance"][:, perm]}
+
+    flip = EgoPoseDetector(onnx_path, threads=1)
+    assert flip.flip_test
+    a, b = flip.infer(x), mirrored(flip.infer(np.ascontiguousarray(x[..., ::-1])))
+    for name in ("joints_cam", "confidence", "silhouette", "uv", "distance"):
+        assert a[name].shape == b[name].shape, name
+        np.testing.assert_allclose(a[name], b[name], atol=2e-5 * (128 if name == "uv" else 1), err_msg=name)
+    one = EgoPoseDetector(onnx_path, threads=1, flip_test=False)
+    single = one.infer(x)
+    for name in ("joints_cam", "silhouette"):
+        np.testing.assert_array_equal(single[name], one.run(x)[name])
+    assert np.abs(single["joints_cam"] - mirrored(one.infer(np.ascontiguousarray(x[..., ::-1])))["joints_cam"]).max() > 1e-3
+    # the merge is the mean of the two halves
+    np.testing.assert_allclose(a["joints_cam"], 0.5 * (single["joints_cam"] + mirrored(one.run(
+        np.ascontiguousarray(x[..., ::-1])))["joints_cam"]), atol=1e-5)
 
 
 def test_detect_on_an_ego_frame(exported):

@@ -29,11 +29,13 @@ def _emit(res: dict, json_out: Path | None) -> None:
 @handle_errors
 def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
          generic: Annotated[Path | None, typer.Option(help="Generic ONNX to compare with (default "
-                                                          "assets/models/pose_detector_generic.onnx).")] = None) -> None:
+                                                          "assets/models/pose_detector_generic.onnx).")] = None,
+         flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
+         ) -> None:
     """EgoPoseDetector: MPJPE generic vs personalised, PA-MPJPE, silhouette IoU, ONNX ms/frame."""
     from egoavatar.training.pose_detector import eval_pose
 
-    _emit(eval_pose(avatar, dataset, json_out, generic), None)
+    _emit(eval_pose(avatar, dataset, json_out, generic, flip_test=flip_test), None)
 
 
 @app.command()

@@ -125,11 +125,12 @@ def evaluate(
     generic: Annotated[Path | None, typer.Option(help="Generic ONNX (default assets/models/...).")] = None,
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
     every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
+    flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
 ) -> None:
     """Generic vs personalised MPJPE (cm), PA-MPJPE, silhouette IoU and ms/frame on a test dataset."""
     from egoavatar.training.pose_detector import eval_pose
 
-    console.print_json(json.dumps(eval_pose(avatar, data, json_out, generic, threads, every)))
+    console.print_json(json.dumps(eval_pose(avatar, data, json_out, generic, threads, every, flip_test)))
 
 
 if __name__ == "__main__":  # pragma: no cover

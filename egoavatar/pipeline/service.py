@@ -51,6 +51,7 @@ class ServiceSettings(BaseSettings):
     gap_timeout_s: float = 30.0
     max_avatars: int = 4  # avatars kept loaded per process (LRU)
     ort_threads: int = 1  # onnxruntime intra-op threads
+    pose_flip_test: bool = True  # the pose detector also runs the mirrored crop and averages (≈ 2× its network time)
     torch_threads: int = 1
     passthrough: bool = False  # forward frames unchanged (transport overhead runs)
     passthrough_work_s: float = 0.0
@@ -83,7 +84,8 @@ def build_stage(settings: ServiceSettings) -> Stage:
         return PassThrough(name, *STAGE_TYPES[name], stateful=name in STATEFUL, work_s=settings.passthrough_work_s)
     from egoavatar.pipeline.stages import make_stage
 
-    return make_stage(name, max_avatars=settings.max_avatars, ort_threads=settings.ort_threads)
+    extra = {"flip_test": settings.pose_flip_test} if name == "pose" else {}
+    return make_stage(name, max_avatars=settings.max_avatars, ort_threads=settings.ort_threads, **extra)
 
 
 class StageServicer:

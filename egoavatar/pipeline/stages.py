@@ -116,12 +116,12 @@ def _bundle(name: str) -> AvatarBundle:
 class PoseStage(Stage):
     name, stateful, input_type, output_type = "pose", False, pb.EgoFrame, pb.PoseDetections
 
-    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False):
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, flip_test: bool = True):
         from egoavatar.pose_detector import EgoPoseDetector
 
         def load(name: str):
             b = _bundle(name)
-            return EgoPoseDetector(b.path("pose_detector"), threads=ort_threads)
+            return EgoPoseDetector(b.path("pose_detector"), threads=ort_threads, flip_test=flip_test)
 
         self.models = AvatarCache(load, max_avatars, allow_paths)
 

@@ -37,6 +37,7 @@ from egoavatar.pose_detector import (
     EgoPoseDetector,
     NetConfig,
     PoseNet,
+    mirror_is_exact,
     model_metadata,
 )
 
@@ -173,12 +174,6 @@ def mirror_permutation() -> np.ndarray:
     from egoavatar.character.skeleton import KEYPOINT_MIRROR
 
     return np.asarray(KEYPOINT_MIRROR)
-
-
-def mirror_is_exact(crop_camera: Camera, tol_px: float = 1e-3) -> bool:
-    """A horizontal image flip is the mirrored world (x -> -x) only when cx is the crop's centre and fx = fy."""
-    K = crop_camera.K
-    return abs(K[0, 2] - (crop_camera.width - 1) / 2) < tol_px and abs(K[0, 0] - K[1, 1]) < tol_px and K[0, 1] == 0
 
 
 def augment(batch: dict[str, Tensor], gen: torch.Generator, rotate_deg: float, size: int,
@@ -586,11 +581,11 @@ def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = N
 
 # ----------------------------------------------------------------------------- evaluation
 def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
-                   limit: int | None = None) -> dict[str, float]:
+                   limit: int | None = None, flip_test: bool = True) -> dict[str, float]:
     """Run an exported detector over a studio dataset: MPJPE / PA-MPJPE (camera frame, cm), silhouette IoU, ms."""
     from egoavatar.metrics import mpjpe, pa_mpjpe
 
-    det = EgoPoseDetector(model, threads=threads, providers=["CPUExecutionProvider"])
+    det = EgoPoseDetector(model, threads=threads, providers=["CPUExecutionProvider"], flip_test=flip_test)
     dataset = Path(dataset)
     cam = load_ego_camera(dataset)
     joints_cam, _, c2w = load_motion(dataset)
@@ -614,7 +609,8 @@ def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
     timed = ms[min(5, len(ms) - 1):]  # the first runs warm the session up
     return {"mpjpe_cm": float(np.mean(mpjpe(pred, gt)) * 100), "pa_mpjpe_cm": float(np.mean(pa_mpjpe(pred, gt)) * 100),
             "mpjpe_world_cm": float(np.mean(world_err) * 100), "silhouette_iou": inter / max(union, 1),
-            "frames": len(frames), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads}
+            "frames": len(frames), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads,
+            "flip_test": det.flip_test}
 
 
 def generic_model_path(kind: str = ".onnx") -> Path:
@@ -624,19 +620,21 @@ def generic_model_path(kind: str = ".onnx") -> Path:
 
 
 def eval_pose(avatar: str | Path, dataset: str | Path, json_out: str | Path | None = None,
-              generic: str | Path | None = None, threads: int = 1, every: int = 1) -> dict:
+              generic: str | Path | None = None, threads: int = 1, every: int = 1, flip_test: bool = True) -> dict:
     """Generic vs personalised detector on a test_hmd dataset -> the metrics dict (also written as JSON)."""
     from egoavatar.bundle import AvatarBundle
 
     bundle = AvatarBundle.open(avatar)
-    personal = evaluate_model(bundle.path("pose_detector"), Path(dataset), threads, every)
-    gen = evaluate_model(Path(generic) if generic else generic_model_path(), Path(dataset), threads, every)
+    personal = evaluate_model(bundle.path("pose_detector"), Path(dataset), threads, every, flip_test=flip_test)
+    gen = evaluate_model(Path(generic) if generic else generic_model_path(), Path(dataset), threads, every,
+                         flip_test=flip_test)
     result = {"avatar": bundle.subject, "dataset": str(dataset),
               "mpjpe_cm_generic": gen["mpjpe_cm"], "mpjpe_cm_personalized": personal["mpjpe_cm"],
               "pa_mpjpe_cm_generic": gen["pa_mpjpe_cm"], "pa_mpjpe_cm_personalized": personal["pa_mpjpe_cm"],
               "mpjpe_world_cm_personalized": personal["mpjpe_world_cm"],
               "silhouette_iou": personal["silhouette_iou"], "silhouette_iou_generic": gen["silhouette_iou"],
-              "frames": personal["frames"], "ms_per_frame_onnx": personal["ms_per_frame_onnx"], "threads": threads}
+              "frames": personal["frames"], "ms_per_frame_onnx": personal["ms_per_frame_onnx"], "threads": threads,
+              "flip_test": personal["flip_test"]}
     if json_out:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(json_out).write_text(json.dumps(result, indent=1) + "\n")
