@@ -154,16 +154,24 @@ pose-data: setup
 	test -f data/s1_test_hmd_ego/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence test_hmd --views 0 --out data/s1_test_hmd_ego --force
 	$(BIN)/egoavatar studio generic --out data/generic --people 40 --frames 240 --seed 0
 	$(MAKE) data/generic_pv/generic.json
+	$(MAKE) data/generic_mix/generic.json
 
-# the pose-variety generic set (resumable): stage 2 of pretraining and every subject's rehearsal frames
+# the pose-variety generic set (resumable): stage 2 of pretraining and S2/S3's rehearsal frames
 GENERIC_PV := --out data/generic_pv --people 24 --frames 240 --seed 1 --pose-variety 0.1 --workers 1
 data/generic_pv/generic.json: | $(VENV)/.installed
 	$(BIN)/egoavatar studio generic $(GENERIC_PV) --shard 0/2 & pid=$$!; \
 	$(BIN)/egoavatar studio generic $(GENERIC_PV) --shard 1/2 && wait $$pid
 
+# the leg-variety set (session 8; resumable, ~21 min): 32 other people whose legs may come from another clip too
+# (--leg-swap, feet kept on the floor): the rehearsal frames of S1's personalisation
+GENERIC_MIX := --out data/generic_mix --people 32 --frames 150 --seed 2 --pose-variety 0.12 --leg-swap 0.4 --workers 1
+data/generic_mix/generic.json: | $(VENV)/.installed
+	$(BIN)/egoavatar studio generic $(GENERIC_MIX) --shard 0/2 & pid=$$!; \
+	$(BIN)/egoavatar studio generic $(GENERIC_MIX) --shard 1/2 && wait $$pid
+
 pose-detector: pose-data
 	$(BIN)/egoavatar pose pretrain --data data/generic --minutes 65 --run runs/pose/generic --out runs/pose/generic/stage1.onnx
 	$(BIN)/egoavatar pose pretrain --data data/generic_pv --init runs/pose/generic/stage1.safetensors --minutes 23 \
 		--lr 3e-4 --warmup-steps 50 --run runs/pose/generic_pv
-	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 20 --rehearsal data/generic_pv
+	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 20 --rehearsal data/generic_mix
 	$(BIN)/egoavatar eval pose --dataset data/s1_test_hmd_ego --avatar s1 --json runs/pose/eval_s1.json

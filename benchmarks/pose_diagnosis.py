@@ -37,8 +37,8 @@ def group_of(name: str) -> str:
     return "other"
 
 
-def diagnose(model: Path, dataset: Path, every: int) -> dict:
-    det = EgoPoseDetector(model, threads=1, providers=["CPUExecutionProvider"])
+def diagnose(model: Path, dataset: Path, every: int, flip_test: bool = True) -> dict:
+    det = EgoPoseDetector(model, threads=1, providers=["CPUExecutionProvider"], flip_test=flip_test)
     cam = load_ego_camera(dataset)
     joints_cam, _, c2w = load_motion(dataset)
     meta = json.loads((dataset / "dataset.json").read_text())
@@ -66,7 +66,7 @@ def diagnose(model: Path, dataset: Path, every: int) -> dict:
         m = (frames >= lo) & (frames < hi)
         if m.any():
             clips[c["clip"]] = float(err[m].mean())
-    return {"model": str(model), "frames": len(frames), "mpjpe_cm": float(err.mean()),
+    return {"model": str(model), "flip_test": det.flip_test, "frames": len(frames), "mpjpe_cm": float(err.mean()),
             "direction_cm": float(direction.mean()), "distance_cm": float(distance.mean()),
             "groups": groups, "clips": clips}
 
@@ -77,11 +77,12 @@ def main() -> None:
     p.add_argument("--model", type=Path, action="append", help="ONNX detector(s); default: generic + S1's")
     p.add_argument("--every", type=int, default=2)
     p.add_argument("--json", type=Path)
+    p.add_argument("--no-flip-test", action="store_true", help="one network pass per frame (default: the flip test)")
     args = p.parse_args()
     models = args.model or [generic_model_path(), AvatarBundle.open("s1").path("pose_detector")]
-    out = [diagnose(m, args.dataset, args.every) for m in models]
+    out = [diagnose(m, args.dataset, args.every, not args.no_flip_test) for m in models]
     for r in out:
-        print(f"\n{r['model']}: MPJPE {r['mpjpe_cm']:.2f} cm (direction {r['direction_cm']:.2f}, "
+        print(f"\n{r['model']} (flip test {'on' if r['flip_test'] else 'off'}): MPJPE {r['mpjpe_cm']:.2f} cm (direction {r['direction_cm']:.2f}, "
               f"distance {r['distance_cm']:.2f}) over {r['frames']} frames")
         print("| joints | MPJPE | direction | distance |\n|---|---|---|---|")
         for g, v in r["groups"].items():
