@@ -16,6 +16,7 @@ from egoavatar.studio.generic import (
     ground_feet,
     perturb_motion,
     plan_people,
+    window_motion,
 )
 from egoavatar.studio.mocap import sequence_clips
 
@@ -102,6 +103,20 @@ def test_ground_feet_puts_the_lowest_foot_point_where_the_clip_had_it(s1):
     np.testing.assert_array_equal(np.delete(grounded, 1, axis=1), np.delete(legs, 1, axis=1))  # only root_ty moves
     with pytest.raises(InvalidInputError, match="differ"):
         ground_feet(keypoints, legs[:3], clip)
+
+
+def test_a_motion_window_keeps_the_clip_spans_that_overlap_it():
+    theta = _motion(100, 0)
+    spans = [{"clip": "a", "start": 0, "frames": 40}, {"clip": "b", "start": 45, "frames": 30},
+             {"clip": "c", "start": 80, "frames": 20}]
+    out, cut = window_motion(theta, spans, 30, 40)  # frames 30..69: the end of a, all the blend, most of b
+    np.testing.assert_array_equal(out, theta[30:70])
+    assert cut == [{"clip": "a", "start": 0, "frames": 10}, {"clip": "b", "start": 15, "frames": 25}]
+    tail, last = window_motion(theta, spans, 90, 40)  # clipped at the motion's end
+    assert len(tail) == 10 and last == [{"clip": "c", "start": 0, "frames": 10}]
+    for start, length in ((100, 5), (-1, 5), (0, 0)):
+        with pytest.raises(InvalidInputError, match="window"):
+            window_motion(theta, spans, start, length)
 
 
 def test_perturbation_is_seeded():

@@ -120,9 +120,11 @@ def detector_joints(avatar: str, dataset: Path) -> Path:
     bundle = AvatarBundle.open(avatar)
     out = Path(dataset) / f"detections_{bundle.subject}.npz"
     model_file = bundle.path("pose_detector")
-    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime and "silhouette" in np.load(out).files:
-        return out
     det = EgoPoseDetector(model_file, threads=1)
+    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime:
+        with np.load(out) as cached:  # made by this model, with the detector's current flip test
+            if "silhouette" in cached.files and "flip_test" in cached.files and bool(cached["flip_test"]) == det.flip_test:
+                return out
     cams = json.loads((Path(dataset) / "cameras.json").read_text())["cameras"]
     ego = Camera.from_json(next(c for c in cams if c["name"] == "ego"))
     m = np.load(Path(dataset) / "motion.npz")
@@ -133,7 +135,8 @@ def detector_joints(avatar: str, dataset: Path) -> Path:
         joints.append(d.joints_world)
         conf.append(d.confidence)
         sil.append((d.silhouette >= 0.5).astype(np.uint8))
-    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil))
+    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil),
+                        flip_test=np.array(det.flip_test))
     return out
 
 

@@ -86,6 +86,9 @@ def generic(
     leg_swap: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
         "Chance that both legs come from another pool clip, the root then shifted so the feet stay on the floor "
         "(0 = the legs stay with the clip, as in earlier sets)."))] = 0.0,
+    clip_seconds: Annotated[float, typer.Option(min=0.0, help=(
+        "Cut each person's motion to one random window of this many seconds (cheaper people: the cloth is "
+        "simulated through every frame of the motion; 0 = the whole motion)."))] = 0.0,
 ) -> None:
     """Ego-only datasets of random people for detector pretraining (resumable; needs the 'studio' extra)."""
     from egoavatar.studio.generic import capture_generic
@@ -98,7 +101,8 @@ def generic(
     with _bar() as bar:
         task = bar.add_task("random people", total=people, rate="")
         capture_generic(out, people, frames, seed, ego_scale, workers,
-                        lambda d, t: bar.update(task, completed=d, total=t), command, pose_variety, (k, n), leg_swap)
+                        lambda d, t: bar.update(task, completed=d, total=t), command, pose_variety, (k, n), leg_swap,
+                        clip_seconds)
     console.print(f"wrote {people} people to {out}")
 
 

@@ -16,6 +16,11 @@ camera), and ``ground_feet`` then shifts the root vertically, frame by frame, so
 point is as high above the floor as the clip's was (no feet through the floor, contacts kept).
 Without it (``leg_swap`` = 0) the legs stay with the clip and the motions are those of earlier sets,
 bit for bit.
+
+Cost. The cloth is simulated through every 25-fps frame of a person's motion (three clips, about a
+minute), so a person costs ~70 s per core whatever its frame count. ``clip_seconds`` > 0 cuts the
+motion to one random window of that length (``window_motion``) before anything else: three to four
+times cheaper people, so more of them in the same capture time.
 """
 
 from __future__ import annotations
@@ -97,6 +102,21 @@ def character_keypoints(char) -> Callable[[np.ndarray], np.ndarray]:
     return run
 
 
+def window_motion(
+    theta: np.ndarray, spans: list[dict], start: int, length: int,  # [T, 54], the clips' spans in theta's frames
+) -> tuple[np.ndarray, list[dict]]:  # [min(length, T − start), 54], the spans that overlap it, in its frames
+    """Frames start..start+length of a motion, with its clip spans cut and shifted to match."""
+    if not (0 <= start < len(theta)) or length < 1:
+        raise InvalidInputError(f"window {start}+{length} is outside a motion of {len(theta)} frames")
+    end = min(start + length, len(theta))
+    out = []
+    for sp in spans:
+        a, b = max(sp["start"], start), min(sp["start"] + sp["frames"], end)
+        if b > a:
+            out.append({**sp, "start": a - start, "frames": b - a})
+    return theta[start:end], out
+
+
 @dataclass(frozen=True)
 class PersonPlan:
     """Everything random about one generic person, drawn up front (so shards and resumes agree)."""
@@ -142,7 +162,8 @@ def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
 
 def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scale: float = 0.25, workers: int = 2,
                     progress: Callable[[int, int], None] | None = None, command: str = "",
-                    pose_variety: float = 0.0, shard: tuple[int, int] = (0, 1), leg_swap: float = 0.0) -> dict:
+                    pose_variety: float = 0.0, shard: tuple[int, int] = (0, 1), leg_swap: float = 0.0,
+                    clip_seconds: float = 0.0) -> dict:
     """Capture people 0..people-1 (those with ``i % shard[1] == shard[0]``: run n shards side by side, each with
     ``workers=1``, to keep both cores busy through the single-threaded cloth simulation). Resumable: finished
     people are kept; every person is drawn up front (``plan_people``), so a resumed or sharded run makes
@@ -161,6 +182,10 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
             # the person's ``frames`` are spread evenly over all of its clips (every k-th 25 fps frame), not
             # the first seconds of the first one: pose variety is what pretraining needs
             theta, spans = sequence_motion(char, plan.clips)
+            window = round(clip_seconds * FPS)
+            if window > 0 and len(theta) > window:  # one random window (its own generator: the rest is unchanged)
+                start = int(np.random.default_rng([seed, plan.index, 2]).integers(len(theta) - window + 1))
+                theta, spans = window_motion(theta, spans, start, window)
             if pose_variety > 0 or leg_swap > 0:
                 prng = np.random.default_rng()
                 prng.bit_generator.state = plan.motion_rng
@@ -181,7 +206,8 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
             progress(done, len(mine))
     finished = sorted(p.name for p in out.glob("person_*") if (p / "dataset.json").is_file())  # every shard's
     index = {"people": finished, "frames_per_person": frames, "seed": seed, "pose_variety": pose_variety,
-             **({"leg_swap": leg_swap} if leg_swap > 0 else {}), "command": command}
+             **({"leg_swap": leg_swap} if leg_swap > 0 else {}),
+             **({"clip_seconds": clip_seconds} if clip_seconds > 0 else {}), "command": command}
     if len(finished) >= people:  # the index marks a complete set: the last shard to finish writes it
         (out / "generic.json").write_text(json.dumps(index, indent=1))
     return index
