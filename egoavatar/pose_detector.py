@@ -30,8 +30,8 @@ horizontally is exactly the image of the mirrored person doing the mirrored moti
 left and right swapped) — the training's mirroring augmentation relies on the same fact. At
 inference ``EgoPoseDetector`` (``flip_test``, default on) runs the crop and its mirror as one batch
 of two and averages the second's outputs, mirrored back, with the first's (``merge_flipped``):
-S1 test MPJPE 10.18 → 9.94 cm, silhouette IoU 0.846 → 0.852, for about twice the network time.
-The merged detector is exactly mirror-equivariant.
+on the session-7 S1 detector, test MPJPE 10.15 → 9.94 cm and silhouette IoU 0.845 → 0.851, for
+about twice the network time (docs/BENCHMARKS.md). The merged detector is exactly mirror-equivariant.
 """
 
 from __future__ import annotations

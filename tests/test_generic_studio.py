@@ -71,11 +71,14 @@ def test_arm_swap_takes_a_donor_arm_and_keeps_the_rest():
 
 
 def test_without_leg_swap_the_motions_are_those_of_earlier_sets():
-    """leg_swap = 0 draws nothing more from the generator: the sets captured before it existed stay reproducible."""
+    """leg_swap = 0 draws nothing more from the generator: the sets captured before it existed stay reproducible.
+    The values are perturb_motion's before leg_swap existed (commit 7926dba), same inputs and seed."""
     theta, donor = _motion(60, 0), _motion(80, 1)
-    a = perturb_motion(theta, [donor], np.random.default_rng(5), variety=0.1)
-    b = perturb_motion(theta, [donor], np.random.default_rng(5), variety=0.1, leg_swap=0.0)
-    np.testing.assert_array_equal(a, b)
+    out = perturb_motion(theta, [donor], np.random.default_rng(5), variety=0.1, arm_swap=0.5)
+    np.testing.assert_allclose(out[[0, 30, 59]][:, [7, 20, 33, 50]], [
+        [0.22057693, 0.04313698, -0.48380214, 0.541604],
+        [-0.00714029, -0.13856979, -1.1709188, 0.5137146],
+        [-0.19025834, 0.07840423, -0.16972649, 0.02406436]], rtol=0, atol=1e-6)
 
 
 def test_leg_swap_takes_both_legs_from_one_donor_stretch():

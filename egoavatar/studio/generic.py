@@ -19,8 +19,9 @@ bit for bit.
 
 Cost. The cloth is simulated through every 25-fps frame of a person's motion (three clips, about a
 minute), so a person costs ~70 s per core whatever its frame count. ``clip_seconds`` > 0 cuts the
-motion to one random window of that length (``window_motion``) before anything else: three to four
-times cheaper people, so more of them in the same capture time.
+motion to one random window of that length (``window_motion``) before anything else: with 16-s
+windows and 100 frames a person took ~35 s per core instead of ~70 (the rendering is then most of
+it), so about twice the people in the same capture time.
 """
 
 from __future__ import annotations
