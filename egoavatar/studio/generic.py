@@ -93,13 +93,12 @@ def ground_feet(
 
 
 def character_keypoints(char) -> Callable[[np.ndarray], np.ndarray]:
-    """θ [T, 54] -> world keypoints [T, 25, 3] of a built character (numpy in, numpy out, batched)."""
+    """``char.keypoints`` with numpy in and out: θ [T, 54] -> world keypoints [T, 25, 3]."""
     import torch
 
     def run(theta: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return np.concatenate([char.keypoints(torch.from_numpy(np.asarray(theta[i:i + 512], np.float32))).numpy()
-                                   for i in range(0, len(theta), 512)])
+            return char.keypoints(torch.from_numpy(np.asarray(theta, np.float32))).numpy()
     return run
 
 
