@@ -20,8 +20,9 @@ bit for bit.
 Cost. The cloth is simulated through every 25-fps frame of a person's motion (three clips, about a
 minute), so a person costs ~70 s per core whatever its frame count. ``clip_seconds`` > 0 cuts the
 motion to one random window of that length (``window_motion``) before anything else: with 16-s
-windows and 100 frames a person took ~35 s per core instead of ~70 (the rendering is then most of
-it), so about twice the people in the same capture time.
+windows and 100 frames a person took ~35 s per core instead of ~70 in a 6-person pilot (the rendering
+is then most of it); session 9's 96 people took 40.5 min in two shards (~50 s per person per core, two
+captures beside them for the first 25 min).
 """
 
 from __future__ import annotations
