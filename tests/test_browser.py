@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 import redis
+from gateway_harness import stack_process
 
 from clients.headset import stream
 from egoavatar.cli.stack import redis_process
-from services.gateway.testing import stack_process
 
 webdriver = pytest.importorskip("selenium.webdriver", reason="pip install selenium (make setup)")
 from selenium.webdriver.chrome.options import Options  # noqa: E402

@@ -145,9 +145,8 @@ def auth(tenant: str) -> dict[str, str]:
 @pytest.mark.skipif(os.environ.get("EGOAVATAR_COMPOSE_COMPARE") != "1", reason="the comparison: EGOAVATAR_COMPOSE_COMPARE=1")
 def test_the_same_job_through_egoavatar_stack_up(clip, tmp_path):
     """Before the containers start (the module's stack fixture is made on first use): the baseline figure."""
+    from gateway_harness import stack_process
     from redis_server import redis_server
-
-    from services.gateway.testing import stack_process
 
     with redis_server() as url, stack_process(tmp_path / "logs", TOKENS, redis_url=url, replicas="render=2,pose=2") as st:
         run_job(st.url, url, clip)  # the first job loads nothing (warm-up did) but fills caches: measure the second

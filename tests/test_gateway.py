@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 import redis
 from fastapi.testclient import TestClient
+from gateway_harness import local_gateway
+from redis_server import redis_server
 from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect
 
@@ -34,7 +36,6 @@ from services.gateway.core.errors import (
 )
 from services.gateway.main import create_app
 from services.gateway.media import Mp4Writer
-from services.gateway.testing import local_gateway
 from services.gateway.views import parse_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -332,9 +333,7 @@ def test_rate_limit_per_token(gw):
 
 def test_unfinished_and_stuck_jobs(gw, media, tmp_path):
     """Without stage workers: results are 409 / 404 while running, and the job fails with a clear timeout."""
-    from egoavatar.cli.stack import redis_process
-
-    with redis_process("pw-for-stuck") as url:
+    with redis_server("pw-for-stuck") as url:
         s = gw.gateway.settings.model_copy(update={"redis_url": url, "job_result_timeout_s": 1.5, "data_dir": tmp_path})
         with TestClient(create_app(settings=s)) as c:
             r = c.post("/v1/jobs", headers=auth(A), files={"video": ("c.mp4", media["clip"].read_bytes(), "video/mp4")})

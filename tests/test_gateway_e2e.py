@@ -18,8 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import redis
-
-from services.gateway.testing import stack_process
+from gateway_harness import stack_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"

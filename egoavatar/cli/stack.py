@@ -1,8 +1,9 @@
 """`egoavatar stack up`: the docker-compose topology as local child processes (no Docker needed).
 
-Its own password-protected redis-server on a free port (unless --redis-url), the stage services and
-the gateway with the compose file's commands and environment (egoavatar.pipeline.topology), crashed
-services restarted; prints exactly ``gateway: http://127.0.0.1:P`` on stdout once everything is ready
+Its own password-protected, durable redis-server on a free port (unless --redis-url; AOF everysec like
+compose's), the stage services and the gateway with the compose file's commands and environment
+(egoavatar.pipeline.topology), crashed services and a crashed Redis restarted (the same port, password and
+append-only file); prints exactly ``gateway: http://127.0.0.1:P`` on stdout once everything is ready
 (details on stderr) and stops it all on SIGINT / SIGTERM.
 """
 
@@ -10,10 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import secrets
-import shutil
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -26,6 +25,7 @@ import typer
 
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.errors import InvalidInputError
+from egoavatar.pipeline.local_redis import RedisServer, redis_server
 
 app = typer.Typer(help="Run the service topology as local processes.", no_args_is_help=True)
 
@@ -46,7 +46,10 @@ def parse_replicas(spec: str, services: list[str]) -> dict[str, int]:
 
 
 def _port_free(port: int) -> bool:
+    """Whether a server can listen on the port; SO_REUSEADDR as uvicorn and gRPC do, so that the TIME_WAIT
+    connections a stack that just stopped leaves behind do not count as "in use"."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -56,33 +59,9 @@ def _port_free(port: int) -> bool:
 
 @contextlib.contextmanager
 def redis_process(password: str) -> Iterator[str]:
-    """A private redis-server on a free loopback port with ``requirepass``; yields its URL."""
-    import redis
-
-    from egoavatar.pipeline.topology import free_port
-
-    exe = shutil.which("redis-server")
-    if exe is None:
-        raise InvalidInputError("redis-server is not installed (apt-get install redis-server) and no --redis-url given")
-    port = free_port()
-    with tempfile.TemporaryDirectory(prefix="egoavatar-redis-") as tmp:
-        proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--requirepass", password, "--save", "",
-                                 "--appendonly", "no", "--dir", tmp], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        url = f"redis://:{password}@127.0.0.1:{port}/0"
-        client = redis.Redis.from_url(url)
-        try:
-            for _ in range(200):
-                try:
-                    client.ping()
-                    break
-                except redis.ConnectionError:
-                    if proc.poll() is not None:
-                        raise InvalidInputError(f"redis-server exited with {proc.returncode}") from None
-                    time.sleep(0.05)
-            yield url
-        finally:
-            proc.terminate()
-            proc.wait(10)
+    """A private, durable redis-server on a free loopback port with ``requirepass``; yields its URL."""
+    with redis_server(password, durable=True) as url:
+        yield url
 
 
 def wait_gateway(url: str, proc, timeout_s: float) -> None:
@@ -140,7 +119,12 @@ def up(
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with contextlib.ExitStack() as resources:
-        url = redis_url or resources.enter_context(redis_process(secrets.token_urlsafe(18)))
+        own_redis = None
+        if redis_url is None:
+            own_redis = RedisServer(secrets.token_urlsafe(18), durable=True)
+            own_redis.start()
+            resources.callback(own_redis.stop)
+        url = redis_url or own_redis.url
         stack = resources.enter_context(LocalStack(url, replicas=reps, env=env, log_dir=log_dir))
         console.print(f"logs: {log_dir}; jobs: {data_dir}; redis: {url.split('@')[-1]}")
         base = f"http://127.0.0.1:{port}"
@@ -151,7 +135,13 @@ def up(
             raise InvalidInputError(f"{exc}; logs in {log_dir}") from None
         console.print(f"headset gRPC: 127.0.0.1:{grpc_port}; tokens: {spec}" + ("; stages in pass-through" if passthrough else ""))
         print(f"gateway: {base}", flush=True)
-        while not stop.wait(1.0):
+        while not stop.wait(0.5):
+            if own_redis is not None and not own_redis.alive():
+                console.print(f"redis exited with {own_redis.proc.returncode}; restarting it from its append-only file")
+                try:
+                    own_redis.restart()
+                except InvalidInputError as exc:
+                    console.print(f"redis did not restart ({exc}); retrying")
             for p in list(stack.procs):
                 if p.popen.poll() is not None:
                     console.print(f"{p.service}-{p.index} exited with {p.popen.returncode}; restarting")

@@ -49,11 +49,21 @@ end
 if fresh then return 1 else return 0 end
 """
 
-_RENEW = """
+# a lease is a key holding its owner's id with a TTL: renewed (PEXPIRE ARGV[2] ms) and released only by its owner
+LEASE_RENEW = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[1], ARGV[2]) else return 0 end
 """
-_RELEASE = """
+LEASE_RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) else return 0 end
+"""
+# publish only while the caller holds a lease (KEYS[2] == ARGV[1]) and a record exists (KEYS[3]); mark the record's
+# field ARGV[2] with ARGV[3] in the same step (a job runner's "frames submitted so far")
+_PUBLISH_FENCED = """
+if redis.call('EXISTS', KEYS[3]) == 0 then return 0 end
+if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
+redis.call('XADD', KEYS[1], 'MAXLEN', '~', ARGV[4], '*', 'k', ARGV[5], 's', ARGV[6], 'q', ARGV[7], 'p', ARGV[8])
+redis.call('HSET', KEYS[3], ARGV[2], ARGV[3])
+return 1
 """
 
 
@@ -96,8 +106,9 @@ class RedisBus:
                  prefix: str = PREFIX):
         self.r, self.partitions, self.maxlen, self.ttl, self.prefix = client, partitions, maxlen, ttl_s, prefix
         self._commit = client.register_script(_COMMIT)
-        self._renew = client.register_script(_RENEW)
-        self._release = client.register_script(_RELEASE)
+        self._renew = client.register_script(LEASE_RENEW)
+        self._release = client.register_script(LEASE_RELEASE)
+        self._publish_fenced = client.register_script(_PUBLISH_FENCED)
 
     @classmethod
     def from_url(cls, url: str, **kw) -> RedisBus:
@@ -141,6 +152,13 @@ class RedisBus:
         """Enqueue a message for ``stage`` (the gateway's entry point)."""
         return self.r.xadd(self.in_stream(stage, session), {"k": kind, "s": session, "q": str(seq), "p": payload},
                            maxlen=self.maxlen, approximate=True)
+
+    def publish_fenced(self, stage: str, kind: str, session: str, seq: int, payload: bytes, lease_key: str, owner: str,
+                       record_key: str, mark_field: str, mark_value: str) -> int:
+        """``publish`` in one atomic step with ``HSET record_key mark_field mark_value``, only while ``lease_key`` holds
+        ``owner`` and ``record_key`` exists; -> 1 published, 0 no record (deleted), -1 the lease is not ours."""
+        return int(self._publish_fenced(keys=[self.in_stream(stage, session), lease_key, record_key],
+                                        args=[owner, mark_field, mark_value, self.maxlen, kind, session, seq, payload]))
 
     def commit(self, stage: str, entry: Entry | None, dest: str, kind: str, session: str, seq: int, payload: bytes,
                state: bytes | None = None, next_seq: int | None = None, is_out: bool = False,

@@ -31,7 +31,7 @@ class Gateway:
         self.store = JobStore(self.redis, s.job_ttl_s)
         self.sessions = SessionRegistry(self.redis)
         self.runner = JobRunner(self.store, self.bus, s.data_dir, s.job_workers, s.job_inflight, s.job_result_timeout_s,
-                                s.jpeg_quality)
+                                s.jpeg_quality, lease_ms=s.job_lease_ms, max_attempts=s.job_max_attempts)
         self.characters = Characters()
         self.draining = threading.Event()
         self.warm = threading.Event()
@@ -48,6 +48,7 @@ class Gateway:
             log.warning("EGOAVATAR_TOKENS is empty: development placeholder token %r is accepted", "changethis")
         threading.Thread(target=self._warm_up, daemon=True, name="warm-up").start()
         threading.Thread(target=self._sweep, daemon=True, name="sweeper").start()
+        self.runner.start()
 
     def _warm_up(self) -> None:
         """Import the heavy modules (torch, the exporters) and load the warm-up avatars' characters before the first

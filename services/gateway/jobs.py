@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 import uuid
 from collections import defaultdict
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -26,9 +26,9 @@ import numpy as np
 import redis
 
 from egoavatar.errors import NotFoundError
-from egoavatar.pipeline.client import ResultReader, submit
+from egoavatar.pipeline.client import ResultReader
 from egoavatar.pipeline.messages import STAGE_ORDER, add_span
-from egoavatar.pipeline.transport import RedisBus
+from egoavatar.pipeline.transport import LEASE_RELEASE, LEASE_RENEW, RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
 from services.gateway.core.errors import ConflictError
 from services.gateway.core.metrics import JOB_SECONDS, JOBS, JOBS_RUNNING
@@ -59,6 +59,9 @@ class Job:
     outputs: str = ""  # extra per-frame outputs asked of the pipeline, comma-separated ("gaussians")
     motion: str = ""  # where θ came from: "pipeline" | "partial" | "rest-pose" (the results carried none)
     error: str = ""
+    submitted: int = 0  # frames put into the pipeline so far (an adopting runner submits the rest)
+    runner: str = ""  # the gateway runner that last ran the job
+    attempts: int = 0  # times the job was adopted after its runner died
 
     def public(self) -> dict[str, Any]:
         video = json.loads(self.video or "{}")
@@ -70,14 +73,34 @@ class Job:
                 "timings": json.loads(self.timings or "{}"), "motion": self.motion or None, "error": self.error or None}
 
 
+_UPDATE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+if ARGV[1] ~= '' and redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
+for i = 2, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+return 1
+"""
+
+
 class JobStore:
-    """Job records as Redis hashes ``ea:gw:job:<id>`` plus a per-tenant index ``ea:gw:jobs:<tenant>``."""
+    """Job records as Redis hashes ``ea:gw:job:<id>`` plus a per-tenant index ``ea:gw:jobs:<tenant>``; the jobs not
+    finished yet in ``ea:gw:pending`` (id -> created), each run under a lease ``ea:gw:lease:<id>`` held by the gateway
+    running it (renewed while it runs, expiring when that gateway dies, so that another one adopts the job)."""
 
     def __init__(self, r: redis.Redis, ttl_s: int, prefix: str = "ea:gw"):
         self.r, self.ttl, self.prefix = r, ttl_s, prefix
+        self._update = r.register_script(_UPDATE)
+        self._renew = r.register_script(LEASE_RENEW)
+        self._release = r.register_script(LEASE_RELEASE)
 
-    def _key(self, job_id: str) -> str:
+    def key(self, job_id: str) -> str:
         return f"{self.prefix}:job:{job_id}"
+
+    def lease_key(self, job_id: str) -> str:
+        return f"{self.prefix}:lease:{job_id}"
+
+    @property
+    def pending_key(self) -> str:
+        return f"{self.prefix}:pending"
 
     def _index(self, tenant: str) -> str:
         return f"{self.prefix}:jobs:{tenant}"
@@ -87,18 +110,20 @@ class JobStore:
         return uuid.uuid4().hex
 
     def create(self, job: Job) -> None:
-        pipe = self.r.pipeline()
-        pipe.hset(self._key(job.id), mapping={k: str(v) for k, v in asdict(job).items()})
-        pipe.expire(self._key(job.id), self.ttl)
+        """Store a new job and queue it (one transaction)."""
+        pipe = self.r.pipeline(transaction=True)
+        pipe.hset(self.key(job.id), mapping={k: str(v) for k, v in asdict(job).items()})
+        pipe.expire(self.key(job.id), self.ttl)
         pipe.zadd(self._index(job.tenant), {job.id: job.created})
         pipe.expire(self._index(job.tenant), self.ttl)
+        pipe.zadd(self.pending_key, {job.id: job.created})
         pipe.execute()
 
     def load(self, job_id: str) -> Job | None:
-        raw = self.r.hgetall(self._key(job_id))
-        if not raw:
-            return None
+        raw = self.r.hgetall(self.key(job_id))
         d = {k.decode(): v.decode() for k, v in raw.items()}
+        if "id" not in d or "tenant" not in d:
+            return None
         types = {f: type(v) for f, v in asdict(Job("", "")).items()}
         return Job(**{k: types[k](v) for k, v in d.items() if k in types})
 
@@ -109,9 +134,11 @@ class JobStore:
             raise NotFoundError(f"job {job_id!r} not found")
         return job
 
-    def update(self, job_id: str, **values: Any) -> None:
-        if self.r.exists(self._key(job_id)):  # a deleted job stays deleted
-            self.r.hset(self._key(job_id), mapping={k: str(v) for k, v in values.items()})
+    def update(self, job_id: str, owner: str = "", **values: Any) -> int:
+        """Set fields of an existing record (a deleted job stays deleted); with ``owner`` only while that runner holds
+        the job's lease. -> 1 written, 0 no such job, -1 the lease is not ``owner``'s."""
+        args = [owner] + [x for k, v in values.items() for x in (k, str(v))]
+        return int(self._update(keys=[self.key(job_id), self.lease_key(job_id)], args=args))
 
     def list(self, tenant: str, limit: int = 100) -> list[Job]:
         ids = [i.decode() for i in self.r.zrevrange(self._index(tenant), 0, limit - 1)]
@@ -121,11 +148,44 @@ class JobStore:
             self.r.zrem(self._index(tenant), *gone)
         return [j for j in jobs if j is not None and j.tenant == tenant]
 
-    def delete(self, job: Job) -> None:
-        pipe = self.r.pipeline()
-        pipe.delete(self._key(job.id))
+    def delete(self, job: Job) -> bool:
+        """Remove the record; -> whether a runner holds the job now (it removes the files when it notices)."""
+        pipe = self.r.pipeline(transaction=True)
+        pipe.delete(self.key(job.id))
         pipe.zrem(self._index(job.tenant), job.id)
-        pipe.execute()
+        pipe.zrem(self.pending_key, job.id)
+        pipe.exists(self.lease_key(job.id))
+        return bool(pipe.execute()[-1])
+
+    # ------------------------------------------------------------------ the queue and the runners' leases
+    def pending(self, limit: int = 1000) -> list[str]:
+        return [i.decode() for i in self.r.zrange(self.pending_key, 0, limit - 1)]
+
+    def leased(self, job_ids: list[str]) -> list[bool]:
+        pipe = self.r.pipeline(transaction=False)
+        for i in job_ids:
+            pipe.exists(self.lease_key(i))
+        return [bool(x) for x in pipe.execute()]
+
+    def tenants(self, job_ids: list[str]) -> list[str | None]:
+        pipe = self.r.pipeline(transaction=False)
+        for i in job_ids:
+            pipe.hget(self.key(i), "tenant")
+        return [t.decode() if t else None for t in pipe.execute()]
+
+    def try_lease(self, job_id: str, owner: str, ttl_ms: int) -> bool:
+        return bool(self.r.set(self.lease_key(job_id), owner, nx=True, px=ttl_ms))
+
+    def renew_lease(self, job_id: str, owner: str, ttl_ms: int) -> bool:
+        return bool(self._renew(keys=[self.lease_key(job_id)], args=[owner, ttl_ms]))
+
+    def finish(self, job_id: str, owner: str) -> None:
+        """The job left the queue for good (done, failed or deleted): unqueue it and release its lease."""
+        self.r.zrem(self.pending_key, job_id)
+        self._release(keys=[self.lease_key(job_id)], args=[owner])
+
+    def release(self, job_id: str, owner: str) -> None:
+        self._release(keys=[self.lease_key(job_id)], args=[owner])
 
 
 class StageTimings:
@@ -167,96 +227,220 @@ class StageTimings:
 
 
 class JobCancelledError(Exception):
-    pass
+    """The job's record was deleted (DELETE /v1/jobs/<id>, on any replica)."""
 
 
 class JobFailedError(Exception):
     pass
 
 
+class JobLeftError(Exception):
+    """This runner no longer runs the job: it is stopping (hand-over) or another runner took the lease."""
+
+
 class JobRunner:
-    """Runs queued jobs (``workers`` at a time) through the pipeline: LOSSLESS flow, bounded in-flight frames."""
+    """Runs the queued jobs of every gateway replica (``workers`` at a time in this one) through the pipeline:
+    LOSSLESS flow, bounded in-flight frames.
+
+    The queue, the records and the progress are in Redis; a job runs under a lease renewed every ``lease_ms`` / 3.
+    When its gateway dies the lease expires and a live runner (any replica, or the same gateway restarted) adopts the
+    job: the frames the dead runner submitted (the record's ``submitted``, written atomically with each frame) are
+    still in the pipeline, their results in the job's result stream, so the adopter reads the results from the start
+    and submits the rest; the stages' exactly-once commits make every frame's result appear once. A job adopted more
+    than ``max_attempts`` times (its runners keep dying) fails. On SIGTERM the running jobs are handed back to the
+    queue at once. Fair share: the next job is the oldest one of the tenant with the fewest jobs running."""
 
     def __init__(self, store: JobStore, bus: RedisBus, data_dir: Path, workers: int, inflight: int,
-                 result_timeout_s: float, jpeg_quality: int):
+                 result_timeout_s: float, jpeg_quality: int, lease_ms: int = 10_000, max_attempts: int = 3,
+                 poll_s: float = 0.5):
         self.store, self.bus, self.data_dir = store, bus, data_dir
         self.inflight, self.result_timeout_s, self.jpeg_quality = max(1, inflight), result_timeout_s, jpeg_quality
-        self.pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="job")
-        self.cancelled: set[str] = set()
-        self.queued: set[str] = set()
+        self.workers, self.lease_ms, self.max_attempts, self.poll_s = max(1, workers), lease_ms, max_attempts, poll_s
+        self.owner = f"gw-{os.getpid()}-{uuid.uuid4().hex[:8]}"  # the pid: which process ran a job (logs, tests)
         self.active: set[str] = set()
+        self.lost: set[str] = set()
         self.stopping = threading.Event()
+        self.wake = threading.Event()
         self._lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
 
     def job_dir(self, job_id: str) -> Path:
         return self.data_dir / job_id
 
-    def enqueue(self, job_id: str) -> None:
-        with self._lock:
-            self.queued.add(job_id)
-        self.pool.submit(self._guarded, job_id)
+    def start(self) -> None:
+        if self._threads:
+            return
+        self._threads = [threading.Thread(target=self._loop, daemon=True, name=f"job-{i}") for i in range(self.workers)]
+        self._threads.append(threading.Thread(target=self._keep_leases, daemon=True, name="job-leases"))
+        for t in self._threads:
+            t.start()
 
-    def cancel(self, job_id: str) -> None:
-        with self._lock:
-            self.cancelled.add(job_id)
+    def enqueue(self, job_id: str) -> None:
+        """A job was created (it is queued in Redis already): wake a local runner."""
+        self.wake.set()
 
     def stop(self) -> None:
-        """Stop taking jobs; running and queued ones fail as interrupted (their clients resubmit)."""
+        """Stop taking jobs; the running ones go back to the queue for another runner (or this gateway's return)."""
         self.stopping.set()
-        self.pool.shutdown(wait=True, cancel_futures=True)
-        for job_id in list(self.queued):
-            self.store.update(job_id, state="failed", finished=time.time(),
-                              error="interrupted: the gateway was stopped before the job ran; submit it again")
+        self.wake.set()
+        for t in self._threads:
+            t.join(30)
+
+    # ------------------------------------------------------------------ taking jobs
+    def _loop(self) -> None:
+        backoff = self.poll_s
+        while not self.stopping.is_set():
+            try:
+                job_id = self._claim()
+                backoff = self.poll_s
+            except redis.RedisError as exc:
+                log.warning("job queue unavailable (%s); retrying in %.1f s", exc, backoff)
+                self.stopping.wait(backoff)
+                backoff = min(2 * backoff, 5.0)
+                continue
+            if job_id is None:
+                self.wake.wait(self.poll_s)
+                self.wake.clear()
+                continue
+            self._guarded(job_id)
+
+    def _claim(self) -> str | None:
+        """Lease the next job: queued ones and those whose runner's lease expired; fair between tenants."""
+        ids = self.store.pending()
+        if not ids:
+            return None
+        held = self.store.leased(ids)
+        tenants = self.store.tenants(ids)
+        running: dict[str, int] = defaultdict(int)
+        for t, h in zip(tenants, held, strict=True):
+            if h and t:
+                running[t] += 1
+        free = [(running[t], k, i) for k, (i, t, h) in enumerate(zip(ids, tenants, held, strict=True)) if not h]
+        for _, _, job_id in sorted(free):
+            if self.stopping.is_set():
+                return None
+            if self.store.try_lease(job_id, self.owner, self.lease_ms):
+                with self._lock:
+                    self.active.add(job_id)
+                    self.lost.discard(job_id)
+                return job_id
+        return None
+
+    def _keep_leases(self) -> None:
+        while not self.stopping.wait(self.lease_ms / 3000):
+            for job_id in list(self.active):
+                try:
+                    if not self.store.renew_lease(job_id, self.owner, self.lease_ms):
+                        with self._lock:
+                            self.lost.add(job_id)
+                except redis.RedisError:
+                    pass  # the runner sees the outage too
 
     # ------------------------------------------------------------------ one job
     def _guarded(self, job_id: str) -> None:
         t0 = time.time()
-        with self._lock:
-            self.queued.discard(job_id)
-            if job_id in self.cancelled:
-                self.cancelled.discard(job_id)
-                remove_tree(self.job_dir(job_id))
-                return
-            self.active.add(job_id)
         JOBS_RUNNING.inc()
+        outcome = "left"
         try:
-            job = self.store.load(job_id)
-            if job is None:
-                return
-            if self.stopping.is_set():
-                raise JobFailedError("interrupted: the gateway was stopped before the job ran; submit it again")
+            outcome = self._attempts(job_id)
+        finally:
+            JOBS_RUNNING.dec()
+            with self._lock:
+                self.active.discard(job_id)
+                self.lost.discard(job_id)
+            log.info("job %s: %s after %.2f s on %s", job_id, outcome, time.time() - t0, self.owner)
+
+    def _attempts(self, job_id: str) -> str:
+        """Run the leased job, riding out Redis outages (then it resumes from Redis); -> what became of it."""
+        backoff = 0.5
+        while True:
+            try:
+                return self._once(job_id)
+            except redis.RedisError as exc:
+                log.warning("job %s: Redis unavailable (%s); resuming when it is back", job_id, exc)
+            while True:  # wait for Redis; keep the job if the lease is still (or again) ours
+                if self.stopping.wait(backoff):
+                    return "left (stopping during a Redis outage)"
+                backoff = min(2 * backoff, 5.0)
+                try:
+                    if not (self.store.renew_lease(job_id, self.owner, self.lease_ms)
+                            or self.store.try_lease(job_id, self.owner, self.lease_ms)):
+                        return "left (another runner took it during a Redis outage)"
+                    with self._lock:
+                        self.lost.discard(job_id)
+                    break
+                except redis.RedisError:
+                    continue
+
+    def _once(self, job_id: str) -> str:
+        job = self.store.load(job_id)
+        if job is None:  # deleted while queued
+            self._forget(job_id)
+            return "deleted"
+        if job.state in ("done", "failed"):
+            self.store.finish(job_id, self.owner)
+            return job.state
+        try:
+            if job.state == "running" and job.runner != self.owner:  # its runner died: adopt it
+                attempts = job.attempts + 1
+                if attempts > self.max_attempts:
+                    raise JobFailedError(f"the gateways running this job stopped {job.attempts} times while it ran "
+                                         f"(max {self.max_attempts}); submit it again")
+                self._set(job_id, attempts=attempts)
+                log.warning("job %s: adopted from %s at %d/%d frames submitted (attempt %d)", job_id,
+                            job.runner or "?", job.submitted, job.frames_total, attempts + 1)
             self._run(job)
             JOBS.labels("done").inc()
             JOB_SECONDS.observe(time.time() - job.created)
+            outcome = "done"
         except JobCancelledError:
-            log.info("job %s cancelled", job_id)
+            self._forget(job_id)
+            return "deleted"
+        except JobLeftError as exc:
+            if self.stopping.is_set():  # hand-over: queued again, for another runner now or this gateway's return
+                self.store.update(job_id, self.owner, state="queued", runner="")
+            self.store.release(job_id, self.owner)
+            return f"left ({exc})"
         except JobFailedError as exc:
             JOBS.labels("failed").inc()
             self.store.update(job_id, state="failed", error=str(exc), finished=time.time())
+            outcome = "failed"
+        except redis.RedisError:
+            raise
         except Exception as exc:
             log.exception("job %s failed", job_id)
             JOBS.labels("failed").inc()
             self.store.update(job_id, state="failed", error=f"internal error: {type(exc).__name__}: {exc}",
                               finished=time.time())
-        finally:
-            JOBS_RUNNING.dec()
-            with self._lock:
-                self.active.discard(job_id)
-                cancelled = job_id in self.cancelled
-                self.cancelled.discard(job_id)
-            self.bus.r.delete(self.bus.out_stream(job_id))
-            if cancelled:
-                remove_tree(self.job_dir(job_id))
-            log.info("job %s finished in %.2f s", job_id, time.time() - t0)
+            outcome = "failed"
+        self.bus.r.delete(self.bus.out_stream(job_id))
+        self.store.finish(job_id, self.owner)
+        return outcome
+
+    def _forget(self, job_id: str) -> None:
+        self.bus.r.delete(self.bus.out_stream(job_id))
+        self.store.finish(job_id, self.owner)
+        remove_tree(self.job_dir(job_id))
+
+    def _set(self, job_id: str, **values: Any) -> None:
+        """Update the record as the job's runner: a deleted job cancels, a lost lease leaves."""
+        done = self.store.update(job_id, self.owner, **values)
+        if done == 0:
+            raise JobCancelledError()
+        if done < 0:
+            raise JobLeftError("another runner holds the job's lease")
 
     def _check(self, job_id: str) -> None:
-        if job_id in self.cancelled:
-            raise JobCancelledError()
         if self.stopping.is_set():
-            raise JobFailedError("interrupted: the gateway was stopped while the job ran; submit it again")
+            raise JobLeftError("the gateway is stopping")
+        if job_id in self.lost:
+            raise JobLeftError("the job's lease expired")
 
     def _run(self, job: Job) -> None:
         d = self.job_dir(job.id)
+        if not (d / "upload_video").is_file() or not (d / "head_pose.npy").is_file():
+            raise JobFailedError("the job's upload is not on this gateway's storage (every gateway replica must share "
+                                 "EGOAVATAR_DATA_DIR); submit the video again")
         for sub in ("frames", "vertices", "gaussians"):
             (d / sub).mkdir(parents=True, exist_ok=True)
         video = json.loads(job.video)
@@ -264,8 +448,9 @@ class JobRunner:
         spec = ViewSpec.from_json(job.views)
         outputs = [o for o in job.outputs.split(",") if o]
         poses = np.load(d / "head_pose.npy")
-        self.store.update(job.id, state="running", started=time.time())
-        reader = ResultReader(self.bus, job.id)
+        resume = min(job.submitted, job.frames_total)  # frames a previous runner put into the pipeline
+        self._set(job.id, state="running", started=job.started or time.time(), runner=self.owner)
+        reader = ResultReader(self.bus, job.id)  # from the start: the results a previous runner collected too
         timings = StageTimings()
         theta: dict[int, np.ndarray] = {}
         state = {"done": 0, "last_result": time.monotonic(), "last_update": 0.0, "root": root_hint_from_theta(np.zeros(3))}
@@ -284,7 +469,7 @@ class JobRunner:
             now = time.monotonic()
             if now - state["last_update"] > 0.25:
                 state["last_update"] = now
-                self.store.update(job.id, frames_done=state["done"], timings=json.dumps(timings.summary()))
+                self._set(job.id, frames_done=state["done"], timings=json.dumps(timings.summary()))
             if now - state["last_result"] > self.result_timeout_s:
                 raise JobFailedError(f"no result from the pipeline for {self.result_timeout_s:g} s after frame "
                                      f"{state['done']} (are the stage services running?)")
@@ -294,6 +479,9 @@ class JobRunner:
         for seq, bgr in enumerate(decode_frames(d / "upload_video")):
             if seq >= job.frames_total:
                 break
+            if seq < resume:  # in the pipeline already
+                submitted += 1
+                continue
             while submitted - state["done"] >= self.inflight:
                 collect(100)
             t0 = time.time()
@@ -310,7 +498,13 @@ class JobRunner:
             root = root_hint_from_head(c2w) if job.head_pose == "track" else state["root"]
             h.views.extend(spec.cameras_for(seq, root, c2w, (bgr.shape[1], bgr.shape[0])))
             add_span(h, "gateway", t0)
-            submit(self.bus, f)
+            published = self.bus.publish_fenced(STAGE_ORDER[0], "EgoFrame", job.id, seq, f.SerializeToString(),
+                                                self.store.lease_key(job.id), self.owner, self.store.key(job.id),
+                                                "submitted", str(seq + 1))
+            if published == 0:
+                raise JobCancelledError()
+            if published < 0:
+                raise JobLeftError("another runner holds the job's lease")
             submitted += 1
             if submitted % 8 == 0:
                 collect(0)
@@ -324,8 +518,8 @@ class JobRunner:
         np.save(d / "theta.npy", all_theta)
         motion = "pipeline" if len(theta) == submitted else ("partial" if theta else "rest-pose")
         self._assemble(d, spec.names(), submitted, fps)
-        self.store.update(job.id, state="done", frames_done=submitted, finished=time.time(), motion=motion,
-                          timings=json.dumps(timings.summary()))
+        self._set(job.id, state="done", frames_done=submitted, finished=time.time(), motion=motion,
+                  timings=json.dumps(timings.summary()))
 
     def _keep(self, d: Path, frame: pb.RenderedFrame, theta: dict[int, np.ndarray]) -> None:
         """Store one result's views, θ, deformed vertices and Gaussians."""

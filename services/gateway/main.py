@@ -6,6 +6,7 @@ import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -16,9 +17,10 @@ from services.gateway.api.routes import health
 from services.gateway.context import Gateway
 from services.gateway.core.config import Settings
 from services.gateway.core.errors import RateLimitedError, status_of
-from services.gateway.core.metrics import REQUEST_SECONDS, REQUESTS
+from services.gateway.core.metrics import REDIS_UNAVAILABLE, REQUEST_SECONDS, REQUESTS
 
 STATIC = Path(__file__).parent / "static"
+REDIS_RETRY_S = 2
 
 
 def create_app(gateway: Gateway | None = None, settings: Settings | None = None) -> FastAPI:
@@ -48,6 +50,15 @@ def create_app(gateway: Gateway | None = None, settings: Settings | None = None)
         if isinstance(exc, RateLimitedError):
             headers["Retry-After"] = str(max(1, round(exc.retry_after_s)))
         return JSONResponse({"detail": str(exc), "code": code}, status_code=http, headers=headers)
+
+    @app.exception_handler(redis.ConnectionError)
+    @app.exception_handler(redis.TimeoutError)
+    async def redis_unavailable(_request: Request, exc: redis.RedisError) -> JSONResponse:
+        """Redis away (restarting, loading its append-only file): 503 with a message, never a plain 500."""
+        REDIS_UNAVAILABLE.inc()
+        return JSONResponse({"detail": f"the job and session store (Redis) is unavailable ({type(exc).__name__}); "
+                                       f"retry in {REDIS_RETRY_S} s", "code": "unavailable"},
+                            status_code=503, headers={"Retry-After": str(REDIS_RETRY_S)})
 
     @app.middleware("http")
     async def count(request: Request, call_next):

@@ -2,8 +2,8 @@
 gRPC Headset server side by side, configured from EGOAVATAR_* (core/config.py).
 
 SIGTERM / SIGINT: stop being ready (/readyz 503, gRPC health NOT_SERVING), give live streams
-``shutdown_grace_s`` to finish, stop uvicorn (open requests finish), fail the jobs still running as
-interrupted, exit 0.
+``shutdown_grace_s`` to finish, stop uvicorn (open requests finish), hand the jobs it runs back to the
+queue (another replica, or this gateway when it returns, continues them), exit 0.
 """
 
 from __future__ import annotations

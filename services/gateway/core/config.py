@@ -69,6 +69,8 @@ class Settings(BaseSettings):
     job_inflight: int = 32  # frames submitted and not yet returned, per job (backpressure)
     job_result_timeout_s: float = 60.0  # no result for this long fails the job
     job_ttl_s: int = 86400
+    job_lease_ms: int = 10_000  # a job whose gateway died is adopted by another runner this long after
+    job_max_attempts: int = 3  # adoptions of one job (its runners kept dying) before it fails
     jpeg_quality: int = 90
 
     # live sessions

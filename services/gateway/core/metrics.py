@@ -16,3 +16,4 @@ LIVE_FRAMES = Counter("egoavatar_gateway_live_frames_total", "live frames by out
 LIVE_LATENCY = Histogram("egoavatar_gateway_live_latency_seconds", "capture to result sent, live frames",
                          buckets=(0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1, 2))
 RATE_LIMITED = Counter("egoavatar_gateway_rate_limited_total", "requests refused by the rate limit", ["tenant"])
+REDIS_UNAVAILABLE = Counter("egoavatar_gateway_redis_unavailable_total", "REST requests answered 503 because Redis was away")

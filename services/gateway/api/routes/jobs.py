@@ -137,10 +137,7 @@ def get_job(job_id: str, store: StoreDep, tenant: TenantDep) -> JobStatus:
 @router.delete("/{job_id}", status_code=204, summary="Cancel a job and delete it with its files", responses=ERRORS)
 def delete_job(job_id: str, gw: GatewayDep, tenant: TenantDep) -> Response:
     job = gw.store.get(tenant, job_id)
-    gw.store.delete(job)
-    if job.state in ("queued", "running") and job_id in (gw.runner.active | gw.runner.queued):
-        gw.runner.cancel(job_id)  # the runner removes the files when it stops
-    else:
+    if not gw.store.delete(job):  # else the runner (on whichever gateway) notices, stops and removes the files
         remove_tree(gw.runner.job_dir(job_id))
     return Response(status_code=204)
 

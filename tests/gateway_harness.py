@@ -1,4 +1,4 @@
-"""Gateways for tests, benchmarks and demos.
+"""Gateways for tests and benchmarks (kept under tests/: no production module imports it).
 
 ``local_gateway``: the gateway in-process over model-free (pass-through) stage workers: real ports
 (uvicorn and the gRPC server in threads), a private password-protected redis-server, and the four
@@ -23,6 +23,7 @@ from pathlib import Path
 import httpx
 
 from egoavatar.paths import REPO_ROOT
+from egoavatar.pipeline.local_redis import redis_server
 from egoavatar.pipeline.messages import STAGE_ORDER, STAGE_TYPES
 from egoavatar.pipeline.stage import PassThrough
 from egoavatar.pipeline.topology import free_port
@@ -30,6 +31,7 @@ from egoavatar.pipeline.transport import STATEFUL, RedisBus
 from egoavatar.pipeline.worker import StageWorker, WorkerConfig
 from services.gateway.context import Gateway
 from services.gateway.core.config import Settings
+from services.gateway.server import serve
 
 TOKENS = {"tenantA": "tokA-test-0001", "tenantB": "tokB-test-0002"}
 
@@ -63,12 +65,9 @@ def pass_through_workers(redis_url: str, work_s: float = 0.0) -> Iterator[list[S
 @contextlib.contextmanager
 def local_gateway(data_dir: Path, tokens: dict[str, str] | None = None, stages: bool = True, work_s: float = 0.0,
                   **settings) -> Iterator[LocalGateway]:
-    from egoavatar.cli.stack import redis_process
-    from services.gateway.server import serve
-
     tokens = tokens or TOKENS
     with contextlib.ExitStack() as stack:
-        redis_url = stack.enter_context(redis_process(secrets.token_hex(12)))
+        redis_url = stack.enter_context(redis_server(secrets.token_hex(12)))
         if stages:
             stack.enter_context(pass_through_workers(redis_url, work_s))
         s = Settings(environment="development", tokens=",".join(f"{k}:{v}" for k, v in tokens.items()),
@@ -138,3 +137,42 @@ def stack_process(logs: Path, tokens: dict[str, str], passthrough: bool = False,
                 proc.kill()
                 proc.wait(10)
         err.close()
+
+
+@dataclass
+class GatewayProcess:
+    proc: subprocess.Popen  # `python -m services.gateway.server`
+    url: str
+    grpc_target: str
+    log: Path
+
+
+def start_gateway(redis_url: str, data_dir: Path, tokens: dict[str, str], log: Path, env: dict[str, str] | None = None,
+                  http_port: int | None = None, headset_port: int | None = None) -> GatewayProcess:
+    """One gateway process (a replica: the same Redis and job folder as its peers), not waited for."""
+    http_port, headset_port = http_port or free_port(), headset_port or free_port()
+    genv = {**os.environ, "EGOAVATAR_ENVIRONMENT": "development", "EGOAVATAR_REDIS_URL": redis_url,
+            "EGOAVATAR_TOKENS": ",".join(f"{k}:{v}" for k, v in tokens.items()), "EGOAVATAR_DATA_DIR": str(data_dir),
+            "EGOAVATAR_HTTP_PORT": str(http_port), "EGOAVATAR_HEADSET_PORT": str(headset_port),
+            "PYTHONUNBUFFERED": "1", **(env or {})}
+    out = log.open("ab")
+    proc = subprocess.Popen([sys.executable, "-m", "services.gateway.server"], cwd=REPO_ROOT, env=genv, stdout=out,
+                            stderr=subprocess.STDOUT)
+    out.close()
+    return GatewayProcess(proc, f"http://127.0.0.1:{http_port}", f"127.0.0.1:{headset_port}", log)
+
+
+def wait_ready(gw: GatewayProcess, timeout_s: float = 120.0) -> float:
+    """Wait for /readyz 200; -> the seconds it took."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            if httpx.get(f"{gw.url}/readyz", timeout=2).status_code == 200:
+                return time.monotonic() - t0
+        except httpx.HTTPError:
+            pass
+        if gw.proc.poll() is not None:
+            raise RuntimeError(f"the gateway exited with {gw.proc.returncode}: {gw.log.read_text()[-3000:]}")
+        if time.monotonic() - t0 > timeout_s:
+            raise RuntimeError(f"the gateway was not ready after {timeout_s:.0f} s: {gw.log.read_text()[-3000:]}")
+        time.sleep(0.1)
