@@ -18,8 +18,8 @@ import pytest
 import redis
 from fastapi.testclient import TestClient
 from gateway_harness import local_gateway
-from redis_server import redis_server
 from pydantic import ValidationError
+from redis_server import redis_server
 from starlette.websockets import WebSocketDisconnect
 
 from clients.headset import stream
@@ -84,7 +84,8 @@ def media(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def gw(tmp_path_factory):
-    with local_gateway(tmp_path_factory.mktemp("jobs"), max_upload_mb=3, live_max_inflight=3) as g:
+    # the module's tests send many wrong tokens on purpose: the per-address failure limit has its own test
+    with local_gateway(tmp_path_factory.mktemp("jobs"), max_upload_mb=3, live_max_inflight=3, auth_fail_burst=10_000) as g:
         yield g
 
 
@@ -327,8 +328,72 @@ def test_rate_limit_per_token(gw):
         assert codes == [200, 200, 200, 429]
         r = c.get("/v1/avatars", headers=auth(A))
         assert int(r.headers["retry-after"]) >= 1 and "rate limit" in r.json()["detail"]
+        assert f"retry in {r.headers['retry-after']} s" in r.json()["detail"]  # the body and the header agree
+        assert "tenantA" not in c.get("/metrics").text  # tenant names are not in the public metrics' labels
         assert c.get("/v1/avatars", headers=auth(B)).status_code == 200  # per token
         assert [a["name"] for a in c.get("/v1/avatars", headers=auth(B)).json()] == ["s1", "s2", "s3"]
+
+
+def test_failed_authentication_is_rate_limited_per_address(gw):
+    """200 wrong tokens from one address: 429 with Retry-After after at most 20; then even a valid token waits."""
+    from services.gateway.core.metrics import AUTH_FAILURES
+
+    invalid, blocked = AUTH_FAILURES.labels("invalid"), AUTH_FAILURES.labels("blocked")
+    before = invalid._value.get(), blocked._value.get()
+    s = gw.gateway.settings.model_copy(update={"auth_fail_burst": 20})
+    with TestClient(create_app(settings=s)) as c:
+        codes = [c.get("/v1/jobs", headers=auth("wrong-token-0000")).status_code for _ in range(200)]
+        assert set(codes[:20]) == {401} and set(codes[20:]) == {429}, codes[:25]
+        r = c.get("/v1/jobs", headers=auth(A))
+        assert r.status_code == 429 and "failed authentications" in r.json()["detail"]
+        assert f"retry in {r.headers['retry-after']} s" in r.json()["detail"]
+        assert (invalid._value.get() - before[0], blocked._value.get() - before[1]) == (20, 181)
+        assert 'egoavatar_gateway_auth_failures_total{reason="blocked"}' in c.get("/metrics").text
+
+
+def test_openapi_documents_every_status_and_options_lists_methods(http):
+    paths = http.get("/openapi.json").json()["paths"]
+    for path, methods in paths.items():
+        if path.startswith("/v1"):
+            for method, op in methods.items():
+                assert {"401", "429", "503"} <= set(op["responses"]), (method, path)
+    for path in ("/v1/avatars", "/v1/sessions", "/v1/sessions/{session_id}"):
+        assert "401" in paths[path]["get"]["responses"]
+    r = http.options("/v1/jobs")
+    assert r.status_code == 204 and {"GET", "POST", "OPTIONS"} <= set(r.headers["allow"].split(", "))
+    assert set(http.options(f"/v1/jobs/{'0' * 32}").headers["allow"].split(", ")) >= {"GET", "DELETE"}
+
+
+def test_a_stalled_upload_times_out():
+    import asyncio
+
+    from services.gateway.core.errors import RequestTimeoutError
+    from services.gateway.media import read_form
+
+    async def stalled():
+        yield b"--b\r\nContent-Disposition: form-data; name=\"video\"; filename=\"v.mp4\"\r\n\r\nabc"
+        await asyncio.sleep(10)
+
+    async def run(d):
+        await read_form("multipart/form-data; boundary=b", None, stalled(), d, {"video"}, 10**6, idle_s=0.2)
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d, pytest.raises(RequestTimeoutError, match="stalled"):
+        asyncio.run(run(Path(d)))
+    assert status_of(RequestTimeoutError("x"))[0] == 408
+
+
+def test_rest_answers_503_while_redis_is_away(gw, tmp_path):
+    from egoavatar.pipeline.topology import free_port
+
+    s = gw.gateway.settings.model_copy(update={"redis_url": f"redis://127.0.0.1:{free_port()}/0", "data_dir": tmp_path})
+    with TestClient(create_app(settings=s)) as c:
+        for url in ("/v1/jobs", f"/v1/jobs/{'0' * 32}", "/v1/sessions"):
+            r = c.get(url, headers=auth(A))
+            assert r.status_code == 503, (url, r.text)
+            assert "Redis" in r.json()["detail"] and r.json()["code"] == "unavailable" and r.headers["retry-after"] == "2"
+        assert c.get("/readyz").status_code == 503
 
 
 def test_unfinished_and_stuck_jobs(gw, media, tmp_path):

@@ -27,7 +27,7 @@ class Gateway:
         s = self.settings = settings
         self.redis = redis.Redis.from_url(s.redis_url, socket_timeout=10, socket_connect_timeout=5, health_check_interval=10)
         self.bus = RedisBus(self.redis, partitions=s.partitions)
-        self.auth = Auth(s.token_tenants, s.rate_per_s, s.rate_burst)
+        self.auth = Auth(s.token_tenants, s.rate_per_s, s.rate_burst, s.auth_fail_burst, s.auth_fail_per_s)
         self.store = JobStore(self.redis, s.job_ttl_s)
         self.sessions = SessionRegistry(self.redis)
         self.runner = JobRunner(self.store, self.bus, s.data_dir, s.job_workers, s.job_inflight, s.job_result_timeout_s,

@@ -31,7 +31,7 @@ from egoavatar.pipeline.client import result_header, submit
 from egoavatar.pipeline.messages import add_span
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
-from services.gateway.core.auth import bearer
+from services.gateway.core.auth import bearer, peer_host
 from services.gateway.core.errors import PayloadTooLargeError, RateLimitedError, UnavailableError, status_of
 from services.gateway.core.metrics import LIVE_FRAMES, LIVE_LATENCY, LIVE_SESSIONS
 from services.gateway.views import Orbit, root_hint_from_head, root_hint_from_theta, views_from_config
@@ -333,7 +333,7 @@ class HeadsetServicer(pbg.HeadsetServicer):
         session = None
         try:
             metadata = {k.lower(): v for k, v in context.invocation_metadata()}
-            tenant = self.gw.auth.authenticate(bearer(metadata.get("authorization")))
+            tenant = self.gw.auth.authenticate(bearer(metadata.get("authorization")), peer_host(context.peer()))
             self.gw.check_available()
             first = next(request_iterator, None)
             if first is None:

@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import re
 import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 
 import redis
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.routing import compile_path
 
 from egoavatar.errors import EgoAvatarError
 from services.gateway.api.main import api_router
 from services.gateway.api.routes import health
 from services.gateway.context import Gateway
+from services.gateway.core.auth import retry_after
 from services.gateway.core.config import Settings
 from services.gateway.core.errors import RateLimitedError, status_of
 from services.gateway.core.metrics import REDIS_UNAVAILABLE, REQUEST_SECONDS, REQUESTS
@@ -48,7 +51,7 @@ def create_app(gateway: Gateway | None = None, settings: Settings | None = None)
         http, _, code = status_of(exc)
         headers = {"WWW-Authenticate": "Bearer"} if http == 401 else {}
         if isinstance(exc, RateLimitedError):
-            headers["Retry-After"] = str(max(1, round(exc.retry_after_s)))
+            headers["Retry-After"] = str(retry_after(exc.retry_after_s))
         return JSONResponse({"detail": str(exc), "code": code}, status_code=http, headers=headers)
 
     @app.exception_handler(redis.ConnectionError)
@@ -59,6 +62,21 @@ def create_app(gateway: Gateway | None = None, settings: Settings | None = None)
         return JSONResponse({"detail": f"the job and session store (Redis) is unavailable ({type(exc).__name__}); "
                                        f"retry in {REDIS_RETRY_S} s", "code": "unavailable"},
                             status_code=503, headers={"Retry-After": str(REDIS_RETRY_S)})
+
+    api_methods: list[tuple[re.Pattern, set[str]]] = []
+
+    @app.middleware("http")
+    async def options(request: Request, call_next):
+        """OPTIONS on an API path: 204 with the methods its routes take (not the web page mount's GET, HEAD)."""
+        if request.method == "OPTIONS" and request.url.path.startswith("/v1/"):
+            if not api_methods:  # the API's paths and methods, as the OpenAPI schema states them
+                api_methods.extend((compile_path(path)[0], {m.upper() for m in ops})
+                                   for path, ops in app.openapi()["paths"].items())
+            allowed = {m for regex, methods in api_methods if regex.match(request.url.path) for m in methods}
+            if allowed:
+                allowed |= {"OPTIONS"} | ({"HEAD"} if "GET" in allowed else set())
+                return Response(status_code=204, headers={"Allow": ", ".join(sorted(allowed))})
+        return await call_next(request)
 
     @app.middleware("http")
     async def count(request: Request, call_next):

@@ -3,6 +3,7 @@ validation with clear errors, frame decoding and the result MP4 writer (PyAV).""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import shutil
@@ -16,7 +17,7 @@ import numpy as np
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from egoavatar.errors import InvalidInputError
-from services.gateway.core.errors import PayloadTooLargeError, UnsupportedMediaError
+from services.gateway.core.errors import PayloadTooLargeError, RequestTimeoutError, UnsupportedMediaError
 
 MAX_FIELD_BYTES = 256 * 1024
 CONTAINERS = {"mov,mp4,m4a,3gp,3g2,mj2": "mp4/mov", "matroska,webm": "mkv"}
@@ -108,9 +109,22 @@ class _FormSink:
             self._file.close()
 
 
+async def _chunks_within(chunks: AsyncIterator[bytes], idle_s: float) -> AsyncIterator[bytes]:
+    """The chunks of a request body; RequestTimeoutError when the client sends nothing for ``idle_s``."""
+    it = chunks.__aiter__()
+    while True:
+        try:
+            yield await asyncio.wait_for(it.__anext__(), idle_s)
+        except StopAsyncIteration:
+            return
+        except TimeoutError:
+            raise RequestTimeoutError(f"the upload stalled: no data for {idle_s:g} s; send it again") from None
+
+
 async def read_form(content_type: str | None, content_length: str | None, chunks: AsyncIterator[bytes], dest: Path,
-                    file_fields: set[str], max_bytes: int) -> Form:
-    """Stream a multipart/form-data body to ``dest`` (never holding a file in memory); enforce ``max_bytes``."""
+                    file_fields: set[str], max_bytes: int, idle_s: float = 30.0) -> Form:
+    """Stream a multipart/form-data body to ``dest`` (never holding a file in memory); enforce ``max_bytes`` and
+    an ``idle_s`` read timeout (a stalled client must not hold a connection and a file open for ever)."""
     ctype, opts = parse_options_header(content_type)
     if ctype != b"multipart/form-data" or b"boundary" not in opts:
         raise UnsupportedMediaError("the request must be multipart/form-data (fields: video, head_pose, avatar, views, preset)")
@@ -126,13 +140,13 @@ async def read_form(content_type: str | None, content_length: str | None, chunks
     parser = MultipartParser(opts[b"boundary"], sink.callbacks())
     total = 0
     try:
-        async for chunk in chunks:
+        async for chunk in _chunks_within(chunks, idle_s):
             total += len(chunk)
             if total > max_bytes:
                 raise PayloadTooLargeError(f"upload is over the limit of {max_bytes / 2**20:.0f} MiB")
             parser.write(chunk)
         parser.finalize()
-    except (InvalidInputError, PayloadTooLargeError):
+    except InvalidInputError:  # PayloadTooLargeError, RequestTimeoutError too
         raise
     except Exception as exc:  # python-multipart's parse errors
         raise InvalidInputError(f"malformed multipart body: {exc}") from None

@@ -56,6 +56,7 @@ class Settings(BaseSettings):
 
     # uploads
     max_upload_mb: float = 512.0
+    upload_read_timeout_s: float = 30.0  # an upload that sends nothing for this long is answered 408
     max_duration_s: float = 600.0
     max_width: int = 2048
     max_height: int = 2048
@@ -84,6 +85,9 @@ class Settings(BaseSettings):
     # rate limit, per token (token bucket)
     rate_per_s: float = 20.0
     rate_burst: int = 100
+    # failed authentications per client address (token bucket): after auth_fail_burst failures the address gets 429
+    auth_fail_burst: int = 20
+    auth_fail_per_s: float = 0.2
 
     shutdown_grace_s: float = 5.0
 

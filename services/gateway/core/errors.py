@@ -19,6 +19,10 @@ class RateLimitedError(EgoAvatarError):
         self.retry_after_s = retry_after_s
 
 
+class RequestTimeoutError(InvalidInputError):
+    """The client stopped sending its request body (a stalled or too slow upload)."""
+
+
 class PayloadTooLargeError(InvalidInputError):
     """An upload or a frame over the configured size limit."""
 
@@ -39,6 +43,7 @@ class UnavailableError(EgoAvatarError):
 STATUS: tuple[tuple[type[BaseException], int, grpc.StatusCode, str], ...] = (
     (UnauthenticatedError, 401, grpc.StatusCode.UNAUTHENTICATED, "unauthenticated"),
     (RateLimitedError, 429, grpc.StatusCode.RESOURCE_EXHAUSTED, "rate_limited"),
+    (RequestTimeoutError, 408, grpc.StatusCode.DEADLINE_EXCEEDED, "timeout"),
     (PayloadTooLargeError, 413, grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large"),
     (UnsupportedMediaError, 415, grpc.StatusCode.INVALID_ARGUMENT, "unsupported_media"),
     (NotFoundError, 404, grpc.StatusCode.NOT_FOUND, "not_found"),

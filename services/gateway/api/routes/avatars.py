@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel
 
 from egoavatar.paths import avatars_dir
-from services.gateway.api.deps import GatewayDep, TenantDep
+from services.gateway.api.deps import AUTH_RESPONSES, GatewayDep, TenantDep
 
 router = APIRouter(prefix="/avatars", tags=["avatars"])
 
@@ -19,7 +19,7 @@ class Avatar(BaseModel):
     components: list[str]
 
 
-@router.get("", summary="List avatars")
+@router.get("", summary="List avatars", responses=AUTH_RESPONSES)
 def list_avatars(gw: GatewayDep, _tenant: TenantDep) -> list[Avatar]:
     out = []
     for name in gw.avatars():

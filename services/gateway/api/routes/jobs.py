@@ -13,7 +13,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from egoavatar.errors import InvalidInputError, NotFoundError
-from services.gateway.api.deps import GatewayDep, StoreDep, TenantDep
+from services.gateway.api.deps import AUTH_RESPONSES, GatewayDep, StoreDep, TenantDep, responses
 from services.gateway.artifacts import gaussians_ply, mesh_glb, motion_bvh
 from services.gateway.context import Gateway
 from services.gateway.core.metrics import UPLOAD_BYTES
@@ -25,9 +25,7 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 FILE_FIELDS = {"video", "head_pose"}
 TEXT_FIELDS = {"avatar", "views", "preset", "outputs"}
 OUTPUTS = ("gaussians",)
-ERRORS: dict[int | str, dict[str, Any]] = {
-    401: {"description": "missing or invalid API token"}, 404: {"description": "no such job for this tenant"},
-    429: {"description": "rate limit exceeded (Retry-After)"}}
+ERRORS = responses(e404="no such job for this tenant")
 
 UPLOAD_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
     "type": "object", "required": ["video"], "properties": {
@@ -102,9 +100,9 @@ def _validate(gw: Gateway, tenant: str, job_id: str, form: Form, d: Path) -> Job
                video=json.dumps(info.to_json()), head_pose=head, outputs=",".join(dict.fromkeys(outputs)))
 
 
-@router.post("", status_code=202, summary="Submit a video", openapi_extra=UPLOAD_BODY, responses={
-    **ERRORS, 413: {"description": "upload over the size limit"}, 415: {"description": "not a supported video"},
-    422: {"description": "invalid video, head pose, avatar, views or preset"}, 503: {"description": "shutting down"}})
+@router.post("", status_code=202, summary="Submit a video", openapi_extra=UPLOAD_BODY, responses=responses(
+    e408="the upload stalled (no data for upload_read_timeout_s)", e413="upload over the size limit",
+    e415="not a supported video", e422="invalid video, head pose, avatar, views or preset"))
 async def create_job(request: Request, response: Response, gw: GatewayDep, tenant: TenantDep) -> JobCreated:
     """Stream the multipart upload to disk, validate it and queue the job; 202 with its id."""
     gw.check_available()
@@ -112,7 +110,8 @@ async def create_job(request: Request, response: Response, gw: GatewayDep, tenan
     d = gw.runner.job_dir(job_id)
     try:
         form = await read_form(request.headers.get("content-type"), request.headers.get("content-length"),
-                               request.stream(), d, FILE_FIELDS, gw.settings.max_upload_bytes)
+                               request.stream(), d, FILE_FIELDS, gw.settings.max_upload_bytes,
+                               gw.settings.upload_read_timeout_s)
         UPLOAD_BYTES.inc(sum(f.size for f in form.files.values()))
         job = await run_in_threadpool(_validate, gw, tenant, job_id, form, d)
         await run_in_threadpool(gw.store.create, job)
@@ -124,7 +123,7 @@ async def create_job(request: Request, response: Response, gw: GatewayDep, tenan
     return JobCreated(id=job_id, state="queued")
 
 
-@router.get("", summary="List this tenant's jobs", responses=ERRORS)
+@router.get("", summary="List this tenant's jobs", responses=AUTH_RESPONSES)
 def list_jobs(store: StoreDep, tenant: TenantDep) -> list[JobStatus]:
     return [JobStatus(**j.public()) for j in store.list(tenant)]
 
@@ -142,7 +141,7 @@ def delete_job(job_id: str, gw: GatewayDep, tenant: TenantDep) -> Response:
     return Response(status_code=204)
 
 
-DONE = {**ERRORS, 409: {"description": "the job is not done (yet)"}}
+DONE = responses(e404="no such job for this tenant", e409="the job is not done (yet)")
 
 
 def _done_job(gw: Gateway, tenant: str, job_id: str) -> tuple[Job, Path]:

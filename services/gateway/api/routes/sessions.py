@@ -22,7 +22,7 @@ from pydantic import BaseModel
 
 from egoavatar.errors import EgoAvatarError, NotFoundError
 from egoavatar.v1 import egoavatar_pb2 as pb
-from services.gateway.api.deps import GatewayDep, TenantDep, WsGatewayDep, ws_token
+from services.gateway.api.deps import AUTH_RESPONSES, GatewayDep, TenantDep, WsGatewayDep, responses, ws_token
 from services.gateway.views import Orbit
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
@@ -49,12 +49,12 @@ def _session(d: dict[str, str]) -> Session:
                    latency_p50_ms=float(d.get("latency_p50_ms", 0)))
 
 
-@router.get("", summary="This tenant's live headset sessions")
+@router.get("", summary="This tenant's live headset sessions", responses=AUTH_RESPONSES)
 def list_sessions(gw: GatewayDep, tenant: TenantDep) -> list[Session]:
     return [_session(d) for d in gw.sessions.list(tenant)]
 
 
-@router.get("/{session_id}", summary="One session's counters", responses={404: {"description": "no such session"}})
+@router.get("/{session_id}", summary="One session's counters", responses=responses(e404="no such session"))
 def get_session(session_id: str, gw: GatewayDep, tenant: TenantDep) -> Session:
     return _session(gw.sessions.get(tenant, session_id))
 
@@ -69,7 +69,7 @@ def _pick_view(frame: pb.RenderedFrame) -> pb.RenderedView | None:
 @router.websocket("/{session_id}/live")
 async def live(websocket: WebSocket, session_id: str, gw: WsGatewayDep) -> None:
     try:
-        tenant = gw.auth.authenticate(ws_token(websocket))
+        tenant = gw.auth.authenticate(ws_token(websocket), websocket.client.host if websocket.client else "")
         try:
             await run_in_threadpool(gw.sessions.get, tenant, session_id)
             is_job = False
