@@ -39,8 +39,10 @@ def resolve_bundle_dir(avatar: str | Path) -> Path:
     raise NotFoundError(f"unknown avatar {str(avatar)!r}; known: {', '.join(known) or 'none'}")
 
 
-def register_component(bundle_dir: Path, name: str, file: str, command: str, subject: str) -> dict[str, Any]:
-    """Add or replace one component in the manifest (creating it), recording its hash and command."""
+def register_component(bundle_dir: Path, name: str, file: str, command: str, subject: str,
+                       extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Add or replace one component in the manifest (creating it), recording its hash, command and ``extra``
+    fields (a training chain's ``runs``)."""
     bundle_dir.mkdir(parents=True, exist_ok=True)
     path = bundle_dir / MANIFEST
     manifest = (json.loads(path.read_text()) if path.is_file()
@@ -50,6 +52,7 @@ def register_component(bundle_dir: Path, name: str, file: str, command: str, sub
     target = bundle_dir / file
     manifest["components"][name] = {
         "file": file, "sha256": sha256_file(target), "bytes": target.stat().st_size, "command": command,
+        **(extra or {}),
     }
     manifest["components"] = dict(sorted(manifest["components"].items()))
     path.write_text(json.dumps(manifest, indent=2) + "\n")

@@ -386,3 +386,32 @@ def test_training_resumes_deterministically_and_evaluates(tmp_path):
         assert key in saved and np.isfinite(saved[key]), key
     assert saved["frames"] == 6 and res == saved
     assert 0.0 <= saved["silhouette_iou"] <= 1.0
+
+
+@pytest.mark.slow
+def test_a_training_chain_validates_on_other_motions_and_resumes_from_fp16_weights(tmp_path):
+    """Issue #22: a run validated on held-out motions, exported with fp16 weights that carry the chain of runs;
+    the next run starts from those weights and extends the chain."""
+    train_ds = [_fake_dataset(tmp_path / "parts" / f"part_{i:04d}", 6, seed=i) for i in range(2)]
+    val_ds = _fake_dataset(tmp_path / "val", 5, seed=7)
+    cfg = T.TrainConfig(epochs=1, batch=4, lr=1e-3, warmup_steps=0, size=64, net=SMALL, threads=1, augment=False)
+    lines: list[str] = []
+    best = T.train(cfg, T.find_datasets(tmp_path / "parts"), tmp_path / "r1", log=lines.append, val_datasets=[val_ds])
+    assert any("12 train / 5 val" in m for m in lines)  # every training frame trains; the other motions validate
+    history = T.run_history(tmp_path / "r1")
+    chain = T.extend_chain({"runs": [], "history": []}, {"command": "first"}, history)
+    weights = tmp_path / "bundle" / "pose_detector.safetensors"
+    T.export_onnx(best, tmp_path / "bundle" / "pose_detector.onnx", weights, half=True, chain=chain)
+    assert T.read_chain(weights) == chain and chain["runs"][0]["run"] == 1
+    full, _, _ = T.load_weights(best)
+    half, _, _ = T.load_weights(weights)
+    for k, v in full.items():  # fp16 on disk, fp32 in memory, equal to fp16 precision
+        assert half[k].dtype == v.dtype
+        torch.testing.assert_close(half[k], v, rtol=2e-3, atol=1e-3)
+    T.train(cfg, T.find_datasets(tmp_path / "parts"), tmp_path / "r2", init=weights, log=lambda s: None,
+            val_datasets=[val_ds])
+    chain2 = T.extend_chain(T.read_chain(weights), {"command": "second"}, T.run_history(tmp_path / "r2"))
+    assert [r["run"] for r in chain2["runs"]] == [1, 2] and {h["run"] for h in chain2["history"]} == {1, 2}
+    T.plot_chain(chain2, tmp_path / "curves.png", "chain")
+    assert cv2.imread(str(tmp_path / "curves.png")) is not None
+    assert T.read_chain(tmp_path / "missing.safetensors") == {"runs": [], "history": []}

@@ -65,15 +65,20 @@ def pretrain(
 @app.command()
 @handle_errors
 def personalize(
-    data: Annotated[Path, typer.Option(help="The subject's train_hmd studio dataset.")],
+    data: Annotated[Path, typer.Option(help="The subject's train_hmd studio dataset (or a parted capture).")],
     subject: Annotated[str, typer.Option("--subject", "-s", help="Subject whose bundle gets the detector.")] = "s1",
-    init: Annotated[Path | None, typer.Option(help="Generic weights (.safetensors or .pt; default "
-                                                   "assets/models/pose_detector_generic.safetensors).")] = None,
+    init: Annotated[Path | None, typer.Option(help="Initial weights (.safetensors or .pt). Default: the bundle's "
+                                                   "committed pose_detector.safetensors (the training chain "
+                                                   "continues), else assets/models/pose_detector_generic.safetensors.")] = None,
     run: Annotated[Path | None, typer.Option(help="Run directory (default runs/pose/SUBJECT).")] = None,
     bundle: Annotated[Path | None, typer.Option(help="Avatar bundle directory (default assets/avatars/SUBJECT).")] = None,
+    val: Annotated[list[Path] | None, typer.Option(help="Validation datasets: motions outside the training data "
+                                                        "(repeatable). The new detector replaces the committed one "
+                                                        "only when its MPJPE on them is lower.")] = None,
     preset: PresetOpt = "default",
     epochs: EpochsOpt = None,
     minutes: MinutesOpt = None,
+    lr: Annotated[float | None, typer.Option(help="Override the preset's peak learning rate.")] = None,
     rehearsal: Annotated[Path | None, typer.Option(help="Generic data (`studio generic` output) to mix into the "
                                                         "subject's frames: keeps the pretraining's pose variety.")] = None,
     rehearsal_frames: Annotated[int | None, typer.Option(help="How many generic frames to mix in (default: as many "
@@ -82,24 +87,59 @@ def personalize(
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
 ) -> None:
-    """Fine-tune the generic detector on the subject's data; export it into the bundle as `pose_detector`."""
+    """Fine-tune the detector on the subject's data; adopt it into the bundle as `pose_detector` (with fp16 weights
+    to continue from and the chain of runs in the manifest) when it validates better than the committed one."""
+    import datetime
+
     from egoavatar.bundle import register_component, resolve_bundle_dir
+    from egoavatar.paths import REPO_ROOT
     from egoavatar.training import pose_detector as T
 
     bundle_dir = bundle or resolve_bundle_dir(subject)
+    run_dir = run or Path("runs/pose") / subject
     datasets = T.find_datasets(data)
+    val_sets = [d for v in (val or []) for d in T.find_datasets(v)]
     if rehearsal is not None and rehearsal_frames is None:
         rehearsal_frames = sum(T.dataset_frames(d) for d in datasets)
     if rehearsal is None and rehearsal_frames:
         raise InvalidInputError("--rehearsal-frames needs --rehearsal DIR (the generic data)")
     cfg = T.preset(preset, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads,
-                   rehearsal_frames=rehearsal_frames)
-    init_path = init or T.generic_model_path(".safetensors")
-    best = T.train(cfg, datasets, run or Path("runs/pose") / subject, init=init_path, resume=resume,
-                   log=console.print, stage="personalize", rehearsal=rehearsal)
-    T.export_onnx(best, bundle_dir / "pose_detector.onnx")
-    register_component(bundle_dir, "pose_detector", "pose_detector.onnx", _command(), subject)
-    console.print(f"wrote {bundle_dir / 'pose_detector.onnx'} and registered it in {bundle_dir / 'manifest.json'}")
+                   rehearsal_frames=rehearsal_frames, lr=lr)
+    committed = bundle_dir / "pose_detector.safetensors"
+    init_path = init or (committed if committed.is_file() else T.generic_model_path(".safetensors"))
+    chain = T.read_chain(committed) if init_path == committed else {"runs": [], "history": []}
+    console.print(f"personalize: from {init_path}" + (f" (a chain of {len(chain['runs'])} runs)" if chain["runs"] else ""))
+    best = T.train(cfg, datasets, run_dir, init=init_path, resume=resume, log=console.print, stage="personalize",
+                   rehearsal=rehearsal, val_datasets=val_sets or None)
+    candidate = T.export_onnx(best, run_dir / "candidate.onnx")
+    history = T.run_history(run_dir)
+    score = lambda model: (sum(T.evaluate_model(model, d, threads)["mpjpe_cm"] for d in val_sets) / len(val_sets)  # noqa: E731
+                           if val_sets else None)
+    new = score(candidate)
+    old = score(bundle_dir / "pose_detector.onnx") if val_sets and (bundle_dir / "pose_detector.onnx").is_file() else None
+    adopt = old is None or new < old
+    summary = {"command": _command(), "date": datetime.date.today().isoformat(), "data": str(data),
+               "datasets": len(datasets), "frames": sum(T.dataset_frames(d) for d in datasets),
+               "val": [str(v) for v in (val or [])], "init": str(init_path), "run_dir": str(run_dir),
+               "steps": history[-1]["step"] if history else 0, "minutes": round(history[-1]["minutes"], 1) if history else 0,
+               "val_mpjpe_cm": None if new is None else round(new, 3),
+               "committed_val_mpjpe_cm": None if old is None else round(old, 3), "adopted": adopt}
+    if not adopt:
+        console.print(f"not adopted: validation MPJPE {new:.2f} cm ≥ the committed detector's {old:.2f} cm; "
+                      f"the candidate stays in {candidate}")
+        return
+    if chain["runs"] and chain["runs"][-1].get("run_dir") == str(run_dir):  # the same run resumed: replace it
+        chain = {"runs": chain["runs"][:-1], "history": [h for h in chain["history"] if h.get("run") != len(chain["runs"])]}
+    chain = T.extend_chain(chain, summary, history)
+    T.export_onnx(best, bundle_dir / "pose_detector.onnx", committed, half=True, chain=chain)
+    register_component(bundle_dir, "pose_detector", "pose_detector.onnx", _command(), subject,
+                       extra={"weights": committed.name, "runs": chain["runs"]})
+    curves = REPO_ROOT / "docs" / "media" / f"pose_detector_{subject}_curves.png"
+    T.plot_chain(chain, curves, f"{subject} pose detector")
+    console.print(f"adopted: wrote {bundle_dir / 'pose_detector.onnx'} (+ fp16 {committed.name}), run "
+                  f"{len(chain['runs'])} of its chain in {bundle_dir / 'manifest.json'}"
+                  + (f"; validation MPJPE {new:.2f} cm (committed {old:.2f})" if old is not None else "")
+                  + f"; curves {curves}")
 
 
 @app.command()

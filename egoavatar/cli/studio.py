@@ -40,20 +40,54 @@ def capture(
     seed: Annotated[int, typer.Option(help="Seed of the stochastic cloth movement.")] = 0,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = 2,
     force: Annotated[bool, typer.Option(help="Overwrite an existing dataset directory.")] = False,
+    protocol: Annotated[int, typer.Option(help="Data protocol (docs/STUDIO.md): 1 (the frozen original split) or 2 "
+                                               "(the whole library; captured in parts).")] = 1,
+    shard: Annotated[str | None, typer.Option(help="k/n: capture only parts i with i % n == k (run n side by side "
+                                                   "with --workers 1; implies a parted capture).")] = None,
+    phases: Annotated[int, typer.Option(help="Parted capture: record each chunk as this many interleaved parts "
+                                             "(every k-th frame), the first of every chunk first.")] = 1,
+    chunk: Annotated[int, typer.Option(help="Parted capture: 25 fps frames per part (before --phases).")] = 500,
 ) -> None:
-    """Render a studio dataset (ego fisheye video + dome views + ground truth)."""
+    """Render a studio dataset (ego fisheye video + dome views + ground truth). Protocol 2, --shard or --phases
+    write a parted capture (resumable: rerun the same command to continue; docs/STUDIO.md)."""
     from egoavatar.studio.capture import CaptureConfig
     from egoavatar.studio.capture import capture as run_capture
+    from egoavatar.studio.parts import capture_parts
 
+    parted = protocol != 1 or shard is not None or phases > 1
     if out.exists() and any(out.iterdir()):
-        if not force:
+        if force:
+            shutil.rmtree(out)
+        elif not parted:
             raise InvalidInputError(f"{out} exists and is not empty; pass --force to overwrite")
-        shutil.rmtree(out)
     command = "egoavatar studio capture " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     cfg = CaptureConfig(subject=subject, sequence=sequence, motion=list(motion or []), frames=frames, views=views,
                         size=size, ego_scale=ego_scale, outdoor=outdoor, seed=seed, workers=max(1, workers),
                         stride=stride, command=command)
     import time
+
+    if parted:
+        try:
+            k, n = (int(x) for x in (shard or "0/1").split("/"))
+        except ValueError:
+            raise InvalidInputError(f"--shard must be k/n (e.g. 0/2), got {shard!r}") from None
+        with _bar() as bar:
+            task = bar.add_task(f"capturing {subject}/{sequence} (protocol {protocol}, shard {k}/{n})", total=None,
+                                rate="")
+            t0 = [time.perf_counter()]
+
+            def part_progress(done: int, total: int) -> None:
+                rate = done / max(time.perf_counter() - t0[0], 1e-9)
+                bar.update(task, completed=done, total=total, rate=f"{rate:.1f} frames/s")
+
+            index = capture_parts(cfg, out, protocol=protocol, chunk=chunk, phases=phases, shard=(k, n),
+                                  progress=part_progress)
+        mine = index["this_shard"]
+        console.print(f"shard {k}/{n}: recorded {mine['recorded_frames']} frames in {mine['seconds']:.0f} s "
+                      f"({mine['recorded_frames'] / max(mine['seconds'], 1e-9):.2f} frames/s); {out} holds "
+                      f"{index['finished_parts']} of {len(index['parts'])} parts"
+                      + (" — complete (parts.json written)" if index["finished_parts"] >= len(index["parts"]) else ""))
+        return
 
     with _bar() as bar:
         task = bar.add_task(f"rendering {subject}/{sequence}", total=None, rate="")

@@ -60,6 +60,7 @@ class CaptureConfig:
     jpeg_quality: int = 92
     hmd: bool | None = None  # headset on (default: HMD_SEQUENCES)
     stride: int = 1  # record every k-th 25 fps frame (the motion and cloth still run at 25 fps)
+    offset: int = 0  # the first recorded frame (0 ≤ offset < stride): strided captures that interleave
     command: str = ""
 
 
@@ -226,9 +227,9 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
     sim = ClothSimulator(char, style or cfg.subject, fps=FPS, seed=cfg.seed)
     for th in warm:
         sim.step(th)
-    if cfg.stride < 1:
-        raise InvalidInputError("--stride must be ≥ 1")
-    keep = np.arange(0, T, cfg.stride)  # recorded frames; the cloth is simulated at every 25 fps frame
+    if cfg.stride < 1 or not 0 <= cfg.offset < cfg.stride:
+        raise InvalidInputError(f"--stride must be ≥ 1 and the offset in [0, stride), got {cfg.stride}, {cfg.offset}")
+    keep = np.arange(cfg.offset, T, cfg.stride)  # recorded frames; the cloth is simulated at every 25 fps frame
     theta_25fps = theta
     body = np.empty((len(keep), char.body.vertices.shape[0], 3), dtype=np.float32)
     lbs = np.empty_like(body)

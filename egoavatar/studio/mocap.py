@@ -192,6 +192,9 @@ PRIOR_SPLIT: dict[str, list[str]] = {
 }
 
 
+PROTOCOLS = (1, 2)
+
+
 def all_test_clips() -> set[str]:
     """Every clip that some protocol tests on (never trained on by anything)."""
     return set(_SPLIT["test_hmd"]) | set(PROTOCOL2_TEST)
@@ -203,9 +206,30 @@ def prior_training_clips() -> list[str]:
     return [c for c in CLIPS if c not in held]
 
 
-def sequence_clips(sequence: str) -> list[str]:
-    """The clip names of one sequence of the split (test_hmd, train_nohmd, train_hmd, generic, prior_pairs, prior_val)."""
-    known = {**SEQUENCES, **PRIOR_SPLIT}
+def protocol2_training_clips() -> list[str]:
+    """Protocol 2's training motions: the library without any test clip and without the motion prior's own split
+    (so the prior's detector errors and its validation stay on motions no detector trained on)."""
+    held = all_test_clips() | {c for clips in PRIOR_SPLIT.values() for c in clips}
+    return [c for c in CLIPS if c not in held]
+
+
+def protocol_sequences(protocol: int = 1) -> dict[str, list[str]]:
+    """Every sequence of one protocol (docs/STUDIO.md) -> its clip names. Protocol 1 is frozen (earlier figures
+    stay comparable); protocol 2 trains on the whole library but its test and the prior's clips: the subject
+    with the headset (``train_hmd``) and without it (``train_nohmd``) do the same training motions, and the
+    generic pretraining pool is the same set of clips."""
+    if protocol == 1:
+        return {**SEQUENCES, **PRIOR_SPLIT}
+    if protocol == 2:
+        train = protocol2_training_clips()
+        return {"test_hmd": list(PROTOCOL2_TEST), "train_hmd": train, "train_nohmd": train, "generic": train,
+                **PRIOR_SPLIT}
+    raise InvalidInputError(f"unknown protocol {protocol}; known: {', '.join(map(str, PROTOCOLS))}")
+
+
+def sequence_clips(sequence: str, protocol: int = 1) -> list[str]:
+    """The clip names of one sequence (test_hmd, train_nohmd, train_hmd, generic, prior_pairs, prior_val)."""
+    known = protocol_sequences(protocol)
     try:
         return list(known[sequence])
     except KeyError:

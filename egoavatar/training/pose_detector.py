@@ -43,6 +43,7 @@ from egoavatar.pose_detector import (
 
 BODY_LABELS = (1, 10)  # labels/ego values of the body parts (11 = headset, excluded)
 GENERIC_MODEL = "pose_detector_generic"  # under assets/models/: .onnx (inference) + .safetensors (fine-tuning)
+CHAIN_KEY = "egoavatar.training_chain"  # safetensors metadata: the runs and per-epoch history a model came from
 Log = Callable[[str], None]
 
 
@@ -397,6 +398,7 @@ def load_weights(path: Path) -> tuple[dict[str, Tensor], NetConfig, dict]:
             with safe_open(str(path), "pt") as fh:
                 meta = json.loads(fh.metadata()[META_KEY])
                 state = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open has no __iter__)
+                state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
         else:
             ck = torch.load(path, map_location="cpu", weights_only=False)
             state, meta = ck["model"], ck["meta"]
@@ -406,13 +408,15 @@ def load_weights(path: Path) -> tuple[dict[str, Tensor], NetConfig, dict]:
 
 
 def train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | None = None, resume: bool = True,
-          log: Log = print, stage: str = "pretrain", rehearsal: Path | None = None) -> Path:
+          log: Log = print, stage: str = "pretrain", rehearsal: Path | None = None,
+          val_datasets: list[Path] | None = None) -> Path:
     """Train (or resume) into ``out_dir``; returns the best checkpoint's path. ``rehearsal``: a generic data
-    directory, ``cfg.rehearsal_frames`` of whose frames join the training frames (never the validation)."""
+    directory, ``cfg.rehearsal_frames`` of whose frames join the training frames (never the validation).
+    ``val_datasets``: validate on these (motions outside the training data) instead of held-out training frames."""
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
-        return _train(cfg, datasets, Path(out_dir), init, resume, log, stage, rehearsal)
+        return _train(cfg, datasets, Path(out_dir), init, resume, log, stage, rehearsal, val_datasets)
     finally:
         torch.set_num_threads(threads)
 
@@ -437,11 +441,19 @@ def load_rehearsal(root: Path, frames: int, cfg: TrainConfig, crop_cam: Camera) 
 
 
 def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | None, resume: bool, log: Log,
-           stage: str, rehearsal: Path | None = None) -> Path:
+           stage: str, rehearsal: Path | None = None, val_datasets: list[Path] | None = None) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     t_load = time.perf_counter()
-    train_fs, val_fs, crop_cam = split_train_val(
-        datasets, lambda ds: load_many(ds, cfg.size, cfg.crop_fraction, cfg.every, cfg.limit), cfg)
+    if val_datasets:
+        train_fs, crop_cam = load_many(datasets, cfg.size, cfg.crop_fraction, cfg.every, cfg.limit)
+        val_fs, val_cam = load_many(val_datasets, cfg.size, cfg.crop_fraction)
+        if not same_rig(val_cam, crop_cam):
+            raise InvalidInputError("the validation data's ego camera differs from the training data's")
+        if len(val_fs) > cfg.val_max_frames:
+            val_fs = val_fs.take(np.linspace(0, len(val_fs) - 1, cfg.val_max_frames).round().astype(int))
+    else:
+        train_fs, val_fs, crop_cam = split_train_val(
+            datasets, lambda ds: load_many(ds, cfg.size, cfg.crop_fraction, cfg.every, cfg.limit), cfg)
     if cfg.rehearsal_frames > 0:
         if rehearsal is None:
             raise InvalidInputError("rehearsal_frames > 0 needs the generic data (--rehearsal DIR)")
@@ -547,8 +559,10 @@ def plot_curves(history: list[dict], path: Path, title: str = "") -> None:
 
 
 # ----------------------------------------------------------------------------- export
-def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = None, opset: int = 17) -> Path:
-    """A checkpoint -> ONNX (dynamic batch, metadata for EgoPoseDetector) and optionally .safetensors weights."""
+def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = None, opset: int = 17,
+                half: bool = False, chain: dict | None = None) -> Path:
+    """A checkpoint -> ONNX (dynamic batch, metadata for EgoPoseDetector) and optionally .safetensors weights
+    (``half``: fp16, what resuming a training chain needs; ``chain``: its runs and curves, kept in the metadata)."""
     import onnx
 
     state, net_cfg, meta = load_weights(checkpoint)
@@ -574,9 +588,45 @@ def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = N
     if weights_path is not None:
         from safetensors.torch import save_file
 
-        save_file({k: v.contiguous() for k, v in state.items()}, str(weights_path), metadata={META_KEY: json.dumps(meta)})
+        tensors = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in state.items()}
+        metadata = {META_KEY: json.dumps(meta), **({CHAIN_KEY: json.dumps(chain)} if chain is not None else {})}
+        save_file(tensors, str(weights_path), metadata=metadata)
         Path(weights_path).chmod(0o644)  # safetensors writes 0600
     return onnx_path
+
+
+# ----------------------------------------------------------------------------- training chains
+def read_chain(weights: Path) -> dict:
+    """The training chain stored with committed weights: ``runs`` (one summary per run) and ``history`` (every run's
+    epochs, in order). Empty lists when the weights carry none."""
+    weights = Path(weights)
+    if weights.suffix == ".safetensors" and weights.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(weights), "pt") as fh:
+            raw = (fh.metadata() or {}).get(CHAIN_KEY)
+        if raw:
+            return json.loads(raw)
+    return {"runs": [], "history": []}
+
+
+def run_history(run_dir: Path) -> list[dict]:
+    """Every epoch row of a run directory (from last.pt, which carries the whole run)."""
+    ck = torch.load(Path(run_dir) / "last.pt", map_location="cpu", weights_only=False)
+    return list(ck["state"]["history"])
+
+
+def extend_chain(chain: dict, run: dict, history: list[dict]) -> dict:
+    """The chain with one more run appended (its epochs tagged with the run's number)."""
+    n = len(chain["runs"]) + 1
+    return {"runs": [*chain["runs"], {"run": n, **run}],
+            "history": [*chain["history"], *({**row, "run": n} for row in history)]}
+
+
+def plot_chain(chain: dict, path: Path, title: str = "") -> None:
+    """Loss and validation MPJPE over every epoch of every run of a chain."""
+    if chain["history"]:
+        plot_curves(chain["history"], path, title + f" ({len(chain['runs'])} runs, {len(chain['history'])} epochs)")
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -1,0 +1,73 @@
+"""Issue #22: protocol 2's split (no clip both trained and tested on) and parted captures (shards, phases, resume)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.studio.capture import CaptureConfig
+from egoavatar.studio.mocap import (
+    CLIPS,
+    PRIOR_SPLIT,
+    PROTOCOL2_TEST,
+    SEQUENCES,
+    all_test_clips,
+    protocol_sequences,
+    sequence_clips,
+)
+from egoavatar.studio.parts import INDEX, capture_parts, finished_parts, plan_parts
+
+
+def test_protocol_2_trains_on_no_test_clip_and_covers_every_training_category():
+    p2 = protocol_sequences(2)
+    test = set(p2["test_hmd"])
+    assert len(test) >= 12 and test == set(PROTOCOL2_TEST)
+    held = all_test_clips() | {c for v in PRIOR_SPLIT.values() for c in v}
+    for seq in ("train_hmd", "train_nohmd", "generic"):
+        assert not set(p2[seq]) & held, seq
+    # no protocol-1 generic clip is a protocol-2 test clip (the committed generic detector saw them)
+    assert not set(SEQUENCES["generic"]) & test
+    category = lambda c: CLIPS[c].description.split(" - ")[0].split(",")[0].split("/")[0]  # noqa: E731
+    # from the training categories; protocol 1's 02_06 (bend over, scoop) is the library's only clip of its kind
+    assert {category(c) for c in test - {"02_06"}} <= {category(c) for c in p2["train_hmd"]}
+    assert set(p2["train_hmd"]) | held == set(CLIPS)  # the whole library is used
+    # protocol 1 is unchanged
+    assert sequence_clips("train_hmd", 1) == SEQUENCES["train_hmd"] == sequence_clips("train_hmd")
+    with pytest.raises(InvalidInputError, match="protocol"):
+        protocol_sequences(3)
+    with pytest.raises(NotFoundError):
+        sequence_clips("nope", 2)
+
+
+def test_parts_cover_every_frame_once_with_the_first_phase_first():
+    plans = plan_parts({"a": 1200, "b": 300, "c": 1}, chunk=500, phases=2)
+    assert [p.index for p in plans] == list(range(len(plans)))
+    half = len(plans) // 2
+    assert {p.phase for p in plans[:half]} == {0} and {p.phase for p in plans[half:]} == {1}
+    for clip, n in (("a", 1200), ("b", 300)):
+        frames = sorted(f for p in plans if p.clip == clip for f in range(p.start + p.phase, p.start + p.frames, 2))
+        assert frames == list(range(n))
+    assert all(p.frames <= 500 for p in plans) and len({p.name for p in plans}) == len(plans)
+    # both phases of a chunk share its cloth seed (one simulation, interleaved frames)
+    assert {(p.clip, p.start): p.chunk for p in plans[:half]} == {(p.clip, p.start): p.chunk for p in plans[half:]}
+    with pytest.raises(InvalidInputError):
+        plan_parts({"a": 10}, chunk=3, phases=2)
+
+
+@pytest.mark.slow
+def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
+    cfg = CaptureConfig(subject="s1", sequence="train_hmd", motion=["09_01"], views="0", workers=1)
+    out = tmp_path / "p2"
+    first = capture_parts(cfg, out, chunk=30, phases=2, shard=(0, 2))
+    assert first["this_shard"]["recorded_frames"] > 0 and not (out / INDEX).exists()  # shard 1 still missing
+    done = {p.name for p in finished_parts(out)}
+    index = capture_parts(cfg, out, chunk=30, phases=2, shard=(1, 2))
+    assert (out / INDEX).is_file() and json.loads((out / INDEX).read_text())["parts"] == index["parts"]
+    again = capture_parts(cfg, out, chunk=30, phases=2, shard=(0, 2))  # resume: nothing left to record
+    assert again["this_shard"]["recorded_frames"] == 0 and done <= {p.name for p in finished_parts(out)}
+    metas = [json.loads((p / "dataset.json").read_text()) for p in finished_parts(out)]
+    assert sum(m["frames"] for m in metas) == index["frames"]  # every 25 fps frame recorded exactly once
+    with pytest.raises(InvalidInputError, match="shard"):
+        capture_parts(cfg, out, shard=(2, 2))
