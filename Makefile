@@ -49,7 +49,7 @@ demo: setup
 
 # numba kernels compiled once and cached (__pycache__), so the first `make demo` runs at the warm rate
 $(VENV)/.kernels: $(VENV)/.installed egoavatar/v1/egoavatar_pb2.py
-	$(BIN)/python -m egoavatar.warmup
+	$(BIN)/python -m egoavatar.pipeline.warmup
 	touch $@
 
 setup: $(VENV)/.installed protos $(VENV)/.kernels

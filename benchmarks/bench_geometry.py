@@ -25,11 +25,13 @@ import torch
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
-from egoavatar.ego_deformer import EgoDeformerSession, body_target, ego_camera_at, preset
+from egoavatar.ego_deformer import EgoDeformerSession, body_target, preset
 from egoavatar.errors import BundleError
+from egoavatar.evaluation.geometry import SurfaceDistance
+from egoavatar.headset import ego_camera, ego_camera_at, head_poses
 from egoavatar.motion_deformer import MotionDeformer, MotionDeformerNet, export_onnx, motion_windows
-from egoavatar.silhouette import RenderCameras, render_silhouettes
-from egoavatar.studio.rig import dome_cameras, ego_camera, head_poses
+from egoavatar.silhouette import RenderCameras, iou, render_silhouettes
+from egoavatar.studio.rig import dome_cameras
 
 
 def median_ms(fn, repeat: int, warmup: int = 2) -> tuple[float, float]:
@@ -80,9 +82,6 @@ def frames_from(dataset: Path | None, char, n: int):
 def realtime_accuracy(char, md: MotionDeformer, dataset: Path, n: int) -> dict:
     """The realtime EgoDeformer over the first n frames with ground-truth θ and masks (``eval geometry
     --theta gt --mask gt``, shortened): P2SD (cm, head excluded, every 2nd frame) and ego IoU before/after."""
-    from egoavatar.silhouette import iou
-    from egoavatar.training.motion_deformer import SurfaceDistance
-
     theta, masks, ignores, egos = frames_from(dataset, char, n)
     meshes = np.load(dataset / "meshes.npz")
     gt_v, gt_f = meshes["body_vertices"], meshes["body_faces"][: char.meta.get("body_main_faces") or None]

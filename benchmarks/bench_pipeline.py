@@ -32,14 +32,14 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from redis_server import redis_server  # noqa: E402
 
+from egoavatar.head_pose import read_head_pose_csv  # noqa: E402
 from egoavatar.pipeline.client import ResultReader, result_header, submit  # noqa: E402
-from egoavatar.pipeline.embedded import read_video  # noqa: E402
 from egoavatar.pipeline.messages import STAGE_ORDER  # noqa: E402
 from egoavatar.pipeline.topology import LocalStack  # noqa: E402
 from egoavatar.pipeline.transport import RedisBus  # noqa: E402
-from egoavatar.studio.capture import read_head_pose_csv  # noqa: E402
 from egoavatar.v1 import egoavatar_pb2 as pb  # noqa: E402
-from egoavatar.views import camera_to_proto, preset_camera  # noqa: E402
+from egoavatar.video import read_video  # noqa: E402
+from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera  # noqa: E402
 
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
 
@@ -63,7 +63,7 @@ class Clip:
         f.camera_to_world[:] = self.poses[k].ravel().tolist()
         h = f.header
         h.session_id, h.seq, h.avatar, h.preset, h.flow, h.capture_time = session, seq, "s1", "realtime", flow, time.time()
-        camera_to_proto(preset_camera("front", np.array([0.0, 0.9, 0.0]), seq, size=self.view), h.views.add())
+        camera_to_proto(preset_camera("front", REST_ROOT, seq, size=self.view), h.views.add())
         return f
 
 

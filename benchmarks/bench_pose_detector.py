@@ -23,21 +23,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from egoavatar.bundle import AvatarBundle
+from egoavatar.errors import EgoAvatarError
 from egoavatar.pose_detector import CropSpec, EgoPoseDetector, NetConfig, PoseNet, model_metadata
 from egoavatar.studio.rig import ego_camera
+from egoavatar.training.pose_detector import export_onnx
 
 
 def _model() -> tuple[Path, str]:
     if len(sys.argv) > 1:
         return Path(sys.argv[1]), "argument"
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.errors import EgoAvatarError
-
     try:
         return AvatarBundle.open("s1").path("pose_detector"), "s1 bundle"
     except EgoAvatarError:
-        from egoavatar.training.pose_detector import export_onnx
-
         cam = ego_camera()
         crop = CropSpec.for_camera(cam).crop_camera(cam)
         net = PoseNet(crop, NetConfig())

@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from egoavatar.pipeline.embedded import EmbeddedPipeline, read_video
-from egoavatar.studio.capture import read_head_pose_csv
+from egoavatar.head_pose import read_head_pose_csv
+from egoavatar.pipeline.embedded import EmbeddedPipeline
+from egoavatar.video import read_video
+from egoavatar.views import REST_ROOT
 
 SAMPLE = Path(__file__).resolve().parents[1] / "assets" / "samples" / "s1_test_hmd"
 
@@ -28,7 +30,7 @@ def main() -> None:
     a = ap.parse_args()
     poses = read_head_pose_csv(SAMPLE / "head_pose.csv")
     pipe = EmbeddedPipeline("s1", a.views.split(","), a.preset)
-    root, warm, t0 = np.array([0.0, 0.9, 0.0]), 5, None
+    root, warm, t0 = REST_ROOT, 5, None
     for seq, (rgb, _fps) in enumerate(read_video(SAMPLE / "ego.mp4")):
         if seq == warm:
             t0 = time.perf_counter()
@@ -38,7 +40,7 @@ def main() -> None:
         res = pipe.frame(seq, rgb, poses[seq], root)
         if res.WhichOneof("result") != "frame":
             raise SystemExit(f"frame {seq}: {res.error.message}")
-        root = np.asarray(res.frame.theta[:3]) + np.array([0.0, 0.9, 0.0])
+        root = np.asarray(res.frame.theta[:3]) + REST_ROOT
     n = seq - warm
     fps = n / (time.perf_counter() - t0)
     stages = pipe.times.summary()

@@ -21,7 +21,8 @@ import torch
 from kornia.losses import ssim_loss
 
 from egoavatar.bundle import AvatarBundle
-from egoavatar.evaluation import holdout_selection
+from egoavatar.evaluation.metrics import masked_psnr_ssim
+from egoavatar.evaluation.paper import holdout_selection
 from egoavatar.gaussian_predictor import (
     GaussianConfig,
     TexelTable,
@@ -31,7 +32,6 @@ from egoavatar.gaussian_predictor import (
     root_position,
     texel_geometry,
 )
-from egoavatar.metrics import masked_psnr_ssim
 from egoavatar.training.gaussian_predictor import ViewDataset, load_net
 
 

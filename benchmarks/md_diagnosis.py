@@ -16,10 +16,11 @@ import torch
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character import skeleton as S
-from egoavatar.cli.ik import detector_joints, load_solver
-from egoavatar.evaluation import stream_ik
+from egoavatar.evaluation.detections import detector_joints
+from egoavatar.evaluation.geometry import SurfaceDistance
+from egoavatar.evaluation.paper import stream_ik
+from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_deformer import MotionDeformer, motion_windows
-from egoavatar.training.motion_deformer import SurfaceDistance
 
 
 def main() -> None:
@@ -34,7 +35,7 @@ def main() -> None:
     char = bundle.character()
     det = np.load(detector_joints(args.avatar, args.dataset))
     motion = np.load(args.dataset / "motion.npz")
-    theta = stream_ik(load_solver(args.avatar), det["joints_world"], det["confidence"]).astype(np.float32)
+    theta = stream_ik(IKSolver.from_bundle(AvatarBundle.open(args.avatar)), det["joints_world"], det["confidence"]).astype(np.float32)
     meshes = np.load(args.dataset / "meshes.npz")
     main_faces = char.meta.get("body_main_faces")
     p2s = SurfaceDistance(meshes["body_faces"][: main_faces or None], meshes["body_vertices"].shape[1])

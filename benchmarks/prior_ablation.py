@@ -14,7 +14,7 @@ import numpy as np
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS
-from egoavatar.evaluation import stream_ik
+from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
 from egoavatar.training.motion_prior import detections

@@ -172,6 +172,11 @@ class Camera:
             raise InvalidInputError(f"invalid camera description: {exc}") from None
 
 
+def pinhole_K(f: float, width: int, height: int) -> np.ndarray:
+    """K [3, 3] of focal length ``f`` pixels with the principal point at the image centre (OpenCV grid)."""
+    return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
     """world_to_camera [4, 4] of an OpenCV camera at ``eye`` looking at ``target`` (y down in image)."""
     z = np.asarray(target, float) - np.asarray(eye, float)

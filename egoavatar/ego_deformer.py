@@ -39,6 +39,7 @@ from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
+from egoavatar.headset import LABEL_HEADSET
 from egoavatar.motion_deformer import gather_matrix, mesh_edges, neighbour_table
 from egoavatar.silhouette import RenderCameras, SoftRasterSettings, render_silhouettes, silhouette_loss
 
@@ -237,8 +238,6 @@ class StepResult:
 
 def body_target(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ego part labels [H, W] -> (body silhouette, ignore mask) [H, W] bool: the headset is ignored."""
-    from egoavatar.studio.scene import LABEL_HEADSET
-
     lab = np.asarray(labels)
     return (lab > 0) & (lab < LABEL_HEADSET), lab == LABEL_HEADSET
 
@@ -365,8 +364,3 @@ class EgoDeformerSession:
         if energy:
             out["total"] = sum(getattr(cfg, "w_" + k) * e for k, e in out.items())
         return refined.double().numpy(), out, cfg.iterations
-
-
-def ego_camera_at(ego: Camera, camera_to_world: np.ndarray) -> Camera:
-    """The dataset's ego intrinsics at one frame's headset pose."""
-    return Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(camera_to_world), ego.D, ego.fov_deg)

@@ -29,6 +29,7 @@ from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
 from egoavatar.character.uv import rasterize_uv
 from egoavatar.errors import ArtifactError, InvalidInputError
+from egoavatar.splatting import rasterization
 
 OUT_CHANNELS = 59  # Δx 3 + Δφ 4 + SH 48 + scale 3 + opacity 1
 SH_DEGREE = 3
@@ -263,8 +264,6 @@ def _providers(ort) -> list[str]:
 
 def render_gaussians(g: dict[str, Tensor], camera, background=(0.0, 0.0, 0.0)) -> tuple[Tensor, Tensor]:
     """One frame's Gaussians into an egoavatar Camera -> (rgb [H, W, 3] in [0, 1], alpha [H, W])."""
-    from egoavatar.splatting import rasterization
-
     K = torch.tensor(camera.K, dtype=torch.float32).clone()
     K[0, 2] += 0.5  # OpenCV pixel centres -> gsplat's
     K[1, 2] += 0.5

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from egoavatar.cameras import Camera, look_at
+from egoavatar.cameras import Camera, look_at, pinhole_K
 from egoavatar.errors import InvalidInputError
 
 PRESETS = ("front", "orbit", "ego", "side", "back")
 DEFAULT_SIZE = 256
 ORBIT_DEG_PER_FRAME = 3.0
+REST_ROOT = np.array([0.0, 0.9, 0.0])  # the root of a standing avatar: the views' target before the first pose
 
 
 def _pinhole(name: str, size: int, eye: np.ndarray, target: np.ndarray, fov_deg: float = 40.0) -> Camera:
     f = 0.5 * size / np.tan(np.deg2rad(fov_deg) / 2)
-    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
-    return Camera(name, "pinhole", size, size, K, look_at(eye, target))
+    return Camera(name, "pinhole", size, size, pinhole_K(f, size, size), look_at(eye, target))
 
 
 def preset_camera(name: str, root: np.ndarray, seq: int, ego: Camera | None = None, size: int = DEFAULT_SIZE) -> Camera:

@@ -34,10 +34,10 @@ COPY services ./services
 COPY clients ./clients
 COPY assets ./assets
 # the numba kernels compiled once here (the committed sample through the pipeline); each container copies them
-# into its NUMBA_CACHE_DIR at start (egoavatar.warmup.seed_numba_cache) instead of compiling them again
+# into its NUMBA_CACHE_DIR at start (egoavatar.pipeline.warmup.seed_numba_cache) instead of compiling them again
 RUN /opt/egoavatar/bin/pip install -q --no-deps --no-build-isolation . \
     && /opt/egoavatar/bin/pip check \
-    && cd /tmp && NUMBA_CACHE_DIR=/opt/egoavatar/numba-cache OMP_WAIT_POLICY=PASSIVE /opt/egoavatar/bin/python -m egoavatar.warmup
+    && cd /tmp && NUMBA_CACHE_DIR=/opt/egoavatar/numba-cache OMP_WAIT_POLICY=PASSIVE /opt/egoavatar/bin/python -m egoavatar.pipeline.warmup
 
 FROM ${BASE}
 ENV PATH=/opt/egoavatar/bin:${PATH} PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 HOME=/tmp \

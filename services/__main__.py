@@ -7,7 +7,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from egoavatar.warmup import seed_numba_cache
+from egoavatar.pipeline.warmup import seed_numba_cache
 
 SERVICES = ("pose", "ik", "geometry", "render", "gateway")
 

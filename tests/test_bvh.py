@@ -9,9 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from egoavatar.errors import InvalidInputError, NotFoundError
-from egoavatar.studio import mocap
-from egoavatar.studio.bvh import (
+from egoavatar.bvh import (
     Bvh,
     bvh_global,
     bvh_rest_positions,
@@ -21,6 +19,8 @@ from egoavatar.studio.bvh import (
     read_bvh,
     write_bvh,
 )
+from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.studio import mocap
 
 MOCAP = Path("/work/shared/mocap")
 

@@ -50,7 +50,7 @@ def test_eval_appearance_refuses_an_unfinished_dataset(tmp_path):
 def test_masked_psnr_ssim_excludes_the_head_and_crops_to_the_body():
     import numpy as np
 
-    from egoavatar.metrics import masked_psnr_ssim
+    from egoavatar.evaluation.metrics import masked_psnr_ssim
 
     rng = np.random.default_rng(0)
     gt = rng.uniform(0, 1, (64, 64, 3)).astype(np.float32)

@@ -10,6 +10,7 @@ import trimesh
 
 from egoavatar.character import skeleton as S
 from egoavatar.errors import InvalidInputError
+from egoavatar.evaluation.geometry import SurfaceDistance
 from egoavatar.motion_deformer import (
     NUM_FEATURES,
     MotionDeformer,
@@ -24,7 +25,6 @@ from egoavatar.motion_deformer import (
 )
 from egoavatar.training.motion_deformer import (
     GeometryData,
-    SurfaceDistance,
     chamfer_cm,
     geometry_losses,
     graph_consistency_cm2,

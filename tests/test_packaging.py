@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 OURS = ("egoavatar", "services", "clients")
 # what a running service imports: the services, the clients and the pipeline (with what they import)
-SERVING_ROOTS = ("services", "clients", "egoavatar/pipeline", "egoavatar/warmup.py")
+SERVING_ROOTS = ("services", "clients", "egoavatar/pipeline")
 
 
 def _dist(requirement: str) -> str:
@@ -132,7 +132,7 @@ def test_the_serving_path_needs_nothing_from_the_studio_extra():
         for m in mods:
             importlib.import_module(m)
         from egoavatar.pipeline.stages import make_stage
-        from egoavatar.warmup import warm_stage
+        from egoavatar.pipeline.warmup import warm_stage
         from services.gateway.artifacts import Characters
         from services.gateway.context import Gateway
         from services.gateway.core.config import Settings

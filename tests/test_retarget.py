@@ -9,10 +9,10 @@ import pytest
 import roma
 import torch
 
+from egoavatar.bvh import Bvh, bvh_global, character_bvh, read_bvh, write_bvh
 from egoavatar.character import skeleton as S
 from egoavatar.errors import InvalidInputError
-from egoavatar.metrics import mpjpe, nearest_pa_mpjpe, pa_mpjpe
-from egoavatar.studio.bvh import Bvh, bvh_global, character_bvh, read_bvh, write_bvh
+from egoavatar.evaluation.metrics import mpjpe, nearest_pa_mpjpe, pa_mpjpe
 from egoavatar.studio.mocap import load_clip
 from egoavatar.studio.retarget import _ground_height, resample, resolve_joint_map, retarget, source_frame
 

@@ -17,6 +17,7 @@ import grpc
 
 from clients.headset.client import stream
 from egoavatar.errors import InvalidInputError
+from egoavatar.head_pose import read_head_pose_csv
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,8 +50,6 @@ def main(argv: list[str] | None = None) -> int:
     poses = None
     try:
         if a.head_pose is not None:
-            from egoavatar.head_pose import read_head_pose_csv
-
             poses = read_head_pose_csv(a.head_pose)
         stats = stream(a.target, a.token, a.camera if a.camera is not None else a.video, poses, a.avatar,
                        tuple(v.strip() for v in a.views.split(",") if v.strip()), a.preset, a.fps, a.frames,

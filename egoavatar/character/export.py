@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
 from egoavatar.character.model import Character, SkinnedMesh
 from egoavatar.errors import InvalidInputError
@@ -23,10 +24,14 @@ def uv_split(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray):
     return vertices[src], inverse.reshape(faces.shape), uv.reshape(-1, 2)[first], src
 
 
+def mesh_trimesh(vertices: np.ndarray, mesh: SkinnedMesh) -> trimesh.Trimesh:
+    """Vertices [V, 3] of ``mesh`` (posed or deformed) -> a trimesh.Trimesh with its UV texture coordinates."""
+    sv, sf, suv, _ = uv_split(vertices, mesh.faces.numpy(), mesh.uv.numpy())
+    return trimesh.Trimesh(sv, sf, visual=trimesh.visual.TextureVisuals(uv=suv), process=False)
+
+
 def posed_trimesh(char: Character, theta: torch.Tensor, mesh: str = "template"):
     """θ [54] -> a trimesh.Trimesh of the posed template (or full body) with UV texture coordinates."""
-    import trimesh
-
     with torch.no_grad():
         if mesh == "template":
             v = char.pose(theta[None].float())[0].numpy()
@@ -36,9 +41,7 @@ def posed_trimesh(char: Character, theta: torch.Tensor, mesh: str = "template"):
             m = char.body
         else:
             raise InvalidInputError(f"mesh must be 'template' or 'body', got {mesh!r}")
-    sv, sf, suv, _ = uv_split(v, m.faces.numpy(), m.uv.numpy())
-    visual = trimesh.visual.TextureVisuals(uv=suv)
-    return trimesh.Trimesh(sv, sf, visual=visual, process=False)
+    return mesh_trimesh(v, m)
 
 
 def export_posed(char: Character, theta: torch.Tensor, out: str | Path, mesh: str = "template") -> Path:

@@ -19,6 +19,7 @@ from torch import Tensor
 
 from egoavatar.character import kinematics as K
 from egoavatar.character import skeleton as S
+from egoavatar.character.uv import uv_coverage
 from egoavatar.errors import CharacterFileError, NotFoundError
 
 FORMAT = "egoavatar.character"
@@ -266,7 +267,6 @@ class Character:
         """The facts `egoavatar character info` prints (measured on the loaded data, not copied)."""
         W = self.template.skin_weights.double()
         row_err = float((W.sum(1) - 1).abs().max())
-        from egoavatar.character.uv import uv_coverage
 
         report = self.meta.get("build_report", {})
         return {

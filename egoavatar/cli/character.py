@@ -12,6 +12,9 @@ import typer
 from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from egoavatar.bundle import AvatarBundle, register_component
+from egoavatar.character.build import build_character
+from egoavatar.character.docs import skeleton_markdown
+from egoavatar.character.export import export_posed
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.paths import avatars_dir
 from egoavatar.subjects import SUBJECTS, get_subject
@@ -37,8 +40,6 @@ def build(
     out: Annotated[Path | None, typer.Option(help="Bundle directory (default assets/avatars/SUBJECT).")] = None,
 ) -> None:
     """Build the character from the anny body model (needs the 'studio' extra) into a bundle."""
-    from egoavatar.character.build import build_character
-
     subj = get_subject(subject)
     out = out or avatars_dir() / subj.name
     command = f"egoavatar character build --subject {subj.name}"
@@ -80,8 +81,6 @@ def export(
     mesh: Annotated[str, typer.Option(help="template (~4.9k vertices) or body (full resolution).")] = "template",
 ) -> None:
     """Export the posed character with UVs via trimesh."""
-    from egoavatar.character.export import export_posed
-
     char = _load(subject, avatar)
     path = export_posed(char, char.named_pose(pose), out, mesh=mesh)
     console.print(f"wrote {path}")
@@ -93,8 +92,6 @@ def dof_table(
     out: Annotated[Path | None, typer.Option(help="Write the markdown here instead of stdout.")] = None,
 ) -> None:
     """The 54-DoF table (names, axes, limits) as markdown: docs/SKELETON.md is this output."""
-    from egoavatar.character.docs import skeleton_markdown
-
     text = skeleton_markdown()
     if out:
         out.write_text(text)

@@ -9,6 +9,11 @@ from typing import Annotated
 import typer
 
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.cli.geometry import eval_geometry
+from egoavatar.evaluation.detections import detector_joints
+from egoavatar.evaluation.ik import eval_ik
+from egoavatar.evaluation.paper import appearance_report, markdown, orderings, paper_tables, robustness
+from egoavatar.training.pose_detector import eval_pose
 
 app = typer.Typer(help="Evaluate components on studio datasets (paper metrics).", no_args_is_help=True)
 
@@ -33,8 +38,6 @@ def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out:
          flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
          ) -> None:
     """EgoPoseDetector: MPJPE generic vs personalised, PA-MPJPE, silhouette IoU, ONNX ms/frame."""
-    from egoavatar.training.pose_detector import eval_pose
-
     _emit(eval_pose(avatar, dataset, json_out, generic, flip_test=flip_test), None)
 
 
@@ -43,8 +46,6 @@ def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out:
 def ik(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
        joints: Annotated[str, typer.Option(help="detector (run the bundle's detector), gt-noisy, or an .npz")] = "detector") -> None:
     """IKSolver: MPJPE with/without E_Reg, on noisy GT joints and on the detector's joints; jitter; ms/frame."""
-    from egoavatar.cli.ik import detector_joints, eval_ik
-
     src = str(detector_joints(avatar, dataset)) if joints == "detector" else joints
     _emit(eval_ik(avatar, dataset, src), json_out)
 
@@ -59,8 +60,6 @@ def geometry(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_
              every: Annotated[int, typer.Option(help="Evaluate every N-th frame")] = 4,
              quality_frames: Annotated[int, typer.Option(help="Frames the 1000-iteration preset runs on")] = 4) -> None:
     """MotionDeformer / EgoDeformer: P2SD (cm, head excluded) and egocentric silhouette IoU."""
-    from egoavatar.cli.geometry import eval_geometry
-
     _emit(eval_geometry(avatar, dataset, json_out, preset=preset, theta=theta, every=every,
                         quality_frames=quality_frames, log=lambda m: console.print(m, highlight=False), mask=mask), None)
 
@@ -80,8 +79,6 @@ def appearance(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", jso
     """PSNR/SSIM on the hold-out views (head excluded): the full pipeline (psnr, ssim), ground-truth θ through
     the avatar (*_gt_motion) and the studio's ground-truth surface (*_gt_geometry), with ms per frame; LPIPS
     and FID when their networks are given."""
-    from egoavatar.evaluation import appearance_report
-
     _emit(appearance_report(avatar, dataset, frames, every, log=lambda m: console.print(m, highlight=False),
                             lpips_model=lpips_model, fid_model=fid_model), json_out)
 
@@ -102,8 +99,6 @@ def paper(
                                             "or off (the paper's IK alone).")] = "auto",
 ) -> None:
     """The paper's Tables 2, 3 and 1 on the studio benchmark (each subject's test_hmd capture)."""
-    from egoavatar.evaluation import markdown, orderings, paper_tables
-
     subjects = ["s1", "s2", "s3"] if all_subjects else [subject]
     results = []
     for s in subjects:
@@ -112,8 +107,6 @@ def paper(
                            table3=(s == subjects[0]), prior=prior)
         res["orderings"] = orderings(res)
         if outdoor is not None and s == subjects[0]:
-            from egoavatar.evaluation import robustness
-
             sheet = (json_out.parent if json_out else Path("runs")) / f"robustness_{s}.png"
             res["robustness_outdoor"] = robustness(s, outdoor, sheet, every, appearance_frames,
                                                    log=lambda m: console.print(m, highlight=False))

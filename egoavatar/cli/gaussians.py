@@ -11,7 +11,13 @@ import numpy as np
 import torch
 import typer
 
+from egoavatar.bundle import AvatarBundle, register_component
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.gaussian_predictor import GaussianConfig, GaussianPredictor, export_onnx, render_gaussians, root_position
+from egoavatar.studio.capture import write_video
+from egoavatar.training.gaussian_predictor import TrainConfig, ViewDataset, checkpoint_config, load_net
+from egoavatar.training.gaussian_predictor import train as run
+from egoavatar.views import preset_camera
 
 app = typer.Typer(help="The GaussianPredictor (appearance): training, export, evaluation.", no_args_is_help=True)
 
@@ -33,9 +39,6 @@ def train(
                                                        "loss on (off without: no weights offline).")] = None,
 ) -> None:
     """Train on multi-view images with L1 + SSIM, + ID-MRF when VGG19 weights are given."""
-    from egoavatar.gaussian_predictor import GaussianConfig
-    from egoavatar.training.gaussian_predictor import TrainConfig
-
     _run_training("training", avatar, dataset, out,
                   GaussianConfig(uv_resolution=uv, width=width, texture_only=texture_only),
                   TrainConfig(minutes=minutes, views_per_step=views_per_step, seed=seed,
@@ -46,7 +49,6 @@ def _run_training(label: str, avatar: str, dataset: Path, out: Path, gcfg, tcfg)
     """The training loop under a progress bar (step, loss), then its metadata printed."""
     from rich.progress import Progress
 
-    from egoavatar.training.gaussian_predictor import train as run
 
     with Progress(console=console) as bar:
         task = bar.add_task(label, total=None)
@@ -69,8 +71,6 @@ def finetune(
 ) -> None:
     """Fine-tune the body Gaussians on train_hmd (paper "Training Scheme"): head and headset pixels out of
     the loss, the head texels held to the train_nohmd model's outputs."""
-    from egoavatar.training.gaussian_predictor import TrainConfig, checkpoint_config
-
     _run_training("fine-tuning", avatar, dataset, out, checkpoint_config(init),
                   TrainConfig(minutes=minutes, views_per_step=views_per_step, seed=seed, init=str(init),
                               body_only=True, lr=lr, lr_base=lr * TrainConfig.lr_base / TrainConfig.lr))
@@ -85,10 +85,6 @@ def export(
     """Export to ONNX into the avatar bundle, parity-checked against torch (component gaussian_predictor, or
     texture_predictor for a --texture-only baseline)."""
     import onnxruntime as ort
-
-    from egoavatar.bundle import AvatarBundle, register_component
-    from egoavatar.gaussian_predictor import export_onnx
-    from egoavatar.training.gaussian_predictor import load_net
 
     bundle = AvatarBundle.open(avatar)
     net = load_net(checkpoint)
@@ -129,12 +125,6 @@ def media(
     """An orbit of the avatar over the test sequence (ground-truth geometry) as MP4, and a contact sheet
     of the hold-out views (ground truth above, ours below) as PNG."""
     from rich.progress import track
-
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
-    from egoavatar.studio.capture import write_video
-    from egoavatar.training.gaussian_predictor import ViewDataset
-    from egoavatar.views import preset_camera
 
     bundle = AvatarBundle.open(avatar)
     gp = GaussianPredictor.from_bundle(bundle)

@@ -10,7 +10,10 @@ from typing import Annotated
 
 import typer
 
+from egoavatar.bundle import AvatarBundle
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.evaluation.geometry import evaluate_geometry
+from egoavatar.training import motion_deformer as T
 
 app = typer.Typer(help="Avatar geometry: MotionDeformer training/export, EgoDeformer, P2SD evaluation.",
                   no_args_is_help=True)
@@ -39,9 +42,6 @@ def train(
     export: Annotated[bool, typer.Option(help="Export to the avatar bundle when done.")] = False,
 ) -> None:
     """Train (or resume) the MotionDeformer on multi-view silhouettes and ground-truth surfaces."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.training import motion_deformer as T
-
     overrides = {k: v for k, v in (("steps", steps), ("max_minutes", max_minutes), ("max_frames", max_frames))
                  if v is not None}
     cfg = T.preset(preset, seed=seed, **overrides)
@@ -62,9 +62,6 @@ def export_cmd(
     avatar: AvatarOpt = "s1",
 ) -> None:
     """Export a checkpoint to ONNX into the avatar bundle (component ``motion_deformer``)."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.training import motion_deformer as T
-
     bundle = AvatarBundle.open(avatar, verify=False)
     path = T.export_to_bundle(checkpoint, bundle.root, bundle.character(), _command("export"))
     console.print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
@@ -74,8 +71,6 @@ def eval_geometry(avatar: str | Path, dataset: str | Path, json_out: str | Path 
                   preset: str = "both", theta: str = "gt", every: int = 4, quality_frames: int = 4,
                   seed: int = 0, log=lambda m: None, mask: str = "detector") -> dict:
     """LBS vs MotionDeformer vs + EgoDeformer on a test_hmd dataset -> the metrics dict (written as JSON)."""
-    from egoavatar.training.motion_deformer import evaluate_geometry
-
     return evaluate_geometry(avatar, Path(dataset), None if json_out is None else Path(json_out), preset, theta,
                              every, quality_frames, seed, log, mask)
 

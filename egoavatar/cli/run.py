@@ -7,22 +7,27 @@ import time
 from pathlib import Path
 from typing import Annotated
 
+import cv2
 import numpy as np
 import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from egoavatar.bundle import AvatarBundle
+from egoavatar.bvh import write_bvh
+from egoavatar.character.export import mesh_trimesh
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.cli.gaussians import save_contact_sheet
+from egoavatar.errors import InvalidInputError
+from egoavatar.pipeline.embedded import run_video
+from egoavatar.video import read_video, write_video
 
 
 def _decode(view) -> np.ndarray:
-    import cv2
-
     img = cv2.imdecode(np.frombuffer(view.image, np.uint8), cv2.IMREAD_COLOR)
     return img[:, :, ::-1]
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
-    import cv2
-
     return cv2.resize(img, (round(img.shape[1] * h / img.shape[0]), h), interpolation=cv2.INTER_AREA)
 
 
@@ -41,12 +46,6 @@ def run(
     contact_sheet: Annotated[Path | None, typer.Option(help="Also write a PNG contact sheet.")] = None,
 ) -> None:
     """Run detector → IK → deformers → Gaussians on a video and write the rendered MP4."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from egoavatar.errors import InvalidInputError
-    from egoavatar.pipeline.embedded import read_video, run_video
-    from egoavatar.studio.capture import write_video
-
     names = [v.strip() for v in views.split(",") if v.strip()]
     if not names:
         raise InvalidInputError("--views needs at least one view")
@@ -55,14 +54,17 @@ def run(
     for target in (out, bvh, contact_sheet):  # create output folders up front: fail before the work, not after
         if target is not None:
             target.parent.mkdir(parents=True, exist_ok=True)
-    total = sum(1 for _ in read_video(video))
-    inputs = [f for f, _ in read_video(video)] if side_by_side else None
-    fps = next(read_video(video))[1]
+    char = AvatarBundle.open(avatar).character()
+    decoded = list(read_video(video))  # once: the pipeline's input and the side-by-side column
+    if not decoded:
+        raise InvalidInputError(f"{video} has no frames")
+    clip, fps = [f for f, _ in decoded], decoded[0][1]
+    inputs = clip if side_by_side else None
     t0 = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
                   TimeElapsedColumn(), console=console) as bar:
-        task = bar.add_task("avatar", total=total, rate="")
-        results, times = run_video(video, avatar, names, preset, head_pose,
+        task = bar.add_task("avatar", total=len(clip), rate="")
+        results, times = run_video(clip, avatar, char, names, preset, head_pose,
                                    outputs=("gaussians",) if gaussians else (),
                                    on_frame=lambda s, r: bar.update(task, completed=s + 1,
                                                                     rate=f"{(s + 1) / (time.perf_counter() - t0):.2f} frames/s"))
@@ -79,7 +81,9 @@ def run(
         frames.append(np.concatenate(row, axis=1))
         thetas.append(np.asarray(res.frame.theta, np.float32))
         if meshes is not None:
-            _write_glb(meshes / f"{i:06d}.glb", avatar, res.frame)
+            meshes.mkdir(parents=True, exist_ok=True)
+            v = np.frombuffer(res.frame.vertices, dtype="<f4").reshape(-1, 3)
+            mesh_trimesh(v, char.template).export(meshes / f"{i:06d}.glb")
         if gaussians is not None and res.frame.gaussians_ply:
             gaussians.mkdir(parents=True, exist_ok=True)
             (gaussians / f"{i:06d}.ply").write_bytes(res.frame.gaussians_ply)
@@ -87,13 +91,8 @@ def run(
         raise InvalidInputError("no frame could be processed")
     write_video(out, frames, fps)
     if bvh is not None:
-        from egoavatar.bundle import AvatarBundle
-        from egoavatar.studio.bvh import write_bvh
-
-        write_bvh(bvh, AvatarBundle.open(avatar).character(), np.stack(thetas), fps)
+        write_bvh(bvh, char, np.stack(thetas), fps)
     if contact_sheet is not None:
-        from egoavatar.cli.gaussians import save_contact_sheet
-
         pick = np.linspace(0, len(frames) - 1, min(12, len(frames))).round().astype(int)
         save_contact_sheet(contact_sheet, [frames[i] for i in pick], cols=3)
     stats = {"frames": len(results), "errors": errors, "seconds": elapsed, "frames_per_s": len(results) / elapsed,
@@ -101,15 +100,3 @@ def run(
     console.print(json.dumps(stats, indent=1))
     console.print(f"wrote {out}")
 
-
-def _write_glb(path: Path, avatar: str, frame) -> None:
-    import trimesh
-
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.character.export import uv_split
-
-    char = AvatarBundle.open(avatar).character()
-    v = np.frombuffer(frame.vertices, dtype="<f4").reshape(-1, 3)
-    sv, sf, suv, _ = uv_split(v, char.template.faces.numpy(), char.template.uv.numpy())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    trimesh.Trimesh(sv, sf, visual=trimesh.visual.TextureVisuals(uv=suv), process=False).export(path)

@@ -3,47 +3,23 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from egoavatar.character import skeleton as S
+from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
+from egoavatar.head_pose import read_head_pose_csv
+from egoavatar.headset import ego_mount, headset_camera
 from egoavatar.pipeline.messages import STAGE_ORDER
 from egoavatar.pipeline.stages import make_stage
 from egoavatar.v1 import egoavatar_pb2 as pb
-from egoavatar.views import camera_to_proto, preset_camera
+from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera
 
 MAX_FRAMES = 100_000
-
-
-def read_video(path: Path) -> Iterator[tuple[np.ndarray, float]]:
-    """Frames (RGB uint8) and the stream's frame rate, with clear errors for unreadable files."""
-    import av
-
-    try:
-        container = av.open(str(path))
-    except (av.error.FFmpegError, OSError) as exc:
-        raise InvalidInputError(f"{path} is not a readable video: {exc}") from None
-    with container:
-        if not container.streams.video:
-            raise InvalidInputError(f"{path} has no video stream")
-        stream = container.streams.video[0]
-        fps = float(stream.average_rate or 25)
-        try:
-            for frame in container.decode(stream):
-                yield frame.to_ndarray(format="rgb24"), fps
-        except av.error.FFmpegError as exc:
-            raise InvalidInputError(f"{path}: the video is corrupt or truncated ({exc})") from None
-
-
-def static_head_pose(avatar: str) -> np.ndarray:
-    """Without a tracked pose (in-the-wild clips): the headset where it sits on the standing avatar."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.studio.rig import ego_mount
-
-    return ego_mount(AvatarBundle.open(avatar).character())
 
 
 @dataclass
@@ -85,8 +61,6 @@ class EmbeddedPipeline:
         hd.outputs[:] = list(self.outputs)
         for name in self.views:
             if name == "ego":
-                from egoavatar.pipeline.stages import headset_camera
-
                 cam = headset_camera(w, h, msg.camera_to_world)
                 cam.name = "ego"
             else:
@@ -111,24 +85,25 @@ class EmbeddedPipeline:
         return cur, None
 
 
-def run_video(video: Path, avatar: str, views: list[str], preset: str, head_pose: Path | None = None,
-              outputs: tuple[str, ...] = (), on_frame: Callable | None = None) -> tuple[list[pb.FrameResult], StageTimes]:
-    from egoavatar.head_pose import read_head_pose_csv
-
+def run_video(frames: Iterable[np.ndarray], avatar: str, char: Character, views: list[str], preset: str,
+              head_pose: Path | None = None, outputs: tuple[str, ...] = (),
+              on_frame: Callable | None = None) -> tuple[list[pb.FrameResult], StageTimes]:
+    """Run a clip's RGB frames through the pipeline; ``char`` is the avatar's character (without a tracked
+    ``head_pose`` file the headset sits where it does on the standing avatar)."""
     poses = read_head_pose_csv(head_pose) if head_pose else None
-    static = static_head_pose(avatar) if poses is None else None
+    static = ego_mount(char) if poses is None else None
     pipe = EmbeddedPipeline(avatar, views, preset, outputs)
     results = []
-    root = np.array([0.0, 0.9, 0.0])
-    for seq, (rgb, _fps) in enumerate(read_video(video)):
+    root = REST_ROOT
+    for seq, rgb in enumerate(frames):
         if seq >= MAX_FRAMES:
             raise InvalidInputError(f"videos are limited to {MAX_FRAMES} frames")
         if poses is not None and seq >= len(poses):
             raise InvalidInputError(f"{head_pose} has {len(poses)} poses but the video has more frames")
         c2w = poses[seq] if poses is not None else static
         res = pipe.frame(seq, rgb, c2w, root)
-        if res.WhichOneof("result") == "frame" and len(res.frame.theta) == 54:
-            root = np.asarray(res.frame.theta[:3]) + np.array([0.0, 0.9, 0.0])
+        if res.WhichOneof("result") == "frame" and len(res.frame.theta) == S.NUM_DOF:
+            root = np.asarray(res.frame.theta[:3]) + REST_ROOT
         results.append(res)
         if on_frame:
             on_frame(seq, res)

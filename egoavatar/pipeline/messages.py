@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from egoavatar.errors import InvalidInputError
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 # hostname and pid are not unique among containers sharing the host's network (every replica is pid 1 on
@@ -54,8 +55,6 @@ def pack_floats(a: np.ndarray) -> list[float]:
 def matrix(values, shape=(4, 4)) -> np.ndarray:
     a = np.asarray(values, dtype=np.float64)
     if a.size != int(np.prod(shape)):
-        from egoavatar.errors import InvalidInputError
-
         raise InvalidInputError(f"expected {int(np.prod(shape))} values for a {shape} matrix, got {a.size}")
     return a.reshape(shape)
 

@@ -15,6 +15,7 @@ from collections import OrderedDict
 from concurrent import futures
 
 import grpc
+import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import start_http_server
@@ -23,7 +24,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from egoavatar.errors import InternalError, InvalidInputError, NotFoundError
 from egoavatar.pipeline.messages import STAGE_TYPES, add_span
 from egoavatar.pipeline.stage import PassThrough, Stage
+from egoavatar.pipeline.stages import make_stage
 from egoavatar.pipeline.transport import STATEFUL, RedisBus
+from egoavatar.pipeline.warmup import warm_stage
 from egoavatar.pipeline.worker import StageWorker, WorkerConfig
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
 
@@ -84,8 +87,6 @@ def build_stage(settings: ServiceSettings) -> Stage:
         raise InvalidInputError(f"unknown stage {name!r}; known: {', '.join(STAGE_TYPES)}")
     if settings.passthrough:
         return PassThrough(name, *STAGE_TYPES[name], stateful=name in STATEFUL, work_s=settings.passthrough_work_s)
-    from egoavatar.pipeline.stages import make_stage
-
     extra = {"flip_test": settings.pose_flip_test} if name == "pose" else {}
     return make_stage(name, max_avatars=settings.max_avatars, ort_threads=settings.ort_threads, **extra)
 
@@ -140,13 +141,11 @@ def add_servicer(server: grpc.Server, stage: Stage) -> None:
 
 
 def warm_up(stage: Stage, settings: ServiceSettings, log: logging.Logger) -> bool:
-    """Load the warm-up avatars and run the sample through the stage (egoavatar.warmup) -> whether it worked;
+    """Load the warm-up avatars and run the sample through the stage (egoavatar.pipeline.warmup) -> whether it worked;
     a failure is logged with its reason (the service then never says SERVING)."""
     avatars = [a.strip() for a in settings.warmup.split(",") if a.strip()]
     if settings.passthrough or not avatars:
         return True
-    from egoavatar.warmup import warm_stage
-
     try:
         log.info("stage %s warming up (%s)", settings.stage, ", ".join(avatars))
         log.info("stage %s warm in %.1f s", settings.stage, warm_stage(stage, avatars))
@@ -181,8 +180,6 @@ def bind_first_free(spec: int | str, bind) -> int:
 
 
 def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> None:
-    import torch
-
     setup_logging(settings.log_level)
     torch.set_num_threads(max(1, settings.torch_threads))
     log = logging.getLogger("egoavatar.service")

@@ -7,24 +7,32 @@ LRU bound. Per-session state (IK, geometry) is plain data, so the transport can 
 from __future__ import annotations
 
 import re
+import tempfile
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+import torch
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
+from egoavatar.ego_deformer import EgoDeformerSession
 from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position, without_head
+from egoavatar.headset import ego_camera_at, headset_camera
 from egoavatar.ik_solver import IKSolver
+from egoavatar.motion_deformer import MotionDeformer
 from egoavatar.motion_prior import MotionPrior, PriorState, prior_enabled, prior_path, refined_confidence
 from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.messages import matrix, next_header, pack_floats
 from egoavatar.pipeline.stage import Stage
-from egoavatar.studio.rig import EGO_NATIVE, ego_camera
+from egoavatar.pose_detector import EgoPoseDetector
+from egoavatar.splatting import save_ply
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.views import camera_from_proto
 
@@ -90,21 +98,6 @@ def check_views(header: pb.FrameHeader) -> list[Camera]:
     return [camera_from_proto(vc) for vc in header.views]
 
 
-def headset_camera(width: int, height: int, camera_to_world) -> Camera:
-    """The headset's fisheye (the studio's ego camera model) at this frame size and pose."""
-    if abs(width / height - EGO_NATIVE[0] / EGO_NATIVE[1]) > 0.01:
-        raise InvalidInputError(f"the headset camera is {EGO_NATIVE[0]}×{EGO_NATIVE[1]} (5:4); got {width}×{height}")
-    c2w = matrix(camera_to_world)
-    if not np.isfinite(c2w).all():
-        raise InvalidInputError("headset pose contains NaN or inf")
-    R = c2w[:3, :3]
-    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(R) - 1) > 1e-3:
-        raise InvalidInputError("headset pose rotation is not orthonormal")
-    cam = ego_camera(width / EGO_NATIVE[0])
-    cam.world_to_camera = np.linalg.inv(c2w)
-    return cam
-
-
 def _bundle(name: str) -> AvatarBundle:
     try:
         return AvatarBundle.open(name)
@@ -119,8 +112,6 @@ class PoseStage(Stage):
     name, stateful, input_type, output_type = "pose", False, pb.EgoFrame, pb.PoseDetections
 
     def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, flip_test: bool = True):
-        from egoavatar.pose_detector import EgoPoseDetector
-
         def load(name: str):
             b = _bundle(name)
             return EgoPoseDetector(b.path("pose_detector"), threads=ort_threads, flip_test=flip_test)
@@ -215,8 +206,6 @@ class GeometryStage(Stage):
             char = b.character()
             md = None
             if "motion_deformer" in b.manifest["components"]:
-                from egoavatar.motion_deformer import MotionDeformer
-
                 md = MotionDeformer.from_bundle(b, threads=ort_threads)
             return char, md
 
@@ -224,8 +213,6 @@ class GeometryStage(Stage):
         self._sessions: dict = {}  # (avatar, preset) -> an EgoDeformerSession reused for its operators
 
     def process(self, msg: pb.Motion, state: GeometryState | None):
-        import torch
-
         char, md = self.models.get(msg.header.avatar)
         theta = np.asarray(msg.theta, dtype=np.float32)
         if theta.shape != (S.NUM_DOF,) or not np.isfinite(theta).all():
@@ -247,8 +234,6 @@ class GeometryStage(Stage):
     def _refine(self, char, verts, msg, refine_state):
         """EgoDeformer against the detector's silhouette; its per-session state is plain data (MLP and
         Adam state dicts, the low-pass filter's value), so any replica can continue the session."""
-        from egoavatar.ego_deformer import EgoDeformerSession, ego_camera_at
-
         mask = cv2.imdecode(np.frombuffer(msg.silhouette, np.uint8), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise InvalidInputError("silhouette is not a decodable PNG")
@@ -278,14 +263,10 @@ class RenderStage(Stage):
     name, stateful, input_type, output_type = "render", False, pb.DeformedMesh, pb.RenderedFrame
 
     def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, **_):
-        from egoavatar.gaussian_predictor import GaussianPredictor
-
         self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars,
                                   allow_paths)
 
     def process(self, msg: pb.DeformedMesh, state=None):
-        from egoavatar.gaussian_predictor import render_gaussians, root_position, without_head
-
         gp = self.models.get(msg.header.avatar)
         cams = check_views(msg.header)
         n = msg.num_vertices
@@ -311,11 +292,6 @@ class RenderStage(Stage):
 
 
 def gaussians_ply_bytes(g: dict) -> bytes:
-    import tempfile
-    from pathlib import Path
-
-    from egoavatar.splatting import save_ply
-
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "g.ply"
         save_ply(path, g["means"].detach(), g["quats"].detach(), g["scales"].detach(), g["opacities"].detach(),

@@ -19,6 +19,7 @@ import yaml
 
 from egoavatar.errors import InvalidInputError
 from egoavatar.paths import REPO_ROOT
+from egoavatar.pipeline.healthcheck import check
 
 INFRA = {"redis", "prometheus", "grafana"}
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
@@ -107,8 +108,6 @@ class LocalStack:
         self.wait_ready(timeout_s)
 
     def wait_ready(self, timeout_s: float = 120.0, procs: list[Proc] | None = None) -> None:
-        from egoavatar.pipeline.healthcheck import check
-
         deadline = time.monotonic() + timeout_s
         for p in procs or self.procs:
             if p.service == "gateway":

@@ -14,8 +14,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from egoavatar.splatting._constants import MAX_EXTEND, SH_C0, SH_C1, SH_C2, SH_C3
 from egoavatar.splatting._cpu_kernels import ALPHA_MIN
-from egoavatar.splatting.projection import MAX_EXTEND, SH_C0, SH_C1, SH_C2, SH_C3
 
 
 @njit(cache=True, inline="always")

@@ -15,16 +15,10 @@ import torch
 from torch import Tensor
 
 from egoavatar.cameras import project_fisheye, project_pinhole
+from egoavatar.splatting import _cpu_project
+from egoavatar.splatting._constants import MAX_EXTEND, SH_C0, SH_C1, SH_C2, SH_C3
 from egoavatar.splatting._cpu_kernels import ALPHA_MIN as ALPHA_THRESHOLD
-
-MAX_EXTEND = 3.33  # gsplat's bound on the radius in standard deviations
-
-# Real spherical-harmonics constants of 3DGS / gsplat (``sh_coeffs_to_color_fast``).
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-         1.445305721320277, -0.5900435899266435)
+from egoavatar.splatting.rasterize import _as, _f64
 
 
 def left_multiply(A: Tensor, X: Tensor) -> Tensor:  # [C, m, k], [C, N, k, n] -> [C, N, m, n]
@@ -159,15 +153,11 @@ def project_gaussians(
     if not _graph_free(means, quats, scales, opacities, viewmats, Ks, radial_coeffs):
         return project_gaussians_torch(means, quats, scales, opacities, viewmats, Ks, width, height, camera_model,
                                        radial_coeffs, near_plane, far_plane, eps2d)
-    from egoavatar.splatting import _cpu_project
-    from egoavatar.splatting.rasterize import _as
-    from egoavatar.splatting.rasterize import _f64 as f64
-
     C, N = viewmats.shape[0], means.shape[0]
-    coeffs = np.zeros((C, 4)) if radial_coeffs is None else f64(radial_coeffs)
+    coeffs = np.zeros((C, 4)) if radial_coeffs is None else _f64(radial_coeffs)
     out = {"means2d": np.empty((C, N, 2)), "conics": np.empty((C, N, 3)), "depths": np.empty((C, N)),
            "radii": np.empty((C, N, 2), np.int32)}
-    _cpu_project.project_fwd(f64(means), f64(quats), f64(scales), f64(opacities), f64(viewmats), f64(Ks), coeffs,
+    _cpu_project.project_fwd(_f64(means), _f64(quats), _f64(scales), _f64(opacities), _f64(viewmats), _f64(Ks), coeffs,
                              camera_model == "fisheye", width, height, near_plane, far_plane, eps2d,
                              out["means2d"], out["conics"], out["depths"], out["radii"])
     return {k: torch.from_numpy(v) if k == "radii" else _as(v, means.dtype) for k, v in out.items()}
@@ -223,9 +213,6 @@ def view_dependent_colors(means: Tensor, coeffs: Tensor, viewmats: Tensor, degre
     """Colours [C, N, 3] from SH coefficients [N, K, 3] seen from each camera: clamp_min(SH(dir) + 0.5, 0) as 3DGS."""
     if not _graph_free(means, coeffs, viewmats):
         return view_dependent_colors_torch(means, coeffs, viewmats, degree)
-    from egoavatar.splatting import _cpu_project
-    from egoavatar.splatting.rasterize import _as, _f64
-
     out = np.empty((viewmats.shape[0], means.shape[0], 3))
     _cpu_project.sh_colors(_f64(means), _f64(coeffs), _f64(camera_centres(viewmats)), degree, out)
     return _as(out, means.dtype)

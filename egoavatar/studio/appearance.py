@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from egoavatar.character import skeleton as S
+from egoavatar.errors import DependencyMissingError
 from egoavatar.paths import assets_dir
 from egoavatar.subjects import GARMENTS
 
@@ -121,8 +123,6 @@ class Appearance:
 
     @classmethod
     def for_character(cls, char, look: Look | None = None) -> Appearance:
-        from egoavatar.character import skeleton as S
-
         rest = char.body.vertices.numpy()
         head = char.body.parts.numpy() == S.PARTS.index("head")
         eye = char.bone_rest_heads[char.meta["bones"].index("eye.L")].numpy()
@@ -216,7 +216,6 @@ def make_skin_detail(out: Path | None = None, size: int = 512) -> Path:
     """Pack anny's MakeHuman skin maps (sss, lips, finger/toe nails) into one small RGB texture."""
     import cv2
 
-    from egoavatar.errors import DependencyMissingError
 
     try:
         import anny.paths

@@ -27,9 +27,9 @@ import roma
 import torch
 from torch import Tensor
 
+from egoavatar.bvh import Bvh, bvh_global, bvh_rest_positions, character_end_sites
 from egoavatar.character import skeleton as S
 from egoavatar.errors import InvalidInputError
-from egoavatar.studio.bvh import Bvh, bvh_global, bvh_rest_positions
 
 if TYPE_CHECKING:
     from egoavatar.character.model import Character
@@ -409,8 +409,6 @@ def _ground_height(
     char: Character, theta: Tensor, quantile: float = 0.05,  # θ [T, 54]
 ) -> float:
     """How far above the floor our feet are over a clip: a low quantile over frames of the lowest joint or tip."""
-    from egoavatar.studio.bvh import character_end_sites
-
     T = char.forward_kinematics(theta)
     c = char.joint_centers.to(theta)
     heights = [((T[..., :3, :3] @ c[..., None])[..., 0] + T[..., :3, 3])[..., 1]]

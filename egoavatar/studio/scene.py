@@ -13,10 +13,11 @@ import trimesh
 
 from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
+from egoavatar.headset import LABEL_HEADSET, ego_mount
+from egoavatar.studio.clothing import vertex_normals
 
 # material ids of faces that are not body
 MAT_HEADSET, MAT_ROOM_FLOOR, MAT_ROOM_WALL = 100, 101, 102
-LABEL_HEADSET = len(S.PARTS) + 1  # part-label image value of headset pixels (body parts are 1..len(PARTS))
 
 
 @dataclass
@@ -36,8 +37,6 @@ class Scene:
 
 def headset_parts(char: Character) -> trimesh.Trimesh:
     """A head-mounted display in the rest pose: visor, strap and the stick holding the ego camera."""
-    from egoavatar.studio.rig import ego_mount
-
     v = char.template.vertices.numpy()
     head = char.template.parts.numpy() == S.PARTS.index("head")
     hv = v[head]
@@ -84,8 +83,6 @@ def build_scene(
     head_transform: np.ndarray | None,  # [4, 4] head joint skinning transform, None = no headset
     room: trimesh.Trimesh | None,
 ) -> Scene:
-    from egoavatar.studio.clothing import vertex_normals
-
     bf = char.body.faces.numpy()
     garment = char.body.garment.numpy()
     parts = char.body.parts.numpy()

@@ -38,6 +38,7 @@ from egoavatar.gaussian_predictor import (
     texel_geometry,
 )
 from egoavatar.perceptual import IDMRFLoss, VGG19Features
+from egoavatar.training.curves import Panel, plot_panels
 
 
 @dataclass
@@ -89,8 +90,6 @@ class ViewDataset:
 
 def plot_curve(path: Path, history: list[dict], title: str = "") -> None:
     """Train loss (log) and validation PSNR vs step, as a PNG next to the checkpoint."""
-    from egoavatar.training.curves import Panel, plot_panels
-
     steps = [r["step"] for r in history]
     plot_panels(path, [Panel("loss (log)", steps, [("train", [r["train"] for r in history]),
                                                    ("val", [r["val_loss"] for r in history])], True),

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from egoavatar.errors import NotFoundError
+from egoavatar.splatting._constants import SH_C0
 
-SH_C0 = 0.28209479177387814  # the zeroth spherical-harmonic basis constant
 GREY = 0.62
 
 
@@ -45,7 +45,7 @@ class Characters:
 
     def static_head_pose(self, avatar: str) -> np.ndarray:
         """Without a head-pose track: the headset where it sits on the standing avatar (camera_to_world [4, 4])."""
-        from egoavatar.studio.rig import ego_mount
+        from egoavatar.headset import ego_mount
 
         return ego_mount(self.get(avatar))
 
@@ -84,7 +84,7 @@ def _vertices(job_dir: Path, char, seq: int) -> tuple[np.ndarray, str]:
 def motion_bvh(job_dir: Path, char, fps: float) -> Path:
     import torch
 
-    from egoavatar.studio.bvh import write_bvh
+    from egoavatar.bvh import write_bvh
 
     return _cached(job_dir / "motion.bvh", lambda p: write_bvh(p, char, torch.from_numpy(_theta(job_dir)), fps))
 

@@ -55,10 +55,10 @@ class Gateway:
         request. A failure keeps the gateway not ready (/readyz 503, gRPC health NOT_SERVING) with the reason."""
         t = time.monotonic()
         try:
+            import egoavatar.bvh
             import egoavatar.character.export
             import egoavatar.head_pose
-            import egoavatar.studio.bvh
-            import egoavatar.studio.rig  # noqa: F401
+            import egoavatar.headset  # noqa: F401
 
             for avatar in self.settings.warmup_avatars:
                 self.characters.get(avatar)

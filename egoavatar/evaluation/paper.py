@@ -29,10 +29,22 @@ import cv2
 import numpy as np
 import torch
 
+from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
+from egoavatar.ego_deformer import EgoDeformerSession, body_target
 from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.evaluation.detections import detector_joints
+from egoavatar.evaluation.geometry import SurfaceDistance
+from egoavatar.evaluation.metrics import masked_psnr_ssim
+from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
+from egoavatar.headset import ego_camera_at
+from egoavatar.ik_solver import IKSolver
+from egoavatar.motion_deformer import MotionDeformer
 from egoavatar.motion_prior import MotionPrior, prior_enabled, prior_path, refined_confidence
+from egoavatar.perceptual import fid, inception_features, load_network, lpips_distance
+from egoavatar.training.gaussian_predictor import ViewDataset
+from egoavatar.training.pose_detector import eval_pose
 
 Log = Callable[[str], None]
 ROWS = ("w/o E_Reg", "w/o MotionDeformer", "w/o EgoDeformer", "full", "w/ GT motion")
@@ -56,8 +68,6 @@ def stream_ik(
 def _ego_refine(char, vertices: np.ndarray, masks: np.ndarray, ignores: list[np.ndarray], cams: list[Camera]
                 ) -> np.ndarray:
     """The realtime EgoDeformer over a whole sequence (warm start and low-pass need every frame)."""
-    from egoavatar.ego_deformer import EgoDeformerSession
-
     sess = EgoDeformerSession(char, "realtime")
     return np.stack([sess.step(v, m, c, i).vertices for v, m, i, c in zip(vertices, masks, ignores, cams, strict=True)])
 
@@ -75,12 +85,6 @@ def load_prior(mode: str) -> MotionPrior | None:
 def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = lambda m: None,
                         rows: tuple[str, ...] = ROWS, prior: str = "auto") -> dict:
     """θ, meshes and their MPJPE / P2SD for the ``rows`` of Table 3 (meshes kept for the appearance)."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.cli.ik import detector_joints, load_solver
-    from egoavatar.ego_deformer import body_target, ego_camera_at
-    from egoavatar.motion_deformer import MotionDeformer
-    from egoavatar.training.motion_deformer import SurfaceDistance
-
     bundle = AvatarBundle.open(avatar)
     char = bundle.character()
     motion = dict(np.load(dataset / "motion.npz"))
@@ -90,13 +94,13 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     t0 = time.perf_counter()
     det = np.load(detector_joints(avatar, dataset))
     log(f"detections: {time.perf_counter() - t0:.0f} s")
-    solver = load_solver(avatar)
+    solver = IKSolver.from_bundle(bundle)
     sources = {ROW_THETA[r] for r in rows}  # only the θ the requested rows need
     mp = load_prior(prior)
     head = motion["head_pose"]
     theta = {"full": stream_ik(solver, det["joints_world"], det["confidence"], mp, head)}
     if "w/o E_Reg" in sources:
-        no_reg = load_solver(avatar)
+        no_reg = IKSolver.from_bundle(bundle)
         no_reg.config = replace(no_reg.config, w_reg=0.0)
         theta["w/o E_Reg"] = stream_ik(no_reg, det["joints_world"], det["confidence"], mp, head)
     if "w/ GT motion" in sources:
@@ -170,12 +174,6 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
     the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``). ``data``: the
     dataset's ViewDataset when the caller has it open already. With user-supplied networks, also ``lpips``
     (mean over the views) and ``fid`` (rendered vs. real hold-out images), head zeroed in both."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
-    from egoavatar.metrics import masked_psnr_ssim
-    from egoavatar.perceptual import fid, inception_features, load_network, lpips_distance
-    from egoavatar.training.gaussian_predictor import ViewDataset
-
     bundle = AvatarBundle.open(avatar)
     if component not in bundle.manifest["components"]:
         raise NotFoundError(f"avatar {bundle.subject} has no {component}")
@@ -225,10 +223,6 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     the same avatar (``*_gt_motion``) and of the studio's ground-truth surface (``*_gt_geometry``: the
     appearance model alone), with the per-frame ms of prediction and rendering; LPIPS / FID with the user's
     networks (``lpips*``, ``fid*``), otherwise a ``perceptual`` note saying why they are absent."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.perceptual import load_network
-    from egoavatar.training.gaussian_predictor import ViewDataset
-
     dataset = _require_dataset(dataset, AvatarBundle.open(avatar).subject)
     # loaded (and a bad file reported) before the minutes of geometry, then handed on as loaded networks
     lpips_net = load_network(lpips_model, "LPIPS") if lpips_model is not None else None
@@ -259,9 +253,6 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
 def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames: int = 12,
                  log: Log = lambda m: None, table3: bool = True, prior: str = "auto") -> dict:
     """Tables 2, 3 (when ``table3``) and 1 for one subject -> a JSON-able dict."""
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.training.pose_detector import eval_pose
-
     dataset = _require_dataset(dataset, subject)
     bundle = AvatarBundle.open(subject)
     comps = bundle.manifest["components"]
@@ -279,7 +270,6 @@ def paper_tables(subject: str, dataset: Path, every: int = 4, appearance_frames:
     if not needed <= set(comps):
         out["table3"] = out["table1"] = {"missing": f"bundle lacks {sorted(needed - set(comps))}"}
         return out
-    from egoavatar.training.gaussian_predictor import ViewDataset
 
     geo = geometry_and_motion(subject, dataset, every, log, prior=prior)
     out["motion_prior"] = geo["motion_prior"]
@@ -318,10 +308,6 @@ def robustness(subject: str, dataset: Path, contact_sheet: Path | None = None, e
 
 
 def _contact_sheet(subject: str, dataset: Path, geo: dict, path: Path, frames: int = 4) -> Path:
-    from egoavatar.bundle import AvatarBundle
-    from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
-    from egoavatar.training.gaussian_predictor import ViewDataset
-
     gp = GaussianPredictor.from_bundle(AvatarBundle.open(subject))
     data = ViewDataset(dataset)
     cam = next((c for c in data.cameras if c.name.startswith("holdout")), data.cameras[0])

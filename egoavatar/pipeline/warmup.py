@@ -1,4 +1,4 @@
-"""Compile and cache the numba kernels once, at install time (`make setup` runs ``python -m egoavatar.warmup``),
+"""Compile and cache the numba kernels once, at install time (`make setup` runs ``python -m egoavatar.pipeline.warmup``),
 and warm a stage service up before it reports ready (``warm_stage``).
 
 The IK solver's, the silhouette renderer's and the splatting rasteriser's kernels are ``cache=True``
@@ -22,24 +22,24 @@ import time
 from itertools import islice
 from pathlib import Path
 
-import numpy as np
-
+from egoavatar.head_pose import read_head_pose_csv
 from egoavatar.paths import assets_dir
+from egoavatar.pipeline.embedded import EmbeddedPipeline
+from egoavatar.pipeline.messages import STAGE_ORDER
+from egoavatar.pipeline.stages import make_stage
+from egoavatar.video import read_video
+from egoavatar.views import REST_ROOT
 
 SAMPLE = "samples/s1_test_hmd"
 VIEWS = ["front", "orbit", "ego"]  # pinhole and fisheye kernels, as the demo and the web page ask for
-ROOT = np.array([0.0, 0.9, 0.0])  # the root hint the embedded pipeline starts from
 
 
 def _run_sample(pipe, frames: int, session: str) -> None:
     """The first ``frames`` frames of the committed sample through ``pipe`` (an EmbeddedPipeline)."""
-    from egoavatar.head_pose import read_head_pose_csv
-    from egoavatar.pipeline.embedded import read_video
-
     sample = assets_dir() / SAMPLE
     poses = read_head_pose_csv(sample / "head_pose.csv")
     for seq, (rgb, _fps) in enumerate(islice(read_video(sample / "ego.mp4"), frames)):
-        msg = pipe.ego_frame(seq, rgb, poses[seq], ROOT)
+        msg = pipe.ego_frame(seq, rgb, poses[seq], REST_ROOT)
         msg.header.session_id = session
         _, err = pipe.run(msg)
         if err is not None:
@@ -48,8 +48,6 @@ def _run_sample(pipe, frames: int, session: str) -> None:
 
 def compile_kernels(frames: int = 3, avatar: str = "s1") -> float:
     """Run ``frames`` frames of the sample through the pipeline (pinhole and fisheye views) -> seconds taken."""
-    from egoavatar.pipeline.embedded import EmbeddedPipeline
-
     t0 = time.perf_counter()
     _run_sample(EmbeddedPipeline(avatar, VIEWS, "realtime"), frames, f"warmup-{avatar}")
     return time.perf_counter() - t0
@@ -59,10 +57,6 @@ def warm_stage(stage, avatars: list[str], frames: int = 2) -> float:
     """Run ``frames`` sample frames per avatar through the stages before ``stage`` (made here, dropped after)
     and through ``stage`` itself (the service's object: its avatar cache keeps the models) -> seconds taken.
     Raises what the pipeline raises (an unknown avatar: NotFoundError)."""
-    from egoavatar.pipeline.embedded import EmbeddedPipeline
-    from egoavatar.pipeline.messages import STAGE_ORDER
-    from egoavatar.pipeline.stages import make_stage
-
     t0 = time.perf_counter()
     upstream = STAGE_ORDER[:STAGE_ORDER.index(stage.name)]
     stages = {n: make_stage(n, max_avatars=1, ort_threads=1) for n in upstream} | {stage.name: stage}

@@ -1,0 +1,39 @@
+"""The pipeline's motion on a studio capture, cached: the bundle's EgoPoseDetector over every ego frame
+(``detections_<subject>.npz`` next to the dataset), then the streaming IKSolver."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from egoavatar.bundle import AvatarBundle
+from egoavatar.ik_solver import IKSolver
+from egoavatar.pose_detector import EgoPoseDetector
+from egoavatar.training.pose_detector import detect_dataset
+
+
+def detector_joints(avatar: str | Path, dataset: Path) -> Path:
+    """Run the bundle's EgoPoseDetector over a dataset's ego frames -> .npz (joints_world, confidence,
+    silhouette, flip_test), reused while it is newer than the model and made with the same flip test."""
+    bundle = AvatarBundle.open(avatar)
+    out = Path(dataset) / f"detections_{bundle.subject}.npz"
+    model_file = bundle.path("pose_detector")
+    det = EgoPoseDetector(model_file, threads=1)
+    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime:
+        with np.load(out) as cached:  # made by this model, with the detector's current flip test
+            if "silhouette" in cached.files and "flip_test" in cached.files and bool(cached["flip_test"]) == det.flip_test:
+                return out
+    found = detect_dataset(det, Path(dataset))
+    joints, conf = [d.joints_world for d in found], [d.confidence for d in found]
+    sil = [(d.silhouette >= 0.5).astype(np.uint8) for d in found]
+    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil),
+                        flip_test=np.array(det.flip_test))
+    return out
+
+
+def detector_theta(avatar: str | Path, dataset: Path) -> np.ndarray:
+    """θ [T, 54] of the streaming IKSolver on the bundle's detections of a dataset (the pipeline's motion)."""
+    det = np.load(detector_joints(avatar, dataset))
+    sess = IKSolver.from_bundle(AvatarBundle.open(avatar)).session()
+    return np.stack([sess.step(j, c).theta[0] for j, c in zip(det["joints_world"], det["confidence"], strict=True)])
