@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import threading
 import time
@@ -27,20 +26,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from egoavatar.head_pose import read_head_pose_csv
+from egoavatar.pipeline.client import ResultReader, result_header, submit
+from egoavatar.pipeline.local_redis import redis_server
+from egoavatar.pipeline.messages import STAGE_ORDER
+from egoavatar.pipeline.topology import LocalStack
+from egoavatar.pipeline.transport import RedisBus
+from egoavatar.v1 import egoavatar_pb2 as pb
+from egoavatar.video import read_video
+from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-from redis_server import redis_server  # noqa: E402
-
-from egoavatar.head_pose import read_head_pose_csv  # noqa: E402
-from egoavatar.pipeline.client import ResultReader, result_header, submit  # noqa: E402
-from egoavatar.pipeline.messages import STAGE_ORDER  # noqa: E402
-from egoavatar.pipeline.topology import LocalStack  # noqa: E402
-from egoavatar.pipeline.transport import RedisBus  # noqa: E402
-from egoavatar.v1 import egoavatar_pb2 as pb  # noqa: E402
-from egoavatar.video import read_video  # noqa: E402
-from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera  # noqa: E402
-
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
 
 

@@ -19,18 +19,14 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numba
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-from splatting_reference import rasterization_reference
-
 from egoavatar.cameras import look_at
 from egoavatar.splatting import rasterization
+from egoavatar.splatting._reference import rasterization_reference
 
 SEMI_AXES = (0.3, 0.9, 0.2)
 SCENES = {  # name: (Gaussians, image side, camera model, SH degree)

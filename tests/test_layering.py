@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import functools
+import re
 from pathlib import Path
 
 import pytest
@@ -46,7 +47,8 @@ LAYERS = {
     "egoavatar.studio": BESIDE,
     "egoavatar.training": BESIDE,
     "egoavatar.evaluation": BESIDE,
-    "egoavatar.metrics": BESIDE,
+    "egoavatar.evaluation.metrics": CORE,  # pure functions (the studio picks its test motions with one)
+    "egoavatar.metrics": CORE,
     "egoavatar.cli": TOP,
     "services": TOP,
     "clients": TOP,
@@ -55,8 +57,8 @@ LAYERS = {
 # side by side in one layer, what may not import what: the pipeline serves without the studio, training or
 # evaluation; the studio (the dataset generator) comes before training and evaluation; services are the serving path
 APART = {
-    "egoavatar.pipeline": ("egoavatar.studio", "egoavatar.training", "egoavatar.evaluation", "egoavatar.metrics"),
-    "egoavatar.studio": ("egoavatar.pipeline", "egoavatar.training", "egoavatar.evaluation", "egoavatar.metrics"),
+    "egoavatar.pipeline": ("egoavatar.studio", "egoavatar.training", "egoavatar.evaluation"),
+    "egoavatar.studio": ("egoavatar.pipeline", "egoavatar.training", "egoavatar.evaluation"),
     "egoavatar.training": ("egoavatar.pipeline",),
     "egoavatar.evaluation": ("egoavatar.pipeline",),
     "services": ("egoavatar.cli", "egoavatar.studio", "egoavatar.training", "egoavatar.evaluation", "benchmarks"),
@@ -138,7 +140,7 @@ def violations(sources: dict[str, Path], texts: dict[str, str] | None = None) ->
                 bad.append(f"{path.relative_to(ROOT)}:{line} ({own}, layer {LAYERS[own]}) imports {target} "
                            f"({other}, layer {LAYERS[other]})")
             apart = _prefix(name, APART)
-            if apart and any(target == t or target.startswith(t + ".") for t in APART[apart]):
+            if apart and LAYERS[other] >= BESIDE and any(target == t or target.startswith(t + ".") for t in APART[apart]):
                 bad.append(f"{path.relative_to(ROOT)}:{line} ({apart}) imports {target}, which it must not")
     return bad
 
@@ -192,6 +194,16 @@ KNOWN_CYCLES = [["services.gateway.context", "services.gateway.headset"]]
 def test_no_import_cycles():
     found = [c for c in cycles(_sources()) if c not in KNOWN_CYCLES]
     assert not found, f"import cycles among top-of-file imports: {found}"
+
+
+# left to issue #26: the gateway benchmark starts its stack with the tests' harness
+TESTS_ON_PATH = {"benchmarks/bench_gateway.py"}
+
+
+def test_no_source_puts_the_tests_on_its_path():
+    found = [str(p.relative_to(ROOT)) for p in _sources().values()
+             if re.search(r"sys\.path\.(insert|append)\(.*tests", p.read_text())]
+    assert sorted(set(found) - TESTS_ON_PATH) == [], "test support belongs under tests/; import it from there only in tests"
 
 
 @pytest.mark.parametrize("source, target", [("egoavatar.ik_solver", "egoavatar.cli.ik"),

@@ -8,11 +8,11 @@ import zlib
 import numpy as np
 import pytest
 import torch
-from splatting_reference import rasterization_reference, sh_reference
 
 from egoavatar.cameras import project_fisheye, transform
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.splatting import load_ply, rasterization, save_ply
+from egoavatar.splatting._reference import rasterization_reference, sh_reference
 from egoavatar.splatting.projection import _fisheye_jacobian, spherical_harmonics
 from egoavatar.splatting.rasterize import rasterize_to_pixels
 

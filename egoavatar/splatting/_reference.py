@@ -1,4 +1,4 @@
-"""Dense, obviously-correct PyTorch oracle of egoavatar.splatting.rasterization (tests and benchmarks only).
+"""Dense, obviously-correct PyTorch oracle of egoavatar.splatting.rasterization (the tests' and benchmarks' reference).
 
 Every Gaussian is evaluated at every pixel; no tiles, no bounding radii, no custom gradients. It shares
 with the fast path only the camera models of egoavatar.cameras; everything else is written again on purpose:
