@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -392,7 +393,8 @@ def test_training_resumes_deterministically_and_evaluates(tmp_path):
 def test_a_training_chain_validates_on_other_motions_and_resumes_from_fp16_weights(tmp_path):
     """Issue #22: a run validated on held-out motions, exported with fp16 weights that carry the chain of runs;
     the next run starts from those weights and extends the chain."""
-    train_ds = [_fake_dataset(tmp_path / "parts" / f"part_{i:04d}", 6, seed=i) for i in range(2)]
+    for i in range(2):
+        _fake_dataset(tmp_path / "parts" / f"part_{i:04d}", 6, seed=i)
     val_ds = _fake_dataset(tmp_path / "val", 5, seed=7)
     cfg = T.TrainConfig(epochs=1, batch=4, lr=1e-3, warmup_steps=0, size=64, net=SMALL, threads=1, augment=False)
     lines: list[str] = []
@@ -415,3 +417,40 @@ def test_a_training_chain_validates_on_other_motions_and_resumes_from_fp16_weigh
     T.plot_chain(chain2, tmp_path / "curves.png", "chain")
     assert cv2.imread(str(tmp_path / "curves.png")) is not None
     assert T.read_chain(tmp_path / "missing.safetensors") == {"runs": [], "history": []}
+
+
+@pytest.mark.slow
+def test_personalize_adopts_only_a_better_validation_and_extends_the_chain(tmp_path):
+    """Issue #22: a bundle's detector chain: the first run is adopted (nothing committed), the next starts from
+    the committed fp16 weights and replaces them only when its validation MPJPE is lower."""
+    import shutil
+
+    gen_ds = [_fake_dataset(tmp_path / "generic" / f"person_{i}", 6, seed=20 + i) for i in range(2)]
+    cfg = T.TrainConfig(epochs=1, batch=4, lr=2e-3, warmup_steps=0, size=64, net=SMALL, threads=1, augment=False)
+    generic = T.export_onnx(T.train(cfg, gen_ds, tmp_path / "g", log=lambda s: None), tmp_path / "gen.onnx",
+                            tmp_path / "gen.safetensors")
+    assert generic.is_file()
+    parts = [_fake_dataset(tmp_path / "train" / f"part_{i:04d}", 6, seed=i) for i in range(2)]
+    val = _fake_dataset(tmp_path / "val", 4, seed=9)
+    bundle = tmp_path / "bundle"
+    first = T.personalize(cfg, parts, bundle, tmp_path / "r1", "s1", "first", init=tmp_path / "gen.safetensors",
+                          val=[val], log=lambda s: None, curves=tmp_path / "c.png")
+    manifest = json.loads((bundle / "manifest.json").read_text())["components"]["pose_detector"]
+    assert first["adopted"] and first["committed_val_mpjpe_cm"] is None and [r["run"] for r in manifest["runs"]] == [1]
+    assert manifest["runs"][0]["frames"] == 12 and manifest["weights"] == "pose_detector.safetensors"
+    before = (bundle / "pose_detector.onnx").read_bytes()
+    second = T.personalize(cfg, parts, bundle, tmp_path / "r2", "s1", "second", val=[val], log=lambda s: None,
+                           curves=tmp_path / "c.png")
+    assert second["init"] == str(bundle / "pose_detector.safetensors")  # the chain continues from the bundle
+    manifest = json.loads((bundle / "manifest.json").read_text())["components"]["pose_detector"]
+    if second["adopted"]:
+        assert second["val_mpjpe_cm"] < second["committed_val_mpjpe_cm"] and len(manifest["runs"]) == 2
+        assert len(T.read_chain(bundle / "pose_detector.safetensors")["runs"]) == 2
+    else:
+        assert second["val_mpjpe_cm"] >= second["committed_val_mpjpe_cm"] and len(manifest["runs"]) == 1
+        assert (bundle / "pose_detector.onnx").read_bytes() == before
+    # a committed detector that validates better than any candidate is never replaced
+    shutil.copy(bundle / "pose_detector.onnx", tmp_path / "keep.onnx")
+    third = T.personalize(replace(cfg, lr=1.0), parts, bundle, tmp_path / "r3", "s1", "diverging", val=[val],
+                          log=lambda s: None, curves=tmp_path / "c.png")
+    assert not third["adopted"] and (bundle / "pose_detector.onnx").read_bytes() == (tmp_path / "keep.onnx").read_bytes()

@@ -89,57 +89,28 @@ def personalize(
 ) -> None:
     """Fine-tune the detector on the subject's data; adopt it into the bundle as `pose_detector` (with fp16 weights
     to continue from and the chain of runs in the manifest) when it validates better than the committed one."""
-    import datetime
-
-    from egoavatar.bundle import register_component, resolve_bundle_dir
-    from egoavatar.paths import REPO_ROOT
+    from egoavatar.bundle import resolve_bundle_dir
     from egoavatar.training import pose_detector as T
 
     bundle_dir = bundle or resolve_bundle_dir(subject)
-    run_dir = run or Path("runs/pose") / subject
     datasets = T.find_datasets(data)
-    val_sets = [d for v in (val or []) for d in T.find_datasets(v)]
     if rehearsal is not None and rehearsal_frames is None:
         rehearsal_frames = sum(T.dataset_frames(d) for d in datasets)
     if rehearsal is None and rehearsal_frames:
         raise InvalidInputError("--rehearsal-frames needs --rehearsal DIR (the generic data)")
     cfg = T.preset(preset, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads,
                    rehearsal_frames=rehearsal_frames, lr=lr)
-    committed = bundle_dir / "pose_detector.safetensors"
-    init_path = init or (committed if committed.is_file() else T.generic_model_path(".safetensors"))
-    chain = T.read_chain(committed) if init_path == committed else {"runs": [], "history": []}
-    console.print(f"personalize: from {init_path}" + (f" (a chain of {len(chain['runs'])} runs)" if chain["runs"] else ""))
-    best = T.train(cfg, datasets, run_dir, init=init_path, resume=resume, log=console.print, stage="personalize",
-                   rehearsal=rehearsal, val_datasets=val_sets or None)
-    candidate = T.export_onnx(best, run_dir / "candidate.onnx")
-    history = T.run_history(run_dir)
-    score = lambda model: (sum(T.evaluate_model(model, d, threads)["mpjpe_cm"] for d in val_sets) / len(val_sets)  # noqa: E731
-                           if val_sets else None)
-    new = score(candidate)
-    old = score(bundle_dir / "pose_detector.onnx") if val_sets and (bundle_dir / "pose_detector.onnx").is_file() else None
-    adopt = old is None or new < old
-    summary = {"command": _command(), "date": datetime.date.today().isoformat(), "data": str(data),
-               "datasets": len(datasets), "frames": sum(T.dataset_frames(d) for d in datasets),
-               "val": [str(v) for v in (val or [])], "init": str(init_path), "run_dir": str(run_dir),
-               "steps": history[-1]["step"] if history else 0, "minutes": round(history[-1]["minutes"], 1) if history else 0,
-               "val_mpjpe_cm": None if new is None else round(new, 3),
-               "committed_val_mpjpe_cm": None if old is None else round(old, 3), "adopted": adopt}
-    if not adopt:
-        console.print(f"not adopted: validation MPJPE {new:.2f} cm ≥ the committed detector's {old:.2f} cm; "
-                      f"the candidate stays in {candidate}")
+    summary = T.personalize(cfg, datasets, bundle_dir, run or Path("runs/pose") / subject, subject, _command(),
+                            init=init, val=list(val or []), rehearsal=rehearsal, log=console.print, resume=resume)
+    if not summary["adopted"]:
+        console.print(f"not adopted: validation MPJPE {summary['val_mpjpe_cm']:.2f} cm ≥ the committed detector's "
+                      f"{summary['committed_val_mpjpe_cm']:.2f} cm; the candidate stays in {summary['candidate']}")
         return
-    if chain["runs"] and chain["runs"][-1].get("run_dir") == str(run_dir):  # the same run resumed: replace it
-        chain = {"runs": chain["runs"][:-1], "history": [h for h in chain["history"] if h.get("run") != len(chain["runs"])]}
-    chain = T.extend_chain(chain, summary, history)
-    T.export_onnx(best, bundle_dir / "pose_detector.onnx", committed, half=True, chain=chain)
-    register_component(bundle_dir, "pose_detector", "pose_detector.onnx", _command(), subject,
-                       extra={"weights": committed.name, "runs": chain["runs"]})
-    curves = REPO_ROOT / "docs" / "media" / f"pose_detector_{subject}_curves.png"
-    T.plot_chain(chain, curves, f"{subject} pose detector")
-    console.print(f"adopted: wrote {bundle_dir / 'pose_detector.onnx'} (+ fp16 {committed.name}), run "
-                  f"{len(chain['runs'])} of its chain in {bundle_dir / 'manifest.json'}"
-                  + (f"; validation MPJPE {new:.2f} cm (committed {old:.2f})" if old is not None else "")
-                  + f"; curves {curves}")
+    old = summary["committed_val_mpjpe_cm"]
+    console.print(f"adopted: wrote {bundle_dir / 'pose_detector.onnx'} (+ fp16 weights), run {summary['run']} of its "
+                  f"chain in {bundle_dir / 'manifest.json'}"
+                  + (f"; validation MPJPE {summary['val_mpjpe_cm']:.2f} cm (committed {old:.2f})" if old is not None else "")
+                  + f"; curves {summary['curves']}")
 
 
 @app.command()

@@ -140,6 +140,29 @@ def generic(
     console.print(f"wrote {people} people to {out}")
 
 
+@app.command()
+@handle_errors
+def protocol(
+    number: Annotated[int, typer.Option("--protocol", help="Data protocol: 1 or 2.")] = 2,
+    subject: Annotated[str, typer.Option(help="Whose keypoints (s1, s2, s3).")] = "s1",
+    every: Annotated[int, typer.Option(help="Use every n-th 25 fps pose of the test and training motions.")] = 2,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the report here.")] = None,
+) -> None:
+    """Per test clip, the PA-MPJPE of its poses to the nearest training pose (how unseen the test motions are)."""
+    from egoavatar.studio.protocol import protocol_report
+
+    rep = protocol_report(number, subject, max(1, every))
+    for clip, r in rep["clips"].items():
+        console.print(f"{clip}: {r['poses']} poses, nearest training pose {r['min_cm']:.2f}–{r['max_cm']:.2f} cm "
+                      f"(median {r['median_cm']:.2f})")
+    console.print(f"protocol {number}, {subject}: {rep['test_poses']} test poses against {rep['training_poses']} "
+                  f"training poses of {rep['training_clips']} clips: {rep['min_cm']:.2f}–{rep['max_cm']:.2f} cm "
+                  f"(median {rep['median_cm']:.2f}; paper 1.56–14.0 cm)")
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(rep, indent=1) + "\n")
+
+
 @app.command("import-mocap")
 @handle_errors
 def import_mocap(

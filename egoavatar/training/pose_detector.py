@@ -629,6 +629,52 @@ def plot_chain(chain: dict, path: Path, title: str = "") -> None:
         plot_curves(chain["history"], path, title + f" ({len(chain['runs'])} runs, {len(chain['history'])} epochs)")
 
 
+def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_dir: Path, subject: str, command: str,
+                init: Path | None = None, val: list[Path] | None = None, rehearsal: Path | None = None,
+                log: Log = print, curves: Path | None = None, resume: bool = True) -> dict:
+    """One run of a bundle's detector chain: train from ``init`` (default: the bundle's committed fp16 weights,
+    else the generic detector), then adopt the result into the bundle only when its MPJPE on ``val`` (studio
+    datasets of motions outside the training data) is lower than the committed detector's (no ``val``: always).
+    Adopting writes the ONNX, the fp16 weights carrying the chain, the manifest's ``runs`` and the chain's curves.
+    Returns the run's summary (``adopted``, validation figures, ``candidate`` ONNX)."""
+    import datetime
+
+    from egoavatar.bundle import register_component
+    from egoavatar.paths import REPO_ROOT
+
+    committed = bundle_dir / "pose_detector.safetensors"
+    init_path = init or (committed if committed.is_file() else generic_model_path(".safetensors"))
+    chain = read_chain(committed) if init_path == committed else {"runs": [], "history": []}
+    log(f"personalize: from {init_path}" + (f" (a chain of {len(chain['runs'])} runs)" if chain["runs"] else ""))
+    val_sets = [d for v in (val or []) for d in find_datasets(v)]
+    best = train(cfg, datasets, run_dir, init=init_path, resume=resume, log=log, stage="personalize",
+                 rehearsal=rehearsal, val_datasets=val_sets or None)
+    candidate = export_onnx(best, run_dir / "candidate.onnx")
+    history = run_history(run_dir)
+    score = lambda model: sum(evaluate_model(model, v, cfg.threads)["mpjpe_cm"] for v in val) / len(val)  # noqa: E731
+    new = score(candidate) if val else None
+    old = score(bundle_dir / "pose_detector.onnx") if val and (bundle_dir / "pose_detector.onnx").is_file() else None
+    summary = {"command": command, "date": datetime.date.today().isoformat(),
+               "data": sorted({str(d.parent if d.name.startswith("part_") else d) for d in datasets}),
+               "frames": sum(dataset_frames(d) for d in datasets), "val": [str(v) for v in (val or [])],
+               "init": str(init_path), "run_dir": str(run_dir), "steps": history[-1]["step"] if history else 0,
+               "minutes": round(history[-1]["minutes"], 1) if history else 0.0,
+               "val_mpjpe_cm": None if new is None else round(new, 3),
+               "committed_val_mpjpe_cm": None if old is None else round(old, 3), "adopted": old is None or new < old}
+    if not summary["adopted"]:
+        return {**summary, "candidate": str(candidate)}
+    if chain["runs"] and chain["runs"][-1].get("run_dir") == str(run_dir):  # the same run resumed: replace it
+        n = len(chain["runs"])
+        chain = {"runs": chain["runs"][:-1], "history": [h for h in chain["history"] if h.get("run") != n]}
+    chain = extend_chain(chain, summary, history)
+    export_onnx(best, bundle_dir / "pose_detector.onnx", committed, half=True, chain=chain)
+    register_component(bundle_dir, "pose_detector", "pose_detector.onnx", command, subject,
+                       extra={"weights": committed.name, "runs": chain["runs"]})
+    curves = curves or REPO_ROOT / "docs" / "media" / f"pose_detector_{subject}_curves.png"
+    plot_chain(chain, curves, f"{subject} pose detector")
+    return {**summary, "run": len(chain["runs"]), "candidate": str(candidate), "curves": str(curves)}
+
+
 # ----------------------------------------------------------------------------- evaluation
 def detect_dataset(det: EgoPoseDetector, dataset: Path) -> list:
     """A detector over every ego frame of a studio dataset -> its Detections, in frame order."""
@@ -646,34 +692,42 @@ def detect_dataset(det: EgoPoseDetector, dataset: Path) -> list:
 
 def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
                    limit: int | None = None, flip_test: bool = True) -> dict[str, float]:
-    """Run an exported detector over a studio dataset: MPJPE / PA-MPJPE (camera frame, cm), silhouette IoU, ms."""
+    """Run an exported detector over a studio dataset or a parted capture (every finished part): MPJPE / PA-MPJPE
+    (camera frame, cm) overall, per joint group and per clip, silhouette IoU, ms per frame."""
+    from egoavatar.character.skeleton import KEYPOINT_GROUPS
     from egoavatar.metrics import mpjpe, pa_mpjpe
 
     det = EgoPoseDetector(model, threads=threads, providers=["CPUExecutionProvider"], flip_test=flip_test)
-    dataset = Path(dataset)
-    cam = load_ego_camera(dataset)
-    joints_cam, _, c2w = load_motion(dataset)
-    frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
-    pred = np.empty((len(frames), NUM_JOINTS, 3))
-    world_err, inter, union, ms = [], 0, 0, []
-    for k, i in enumerate(frames):
-        bgr = cv2.imread(str(dataset / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
-        lab = cv2.imread(str(dataset / "labels" / "ego" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
-        if bgr is None or lab is None:
-            raise InvalidInputError(f"{dataset}: frame {i} image or label is missing or unreadable")
-        d = det.detect(np.ascontiguousarray(bgr[:, :, ::-1]), cam, c2w[i])
-        pred[k] = d.joints_cam
-        ms.append(d.ms)
-        gt_world = (c2w[i, :3, :3] @ joints_cam[i].T).T + c2w[i, :3, 3]
-        world_err.append(np.linalg.norm(d.joints_world - gt_world, axis=-1).mean())
-        sil, gt = d.silhouette >= 0.5, body_mask(lab)
-        inter += int((sil & gt).sum())
-        union += int((sil | gt).sum())
-    gt = joints_cam[frames].astype(np.float64)
+    preds, gts, clip_of, world_err, inter, union, ms = [], [], [], [], 0, 0, []
+    for part in find_datasets(Path(dataset)):
+        cam = load_ego_camera(part)
+        joints_cam, _, c2w = load_motion(part)
+        clips = json.loads((part / "dataset.json").read_text()).get("clips") or [{"clip": part.name}]
+        frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
+        for i in frames:
+            bgr = cv2.imread(str(part / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
+            lab = cv2.imread(str(part / "labels" / "ego" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+            if bgr is None or lab is None:
+                raise InvalidInputError(f"{part}: frame {i} image or label is missing or unreadable")
+            d = det.detect(np.ascontiguousarray(bgr[:, :, ::-1]), cam, c2w[i])
+            preds.append(d.joints_cam)
+            ms.append(d.ms)
+            gt_world = (c2w[i, :3, :3] @ joints_cam[i].T).T + c2w[i, :3, 3]
+            world_err.append(np.linalg.norm(d.joints_world - gt_world, axis=-1).mean())
+            sil, gt = d.silhouette >= 0.5, body_mask(lab)
+            inter += int((sil & gt).sum())
+            union += int((sil | gt).sum())
+        gts.append(joints_cam[frames].astype(np.float64))
+        clip_of += [clips[0]["clip"]] * len(frames)
+    pred, gt = np.stack(preds).astype(np.float64), np.concatenate(gts)
+    err = np.linalg.norm(pred - gt, axis=-1) * 100  # [F, J] cm
+    clip_of = np.array(clip_of)
     timed = ms[min(5, len(ms) - 1):]  # the first runs warm the session up
     return {"mpjpe_cm": float(np.mean(mpjpe(pred, gt)) * 100), "pa_mpjpe_cm": float(np.mean(pa_mpjpe(pred, gt)) * 100),
             "mpjpe_world_cm": float(np.mean(world_err) * 100), "silhouette_iou": inter / max(union, 1),
-            "frames": len(frames), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads,
+            "groups_cm": {g: float(err[:, list(idx)].mean()) for g, idx in KEYPOINT_GROUPS.items()},
+            "clips_cm": {c: float(err[clip_of == c].mean()) for c in dict.fromkeys(clip_of)},
+            "frames": len(pred), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads,
             "flip_test": det.flip_test}
 
 
@@ -697,6 +751,8 @@ def eval_pose(avatar: str | Path, dataset: str | Path, json_out: str | Path | No
               "pa_mpjpe_cm_generic": gen["pa_mpjpe_cm"], "pa_mpjpe_cm_personalized": personal["pa_mpjpe_cm"],
               "mpjpe_world_cm_personalized": personal["mpjpe_world_cm"],
               "silhouette_iou": personal["silhouette_iou"], "silhouette_iou_generic": gen["silhouette_iou"],
+              "groups_cm_personalized": personal["groups_cm"], "groups_cm_generic": gen["groups_cm"],
+              "clips_cm_personalized": personal["clips_cm"], "clips_cm_generic": gen["clips_cm"],
               "frames": personal["frames"], "ms_per_frame_onnx": personal["ms_per_frame_onnx"], "threads": threads,
               "flip_test": personal["flip_test"]}
     if json_out:
