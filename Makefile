@@ -10,7 +10,7 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior
+.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior p2-data p2-detector
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -175,6 +175,26 @@ pose-detector: pose-data
 		--lr 3e-4 --warmup-steps 50 --run runs/pose/generic_pv
 	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 20 --rehearsal data/generic_mix
 	$(BIN)/egoavatar eval pose --dataset data/s1_test_hmd_ego --avatar s1 --json runs/pose/eval_s1.json
+
+# Protocol 2 (issue #22, docs/STUDIO.md): per subject ~20,000 frames of the whole library but the test and prior
+# clips, captured in parts by two shards side by side (resumable: rerun to continue; the first of the two
+# interleaved phases of every chunk comes first), the protocol-2 test and the detector's validation motions
+# (prior_val, every 3rd frame). Then the subject's detector chain: personalisation from the bundle's committed
+# fp16 weights (else the generic), adopted only when its validation MPJPE is lower. P2_MINUTES per run.
+P2_CAPTURE := --protocol 2 --subject $(SUBJECT) --views 0 --workers 1 --phases 2
+P2_MINUTES ?= 40
+p2-data: setup
+	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence train_hmd --out data/$(SUBJECT)_p2_train_hmd --shard 0/2 & pid=$$!; \
+	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence train_hmd --out data/$(SUBJECT)_p2_train_hmd --shard 1/2 && wait $$pid
+	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence test_hmd --out data/$(SUBJECT)_p2_test_hmd --shard 0/2 & pid=$$!; \
+	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence test_hmd --out data/$(SUBJECT)_p2_test_hmd --shard 1/2 && wait $$pid
+	test -f data/$(SUBJECT)_prior_val_s3/dataset.json || $(BIN)/egoavatar studio capture --subject $(SUBJECT) \
+		--sequence prior_val --views 0 --stride 3 --out data/$(SUBJECT)_prior_val_s3 --force
+
+p2-detector: p2-data
+	$(BIN)/egoavatar pose personalize --data data/$(SUBJECT)_p2_train_hmd --val data/$(SUBJECT)_prior_val_s3 \
+		--subject $(SUBJECT) --minutes $(P2_MINUTES) --run runs/pose/p2_$(SUBJECT)
+	$(BIN)/egoavatar eval pose --avatar $(SUBJECT) --dataset data/$(SUBJECT)_p2_test_hmd --json runs/pose/eval_p2_$(SUBJECT).json
 
 # issue #20: the Docker image built offline from a wheelhouse and the compose stack tested for real (render and
 # pose scaled to 2, a REST job through a `docker kill`); installs and starts the engine if needed (root; no bridge
