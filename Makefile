@@ -177,11 +177,11 @@ pose-detector: pose-data
 	$(BIN)/egoavatar eval pose --dataset data/s1_test_hmd_ego --avatar s1 --json runs/pose/eval_s1.json
 
 # Protocol 2 (issue #22, docs/STUDIO.md): per subject ~20,000 frames of the whole library but the test and prior
-# clips, captured in parts by two shards side by side (resumable: rerun to continue; the first of the two
+# clips, captured in parts by two shards side by side (resumable: rerun to continue; the first of the four
 # interleaved phases of every chunk comes first), the protocol-2 test and the detector's validation motions
 # (prior_val, every 3rd frame). Then the subject's detector chain: personalisation from the bundle's committed
 # fp16 weights (else the generic), adopted only when its validation MPJPE is lower. P2_MINUTES per run.
-P2_CAPTURE := --protocol 2 --subject $(SUBJECT) --views 0 --workers 1 --phases 2
+P2_CAPTURE := --protocol 2 --subject $(SUBJECT) --views 0 --workers 1 --phases 4
 P2_MINUTES ?= 40
 p2-data: setup
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence train_hmd --out data/$(SUBJECT)_p2_train_hmd --shard 0/2 & pid=$$!; \

@@ -47,14 +47,17 @@ class PartPlan:
 
 def plan_parts(clip_frames: dict[str, int], chunk: int = 500, phases: int = 1) -> list[PartPlan]:
     """Cut clips (name -> 25 fps frames, in sequence order) into chunks of ≤ ``chunk`` frames, evenly sized;
-    one part per chunk and phase, phase 0 of every chunk first."""
+    one part per chunk and phase, phase 0 of every chunk first, the chunks round robin over the clips."""
     if chunk < 2 * phases or phases < 1:
         raise InvalidInputError(f"chunk ({chunk}) must be at least twice the phases ({phases}) and phases ≥ 1")
-    chunks = []
+    per_clip = []
     for clip, n in clip_frames.items():
         pieces = max(1, math.ceil(n / chunk))
         bounds = np.linspace(0, n, pieces + 1).round().astype(int)
-        chunks += [(clip, int(a), int(b - a)) for a, b in itertools.pairwise(bounds) if b - a >= phases]
+        per_clip.append([(clip, int(a), int(b - a)) for a, b in itertools.pairwise(bounds) if b - a >= phases])
+    # round robin over the clips (every clip's first chunk, then every second chunk, ...): any prefix of the
+    # parts spreads over all the motions instead of exhausting the first clips
+    chunks = [c[i] for i in range(max(map(len, per_clip), default=0)) for c in per_clip if i < len(c)]
     return [PartPlan(p * len(chunks) + c, clip, c, start, frames, p)
             for p in range(phases) for c, (clip, start, frames) in enumerate(chunks)]
 
