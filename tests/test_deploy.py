@@ -242,7 +242,7 @@ def test_production_overlay_autoscales_every_stage_on_its_stream_lag():
     for stage, so in scaled.items():
         assert so["spec"]["scaleTargetRef"]["name"] == stage
         triggers = so["spec"]["triggers"]
-        assert {t["metadata"]["stream"] for t in triggers} == set(bus.stage_streams(stage))
+        assert {t["metadata"]["stream"] for t in triggers} == set(bus.all_streams(stage))  # uploads and live
         for t in triggers:
             assert t["type"] == "redis-streams" and t["metadata"]["consumerGroup"] == stage
             assert int(t["metadata"]["lagCount"]) > 0

@@ -384,3 +384,42 @@ def test_frame_that_workers_died_on_is_dead_lettered(url):
         assert bus.r.xlen(bus.dlq) == 1
     finally:
         topo.close()
+
+
+@pytest.mark.parametrize("slow", ["geometry", "render"])
+def test_live_frames_overtake_a_batch_backlog(url, slow):
+    """Two uploads' backlogs (LOSSLESS, 40 frames each) queued before a live session's frames, one stage the
+    slowest (a stateful or a stateless one, so that the backlog waits there): the live frames come out first, each
+    after a few stage times, while the uploads still complete in order with every frame once."""
+    work = {"pose": 0.002, "ik": 0.002, "geometry": 0.002, "render": 0.002, slow: 0.04}
+    bus = RedisBus.from_url(url)
+    for name in work:
+        bus.ensure_groups(name)
+    for s in ("upload-a", "upload-b"):
+        for f in frames(s, 40):
+            submit(bus, f)
+    topo = Topology(url, replicas=0)
+    for name, w in work.items():
+        topo.add(name, f"{name}-0", w)
+    try:
+        time.sleep(0.5)  # the backlog reaches the render stage
+        t0 = time.time()
+        for f in frames("headset", 5, flow=pb.LIVE):
+            f.header.capture_time = time.time()
+            submit(bus, f)
+            time.sleep(0.02)
+        live = ResultReader(bus, "headset").collect(5, 20)
+        live_done = time.time() - t0
+        assert [result_header(r).seq for r in live] == list(range(5))
+        assert live[-1].WhichOneof("result") == "frame"  # older ones may be dropped as superseded (newest first)
+        assert all(r.WhichOneof("result") == "frame" or r.error.code == "dropped" for r in live)
+        # alone ~0.1 s; behind the slow stage's backlog (80 frames x 0.04 s) it would take ~3 s
+        assert live_done < 1.0, live_done
+        assert bus.r.xlen(bus.out_stream("upload-a")) < 40  # the uploads were still running
+        for s in ("upload-a", "upload-b"):
+            res = ResultReader(bus, s).collect(40, 60)
+            assert [result_header(r).seq for r in res] == list(range(40))
+            assert all(r.WhichOneof("result") == "frame" for r in res)
+            assert bus.r.xlen(bus.out_stream(s)) == 40
+    finally:
+        topo.close()

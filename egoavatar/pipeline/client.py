@@ -55,11 +55,11 @@ class ResultReader:
 
 
 def submit(bus: RedisBus, frame: pb.EgoFrame) -> None:
-    """Enqueue an ego frame for the first stage."""
+    """Enqueue an ego frame for the first stage (a LIVE session's in the live class's stream)."""
     h = frame.header
     if not h.capture_time:
         h.capture_time = time.time()
-    bus.publish("pose", "EgoFrame", h.session_id, h.seq, frame.SerializeToString())
+    bus.publish("pose", "EgoFrame", h.session_id, h.seq, frame.SerializeToString(), live=h.flow == pb.LIVE)
 
 
 def result_header(res: pb.FrameResult) -> pb.FrameHeader:

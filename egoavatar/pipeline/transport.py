@@ -5,6 +5,12 @@ Layout (prefix ``ea``):
 - ``ea:in:<stage>:<p>`` P partition streams per stateful stage (ik, geometry): a session always
   hashes to the same partition, and a partition is consumed by one worker at a time, which holds
   its lease ``ea:lease:<stage>:<p>`` (renewed; expires when the worker dies);
+- live before batch: each of those streams has a twin with the suffix ``:live`` (``ea:in:pose:live``,
+  ``ea:in:ik:<p>:live``) for the frames of LIVE sessions (headsets); uploads (LOSSLESS) use the plain
+  ones. A frame's class travels with it: a stage publishes its output to the next stage's stream of the
+  class its input came from. Workers serve the live streams first (``StageWorker``);
+- ``ea:live:active``: set (for a second) by workers while they process live frames, so that every
+  stage yields to live sessions even where its own live stream is momentarily empty;
 - ``ea:state:<stage>:<session>`` and ``ea:next:<stage>:<session>``: a stateful stage's session
   state and next expected sequence number, written atomically with the output;
 - ``ea:out:<session>``: the session's results (FrameResult), exactly one per input frame;
@@ -25,8 +31,11 @@ from dataclasses import dataclass
 
 import redis
 
+from egoavatar.pipeline import registry
+
 PREFIX = "ea"
-STATEFUL = {"ik", "geometry"}
+STATEFUL = registry.STATEFUL  # the stages whose sessions hash to partitions
+LIVE = ":live"  # the suffix of the live class's streams
 
 _COMMIT = """
 if ARGV[13] ~= '' then
@@ -118,15 +127,35 @@ class RedisBus:
     def partition(self, session: str) -> int:
         return zlib.crc32(session.encode()) % self.partitions
 
-    def in_stream(self, stage: str, session: str) -> str:
+    def in_stream(self, stage: str, session: str, live: bool = False) -> str:
+        """The stream of ``stage`` that carries ``session``'s frames (``live``: the live class's twin)."""
         if stage in STATEFUL:
-            return f"{self.prefix}:in:{stage}:{self.partition(session)}"
-        return f"{self.prefix}:in:{stage}"
+            return f"{self.prefix}:in:{stage}:{self.partition(session)}" + LIVE * live
+        return f"{self.prefix}:in:{stage}" + LIVE * live
 
-    def stage_streams(self, stage: str) -> list[str]:
+    def stage_streams(self, stage: str, live: bool = False) -> list[str]:
+        """A stage's streams of one class, indexed by partition for stateful stages."""
         if stage in STATEFUL:
-            return [f"{self.prefix}:in:{stage}:{p}" for p in range(self.partitions)]
-        return [f"{self.prefix}:in:{stage}"]
+            return [f"{self.prefix}:in:{stage}:{p}" + LIVE * live for p in range(self.partitions)]
+        return [f"{self.prefix}:in:{stage}" + LIVE * live]
+
+    def all_streams(self, stage: str) -> list[str]:
+        """Both classes' streams of a stage: the live ones first."""
+        return self.stage_streams(stage, live=True) + self.stage_streams(stage)
+
+    @staticmethod
+    def is_live(stream: str) -> bool:
+        return stream.endswith(LIVE)
+
+    @property
+    def live_key(self) -> str:
+        return f"{self.prefix}:live:active"
+
+    def mark_live(self, ttl_ms: int) -> None:
+        self.r.set(self.live_key, "1", px=ttl_ms)
+
+    def live_active(self) -> bool:
+        return bool(self.r.exists(self.live_key))
 
     def out_stream(self, session: str) -> str:
         return f"{self.prefix}:out:{session}"
@@ -141,16 +170,16 @@ class RedisBus:
     # ------------------------------------------------------------------ groups and publishing
     def ensure_groups(self, stage: str) -> None:
         """XGROUP CREATE … MKSTREAM for every stream of a stage, tolerating "already exists"."""
-        for s in self.stage_streams(stage):
+        for s in self.all_streams(stage):
             try:
                 self.r.xgroup_create(s, stage, id="0", mkstream=True)
             except redis.ResponseError as exc:
                 if "BUSYGROUP" not in str(exc):
                     raise
 
-    def publish(self, stage: str, kind: str, session: str, seq: int, payload: bytes) -> str:
-        """Enqueue a message for ``stage`` (the gateway's entry point)."""
-        return self.r.xadd(self.in_stream(stage, session), {"k": kind, "s": session, "q": str(seq), "p": payload},
+    def publish(self, stage: str, kind: str, session: str, seq: int, payload: bytes, live: bool = False) -> str:
+        """Enqueue a message for ``stage`` (the gateway's entry point; ``live`` for a LIVE session's frames)."""
+        return self.r.xadd(self.in_stream(stage, session, live), {"k": kind, "s": session, "q": str(seq), "p": payload},
                            maxlen=self.maxlen, approximate=True)
 
     def publish_fenced(self, stage: str, kind: str, session: str, seq: int, payload: bytes, lease_key: str, owner: str,
@@ -259,7 +288,7 @@ class RedisBus:
 
     def lag(self, stage: str) -> int:
         total = 0
-        for s in self.stage_streams(stage):
+        for s in self.all_streams(stage):
             try:
                 for g in self.r.xinfo_groups(s):
                     name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]

@@ -11,6 +11,12 @@ pipeline (so later stages keep their sequence) and ends up as that frame's resul
 processing began more than ``max_deliveries`` times (workers died on it) goes to the dead-letter stream.
 Those starts are counted in Redis (``RedisBus.begin_attempt``), not read from the stream's delivery
 count, which also grows each time a partition changes hands.
+
+Live before batch: every stream has a live twin (``transport.LIVE``). A worker processes the live entries of a
+read first, and before each batch (upload) entry it serves whatever live entries have arrived meanwhile;
+while live sessions are active anywhere in the pipeline (``ea:live:active``) it also pauses after each batch
+entry for ``batch_yield`` times that entry's processing time, serving live entries as they come, so that
+batch work takes at most 1 / (1 + batch_yield) of a worker's time (the stages share CPUs).
 """
 
 from __future__ import annotations
@@ -20,7 +26,10 @@ import math
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
+from typing import TypeVar
 
 import redis
 from google.protobuf.message import DecodeError
@@ -33,6 +42,7 @@ from egoavatar.pipeline.transport import Entry, LeaseLostError, RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 log = logging.getLogger("egoavatar.worker")
+T = TypeVar("T")
 
 FRAMES_IN = Counter("egoavatar_frames_in_total", "frames read", ["stage"])
 FRAMES_OUT = Counter("egoavatar_frames_out_total", "frames committed", ["stage"])
@@ -56,6 +66,7 @@ class WorkerConfig:
     lease_ms: int = 3000
     live_max_age_s: float = 1.0  # live frames older than this on entering the pipeline are dropped
     gap_timeout_s: float = 30.0  # a stateful stage waits this long for a missing frame before skipping it
+    batch_yield: float = 3.0  # while live sessions are active: pause this many times a batch frame's work after it
 
 
 class StageWorker:
@@ -70,6 +81,9 @@ class StageWorker:
         self._stash: dict[str, dict[int, Entry]] = defaultdict(dict)
         self._stash_since: dict[str, float] = {}
         self._last_claim = 0.0
+        self._live_marked = 0.0  # when this worker last set ea:live:active
+        self._live_seen = (0.0, False)  # (when ea:live:active was last read, its value)
+        self._batch_pause_s = 0.0  # owed to live sessions after the last batch entry
         self._replay: set[int] = set()  # owned partitions whose pending entries must be read again
         self.resets = 0
 
@@ -133,7 +147,8 @@ class StageWorker:
                 self._take_over(p)
                 self._replay.discard(p)
             self._replay &= self.owned
-            streams = [self.bus.stage_streams(self.stage.name)[p] for p in sorted(self.owned)]
+            live, batch = self.bus.stage_streams(self.stage.name, live=True), self.bus.stage_streams(self.stage.name)
+            streams = [live[p] for p in sorted(self.owned)] + [batch[p] for p in sorted(self.owned)]
             if not streams:
                 self.stop.wait(self.cfg.block_ms / 1000)
                 return
@@ -146,13 +161,70 @@ class StageWorker:
             entries = []
             if now - self._last_claim > self.cfg.claim_idle_ms / 2000:
                 self._last_claim = now
-                for s in self.bus.stage_streams(self.stage.name):
+                for s in self.bus.all_streams(self.stage.name):
                     entries += self.bus.claim_idle(self.stage.name, self.consumer, s, self.cfg.claim_idle_ms)
-            entries += self.bus.read(self.stage.name, self.consumer, self.bus.stage_streams(self.stage.name),
+            entries += self.bus.read(self.stage.name, self.consumer, self.bus.all_streams(self.stage.name),
                                      self.cfg.batch, self.cfg.block_ms)
-            for e, msg in self._drop_stale(entries):
-                self._handle(e, None, msg)
+            self._stateless_entries(entries)
         STREAM_LAG.labels(self.stage.name).set(self.bus.lag(self.stage.name))
+
+    def _stateless_entries(self, entries: list[Entry]) -> None:
+        """Live entries first; before each batch entry, the live ones that arrived meanwhile."""
+        entries = sorted(entries, key=lambda e: not self.bus.is_live(e.stream))  # stable: stream order kept
+        for e, msg in self._drop_stale(entries):
+            if self.bus.is_live(e.stream):
+                self._handle(e, None, msg)
+            else:
+                self._batch_turn(partial(self._handle, e, None, msg))
+
+    # ------------------------------------------------------------------ live before batch
+    def _batch_turn(self, work: Callable[[], T]) -> T:
+        """Run one batch entry's ``work`` after serving the live entries waiting (and, while live sessions are
+        active, the pause owed to them since the previous batch entry); -> what ``work`` returns."""
+        self._serve_live(self._batch_pause_s if self._live_active() else 0.0)
+        t0 = time.monotonic()
+        out = work()
+        self._batch_pause_s = self.cfg.batch_yield * (time.monotonic() - t0)
+        return out
+
+    def _live_streams(self) -> list[str]:
+        live = self.bus.stage_streams(self.stage.name, live=True)
+        return [live[p] for p in sorted(self.owned)] if self.stage.stateful else live
+
+    def _serve_live(self, wait_s: float = 0.0) -> None:
+        """Process the live entries waiting now, or arriving within ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        while not self.stop.is_set():
+            left_ms = int(1000 * (deadline - time.monotonic()))
+            streams = self._live_streams()
+            if not streams:
+                return
+            entries = self.bus.read(self.stage.name, self.consumer, streams,
+                                    self.cfg.stateful_batch if self.stage.stateful else self.cfg.batch,
+                                    left_ms if left_ms > 0 else None)
+            if not entries:
+                return
+            if self.stage.stateful:
+                self._stateful_entries(entries)
+            else:
+                for e, msg in self._drop_stale(entries):
+                    self._handle(e, None, msg)
+            if left_ms <= 0:
+                return
+
+    def _note_live(self) -> None:
+        now = time.monotonic()
+        if now - self._live_marked > 0.25:
+            self._live_marked = now
+            self.bus.mark_live(1000)
+
+    def _live_active(self) -> bool:
+        at, value = self._live_seen
+        now = time.monotonic()
+        if now - at > 0.1:
+            value = self.bus.live_active()
+            self._live_seen = (now, value)
+        return value
 
     # ------------------------------------------------------------------ leases
     def _keep_leases(self) -> None:
@@ -190,9 +262,11 @@ class StageWorker:
 
     def _take_over(self, p: int) -> None:
         """A newly leased partition: claim every pending entry (any consumer) and replay them in order."""
-        stream = self.bus.stage_streams(self.stage.name)[p]
-        self.bus.claim_idle(self.stage.name, self.consumer, stream, 0)
-        self._stateful_entries(self.bus.read_own_pending(self.stage.name, self.consumer, stream))
+        entries = []
+        for stream in (self.bus.stage_streams(self.stage.name, live=True)[p], self.bus.stage_streams(self.stage.name)[p]):
+            self.bus.claim_idle(self.stage.name, self.consumer, stream, 0)
+            entries += self.bus.read_own_pending(self.stage.name, self.consumer, stream)
+        self._stateful_entries(entries)
 
     def _lose(self, p: int) -> None:
         self.owned.discard(p)
@@ -206,8 +280,9 @@ class StageWorker:
     def _stateful_entries(self, entries: list[Entry]) -> None:
         """Stash a read batch, then process each session's frames in sequence (a live frame whose successor
         is in the same batch is dropped, so the whole batch has to be seen first)."""
-        sessions = [e.session for e in entries if self._stash_entry(e)]
-        for session in dict.fromkeys(sessions):
+        stashed = [e for e in entries if self._stash_entry(e)]
+        stashed.sort(key=lambda e: not self.bus.is_live(e.stream))  # live sessions first
+        for session in dict.fromkeys(e.session for e in stashed):
             if session in self._stash:
                 self._drain(session)
 
@@ -252,8 +327,12 @@ class StageWorker:
             if msg is not None and self._stale(msg, newest > nxt):
                 self._drop(e, msg, state)  # a newer frame of the session is already here: skip this one's work
                 new_state = state
-            else:
+            elif self.bus.is_live(e.stream):
                 new_state = self._handle(e, state, msg)
+            else:
+                new_state = self._batch_turn(partial(self._handle, e, state, msg))
+                if session not in self._cache:  # the live entries served meanwhile lost this partition
+                    return
             self._cache[session] = (new_state, nxt + 1)
             self._stash_since[session] = time.monotonic()
         if not stash:
@@ -323,6 +402,8 @@ class StageWorker:
         """Process one entry (in order, for stateful stages), ``msg`` its payload if already decoded; returns
         the new session state."""
         FRAMES_IN.labels(self.stage.name).inc()
+        if self.bus.is_live(e.stream):
+            self._note_live()
         # a poison entry is one that workers died on: count starts of processing, not Redis deliveries
         # (a partition changing hands re-delivers every pending entry without anyone having tried it)
         attempt = self.bus.begin_attempt(self.stage.name, e)
@@ -382,7 +463,8 @@ class StageWorker:
                 res.frame.CopyFrom(out)
             dest, payload, kind, is_out = self.bus.out_stream(session), res.SerializeToString(), "FrameResult", True
         else:
-            dest, payload, is_out = self.bus.in_stream(self.next_stage, session), out.SerializeToString(), False
+            dest = self.bus.in_stream(self.next_stage, session, live=self.bus.is_live(e.stream))  # the class travels
+            payload, is_out = out.SerializeToString(), False
         stateful = self.stage.stateful
         self.bus.commit(self.stage.name, e, dest, kind, session, seq, payload,
                         state=self.stage.dump_state(state) if stateful else None,

@@ -1,5 +1,6 @@
-# KEDA: each stage scales on its Redis Streams consumer-group lag (XINFO GROUPS, Redis 7). The stateful stages
-# (ik, geometry) read 8 partition streams, one trigger each (the HPA takes the largest), and never need more
+# KEDA: each stage scales on its Redis Streams consumer-group lag (XINFO GROUPS, Redis 7), of uploads (ea:in:...)
+# and of live sessions (ea:in:...:live) alike. The stateful stages
+# (ik, geometry) read 8 partition streams per class, one trigger each (the HPA takes the largest), and never need more
 # than 8 replicas: a partition is leased by one worker at a time. The address assumes namespace egoavatar.
 ---
 apiVersion: keda.sh/v1alpha1
@@ -41,6 +42,14 @@ spec:
       stream: ea:in:pose
       consumerGroup: pose
       lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:pose:live
+      consumerGroup: pose
+      lagCount: '8'
 ---
 apiVersion: keda.sh/v1alpha1
 kind: ScaledObject
@@ -76,7 +85,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:0:live
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:ik:1
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:1:live
       consumerGroup: ik
       lagCount: '16'
   - type: redis-streams
@@ -92,7 +117,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:2:live
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:ik:3
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:3:live
       consumerGroup: ik
       lagCount: '16'
   - type: redis-streams
@@ -108,7 +149,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:4:live
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:ik:5
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:5:live
       consumerGroup: ik
       lagCount: '16'
   - type: redis-streams
@@ -124,7 +181,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:6:live
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:ik:7
+      consumerGroup: ik
+      lagCount: '16'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:ik:7:live
       consumerGroup: ik
       lagCount: '16'
 ---
@@ -162,7 +235,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:0:live
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:geometry:1
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:1:live
       consumerGroup: geometry
       lagCount: '8'
   - type: redis-streams
@@ -178,7 +267,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:2:live
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:geometry:3
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:3:live
       consumerGroup: geometry
       lagCount: '8'
   - type: redis-streams
@@ -194,7 +299,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:4:live
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:geometry:5
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:5:live
       consumerGroup: geometry
       lagCount: '8'
   - type: redis-streams
@@ -210,7 +331,23 @@ spec:
       name: egoavatar-redis
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:6:live
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:geometry:7
+      consumerGroup: geometry
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:geometry:7:live
       consumerGroup: geometry
       lagCount: '8'
 ---
@@ -241,5 +378,13 @@ spec:
     metadata:
       address: redis.egoavatar.svc.cluster.local:6379
       stream: ea:in:render
+      consumerGroup: render
+      lagCount: '8'
+  - type: redis-streams
+    authenticationRef:
+      name: egoavatar-redis
+    metadata:
+      address: redis.egoavatar.svc.cluster.local:6379
+      stream: ea:in:render:live
       consumerGroup: render
       lagCount: '8'
