@@ -29,7 +29,7 @@ import numpy as np
 from egoavatar.head_pose import read_head_pose_csv
 from egoavatar.pipeline.client import ResultReader, result_header, submit
 from egoavatar.pipeline.local_redis import redis_server
-from egoavatar.pipeline.messages import STAGE_ORDER
+from egoavatar.pipeline.messages import STAGE_ORDER, ego_frame
 from egoavatar.pipeline.topology import LocalStack
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
@@ -55,12 +55,10 @@ class Clip:
 
     def frame(self, session: str, seq: int, flow: int) -> pb.EgoFrame:
         k = seq % len(self.images)
-        f = pb.EgoFrame(image=self.images[k], encoding="jpeg", width=self.w, height=self.h)
-        f.camera_to_world[:] = self.poses[k].ravel().tolist()
-        h = f.header
-        h.session_id, h.seq, h.avatar, h.preset, h.flow, h.capture_time = session, seq, "s1", "realtime", flow, time.time()
-        camera_to_proto(preset_camera("front", REST_ROOT, seq, size=self.view), h.views.add())
-        return f
+        view = pb.VirtualCamera()
+        camera_to_proto(preset_camera("front", REST_ROOT, seq, size=self.view), view)
+        return ego_frame(self.images[k], "jpeg", self.w, self.h, self.poses[k], session_id=session, seq=seq,
+                         avatar="s1", flow=flow, views=[view])
 
 
 def run_session(url: str, clip: Clip, session: str, flow: int, frames: int, inflight: int, fps: float,

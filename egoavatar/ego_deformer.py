@@ -278,6 +278,25 @@ class EgoDeformerSession:
         self.filter.reset()
         self.frames = 0
 
+    def state(self) -> dict:
+        """The session between frames as plain data: the MLP's and Adam's state dicts (None before the first
+        optimised frame), the low-pass filter's value and the frame count."""
+        return {"mlp": None if self.mlp is None else self.mlp.state_dict(),
+                "opt": None if self.opt is None else self.opt.state_dict(),
+                "filter": self.filter.state, "frames": self.frames}
+
+    def restore(self, state: dict | None) -> EgoDeformerSession:
+        """Continue from ``state()`` (None: a fresh session) -> self; the operators built for the character stay."""
+        self.reset()
+        state = state or {}
+        if state.get("mlp") is not None:
+            self._fresh()
+            self.mlp.load_state_dict(state["mlp"])
+            self.opt.load_state_dict(state["opt"])
+        self.filter.state = state.get("filter")
+        self.frames = state.get("frames", 0)
+        return self
+
     def step(
         self,
         vertices: np.ndarray | Tensor,  # [V, 3] world, the MotionDeformer's surface M

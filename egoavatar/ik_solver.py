@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numba
 import numpy as np
@@ -430,6 +430,17 @@ class IKSolver:
 
 
 @dataclass
+class IKSessionState:
+    """What an IKSession carries from one frame to the next (plain data: a pipeline keeps it between frames)."""
+
+    theta: np.ndarray | None = None
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
+    keypoints: np.ndarray | None = None
+    jump_count: int = 0
+    keypoints_before: np.ndarray | None = None  # J(θ^{τ−2}), E_Temporal's velocity term
+
+
+@dataclass
 class IKSession:
     """Streaming IK for one session: one frame at a time, warm-started from the last frame."""
 
@@ -439,6 +450,17 @@ class IKSession:
     keypoints: np.ndarray | None = None
     keypoints_before: np.ndarray | None = None  # J(θ^{τ−2})
     jump_count: int = 0
+
+    def state(self) -> IKSessionState:
+        """The session between frames: every field but the solver."""
+        return IKSessionState(**{f.name: getattr(self, f.name) for f in fields(IKSessionState)})
+
+    def restore(self, state: IKSessionState | None) -> IKSession:
+        """Continue from ``state`` (None: a fresh session) -> self."""
+        state = state or IKSessionState()
+        for f in fields(IKSessionState):
+            setattr(self, f.name, getattr(state, f.name))
+        return self
 
     def step(self, joints: np.ndarray, conf: np.ndarray | None = None) -> IKResult:
         """joints [25, 3] world, conf [25] -> IKResult with B = 1."""

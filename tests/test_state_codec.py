@@ -3,22 +3,30 @@
 from __future__ import annotations
 
 import pickle
+from dataclasses import fields
 
 import numpy as np
 import pytest
 import torch
 
+from egoavatar.ik_solver import IKSession, IKSessionState
 from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.stages import GeometryState, IKState
 
 
 def test_ik_state_round_trips():
-    st = IKState(np.linspace(0, 1, 54), np.full(54, 0.5), np.arange(75.0).reshape(25, 3), 2)
+    st = IKState(IKSessionState(np.linspace(0, 1, 54), np.full(54, 0.5), np.arange(75.0).reshape(25, 3), 2))
     back = state_codec.decode(state_codec.encode(st))
-    assert isinstance(back, IKState) and back.jump_count == 2 and back.theta.dtype == np.float64
+    assert isinstance(back, IKState) and back.session.jump_count == 2 and back.session.theta.dtype == np.float64
     for f in ("theta", "velocity", "keypoints"):
-        np.testing.assert_array_equal(getattr(back, f), getattr(st, f))
-    assert state_codec.decode(state_codec.encode(IKState())).theta is None
+        np.testing.assert_array_equal(getattr(back.session, f), getattr(st.session, f))
+    assert state_codec.decode(state_codec.encode(IKState())).session is None
+
+
+def test_an_ik_session_state_holds_every_session_field():
+    """``IKSession.state()`` is what the pipeline keeps: a field added to the session must be in it."""
+    session = {f.name for f in fields(IKSession)} - {"solver"}
+    assert session == {f.name for f in fields(IKSessionState)}
 
 
 def test_a_real_ego_deformer_state_round_trips():
@@ -59,7 +67,7 @@ def test_refuses_what_it_cannot_store_or_read():
     # a pickle (an earlier version's state, or a hostile one) is never unpickled
     with pytest.raises(state_codec.StateFormatError, match="not an egoavatar session state"):
         state_codec.decode(pickle.dumps(IKState()))
-    blob = state_codec.encode(IKState(np.zeros(54)))
+    blob = state_codec.encode(IKState(IKSessionState(np.zeros(54))))
     with pytest.raises(state_codec.StateFormatError):
         state_codec.decode(blob[:-20])  # truncated
     bad = blob.replace(b'"IKState"', b'"OsState"')

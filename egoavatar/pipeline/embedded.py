@@ -14,7 +14,8 @@ from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
 from egoavatar.head_pose import read_head_pose_csv
 from egoavatar.headset import ego_mount, headset_camera
-from egoavatar.pipeline.messages import STAGE_ORDER
+from egoavatar.pipeline.messages import ego_frame
+from egoavatar.pipeline.registry import STAGE_ORDER
 from egoavatar.pipeline.stages import make_stage
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera
@@ -53,12 +54,9 @@ class EmbeddedPipeline:
     def ego_frame(self, seq: int, rgb: np.ndarray, camera_to_world: np.ndarray, root_hint: np.ndarray) -> pb.EgoFrame:
         """The pose stage's input for one RGB frame (what the gateway makes of an upload's frame)."""
         h, w = rgb.shape[:2]
-        msg = pb.EgoFrame(image=np.ascontiguousarray(rgb).tobytes(), encoding="raw_rgb8", width=w, height=h)
-        msg.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
+        msg = ego_frame(np.ascontiguousarray(rgb).tobytes(), "raw_rgb8", w, h, camera_to_world, session_id="embedded",
+                        seq=seq, avatar=self.avatar, preset=self.preset, outputs=self.outputs)
         hd = msg.header
-        hd.session_id, hd.seq, hd.capture_time, hd.avatar, hd.preset = "embedded", seq, time.time(), self.avatar, self.preset
-        hd.flow = pb.LOSSLESS
-        hd.outputs[:] = list(self.outputs)
         for name in self.views:
             if name == "ego":
                 cam = headset_camera(w, h, msg.camera_to_world)

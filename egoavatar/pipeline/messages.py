@@ -6,24 +6,18 @@ import os
 import secrets
 import socket
 import time
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
 from egoavatar.errors import InvalidInputError
+from egoavatar.pipeline.registry import STAGE_ORDER, STAGE_TYPES  # noqa: F401  (re-exported)
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 # hostname and pid are not unique among containers sharing the host's network (every replica is pid 1 on
 # the same hostname): a random token per process keeps consumer names, leases and spans apart
 _PROCESS_TOKEN = secrets.token_hex(3)
 
-# stage name -> (input message class, output message class)
-STAGE_TYPES: dict[str, tuple[type, type]] = {
-    "pose": (pb.EgoFrame, pb.PoseDetections),
-    "ik": (pb.PoseDetections, pb.Motion),
-    "geometry": (pb.Motion, pb.DeformedMesh),
-    "render": (pb.DeformedMesh, pb.RenderedFrame),
-}
-STAGE_ORDER = ("pose", "ik", "geometry", "render")
 
 
 def worker_id() -> str:
@@ -33,6 +27,23 @@ def worker_id() -> str:
 
 def add_span(header: pb.FrameHeader, stage: str, start: float, end: float | None = None) -> None:
     header.trace.spans.add(stage=stage, worker=worker_id(), start=start, end=time.time() if end is None else end)
+
+
+def ego_frame(image: bytes, encoding: str, width: int, height: int, camera_to_world=None, *, session_id: str = "",
+              seq: int = 0, avatar: str = "", preset: str = "realtime", flow: int = pb.LOSSLESS,
+              capture_time: float | None = None, tenant: str = "", outputs: Sequence[str] = (),
+              views: Iterable[pb.VirtualCamera] = ()) -> pb.EgoFrame:
+    """The pose stage's input: one encoded headset frame (``encoding``: jpeg, png or raw_rgb8), the headset's
+    camera_to_world [4, 4] (None: none tracked) and the frame's header (capture time: now unless given)."""
+    f = pb.EgoFrame(image=image, encoding=encoding, width=width, height=height)
+    if camera_to_world is not None:
+        f.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
+    h = f.header
+    h.session_id, h.seq, h.avatar, h.preset, h.flow, h.tenant = session_id, seq, avatar, preset, flow, tenant
+    h.capture_time = time.time() if capture_time is None else capture_time
+    h.outputs[:] = list(outputs)
+    h.views.extend(views)
+    return f
 
 
 def next_header(msg) -> pb.FrameHeader:

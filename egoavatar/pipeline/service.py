@@ -13,6 +13,7 @@ import threading
 import time
 from collections import OrderedDict
 from concurrent import futures
+from dataclasses import fields
 
 import grpc
 import torch
@@ -22,20 +23,20 @@ from prometheus_client import start_http_server
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from egoavatar.errors import InternalError, InvalidInputError, NotFoundError
-from egoavatar.pipeline.messages import STAGE_TYPES, add_span
+from egoavatar.pipeline.messages import add_span
+from egoavatar.pipeline.registry import stage_spec
 from egoavatar.pipeline.stage import PassThrough, Stage
 from egoavatar.pipeline.stages import make_stage
-from egoavatar.pipeline.transport import STATEFUL, RedisBus
+from egoavatar.pipeline.transport import RedisBus
 from egoavatar.pipeline.warmup import warm_stage
 from egoavatar.pipeline.worker import StageWorker, WorkerConfig
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
 
-SERVICE_NAMES = {"pose": "egoavatar.v1.PoseDetection", "ik": "egoavatar.v1.IKSolving",
-                 "geometry": "egoavatar.v1.Geometry", "render": "egoavatar.v1.Rendering"}
-DEFAULT_GRPC_PORTS = {"pose": 50061, "ik": 50062, "geometry": 50063, "render": 50064}
-
 
 class ServiceSettings(BaseSettings):
+    """A stage service's configuration (``EGOAVATAR_<FIELD>``): the service's own fields, then its worker's
+    (``worker_config()``; every WorkerConfig field is one here, a service reading fewer entries per step)."""
+
     model_config = SettingsConfigDict(env_prefix="EGOAVATAR_", extra="ignore")
 
     stage: str = "pose"
@@ -46,14 +47,6 @@ class ServiceSettings(BaseSettings):
     health_socket: str = ""  # also serve gRPC (health) on this unix socket: the container's own healthcheck
     metrics_port: int | str = 0  # 0: no metrics endpoint
     partitions: int = 8
-    batch: int = 8
-    stateful_batch: int = 128
-    block_ms: int = 200
-    claim_idle_ms: int = 5000
-    max_deliveries: int = 3
-    lease_ms: int = 3000
-    live_max_age_s: float = 1.0
-    gap_timeout_s: float = 30.0
     max_avatars: int = 4  # avatars kept loaded per process (LRU)
     ort_threads: int = 1  # onnxruntime intra-op threads
     pose_flip_test: bool = True  # the pose detector also runs the mirrored crop and averages (≈ 2× its network time)
@@ -62,6 +55,19 @@ class ServiceSettings(BaseSettings):
     passthrough_work_s: float = 0.0
     warmup: str = "s1"  # avatars run through the stage on the sample clip before SERVING ("": none)
     log_level: str = "INFO"
+    # the worker (WorkerConfig's fields and defaults, but the batch)
+    batch: int = 8
+    stateful_batch: int = WorkerConfig.stateful_batch
+    block_ms: int = WorkerConfig.block_ms
+    claim_idle_ms: int = WorkerConfig.claim_idle_ms
+    max_deliveries: int = WorkerConfig.max_deliveries
+    lease_ms: int = WorkerConfig.lease_ms
+    live_max_age_s: float = WorkerConfig.live_max_age_s
+    gap_timeout_s: float = WorkerConfig.gap_timeout_s
+    batch_yield: float = WorkerConfig.batch_yield
+
+    def worker_config(self) -> WorkerConfig:
+        return WorkerConfig(**{f.name: getattr(self, f.name) for f in fields(WorkerConfig)})
 
 
 class JsonFormatter(logging.Formatter):
@@ -82,11 +88,9 @@ def setup_logging(level: str) -> None:
 
 
 def build_stage(settings: ServiceSettings) -> Stage:
-    name = settings.stage
-    if name not in STAGE_TYPES:
-        raise InvalidInputError(f"unknown stage {name!r}; known: {', '.join(STAGE_TYPES)}")
+    name = stage_spec(settings.stage).name
     if settings.passthrough:
-        return PassThrough(name, *STAGE_TYPES[name], stateful=name in STATEFUL, work_s=settings.passthrough_work_s)
+        return PassThrough.of(name, work_s=settings.passthrough_work_s)
     extra = {"flip_test": settings.pose_flip_test} if name == "pose" else {}
     return make_stage(name, max_avatars=settings.max_avatars, ort_threads=settings.ort_threads, **extra)
 
@@ -126,18 +130,35 @@ class StageServicer:
             yield self._one(msg, context)
 
 
+class PoseDetectionServicer(pbg.PoseDetectionServicer):
+    def __init__(self, core: StageServicer):
+        self.Detect, self.DetectStream = core._one, core._many
+
+
+class IKSolvingServicer(pbg.IKSolvingServicer):
+    def __init__(self, core: StageServicer):
+        self.Solve, self.SolveStream = core._one, core._many
+
+
+class GeometryServicer(pbg.GeometryServicer):
+    def __init__(self, core: StageServicer):
+        self.Deform, self.DeformStream = core._one, core._many
+
+
+class RenderingServicer(pbg.RenderingServicer):
+    def __init__(self, core: StageServicer):
+        self.Render, self.RenderStream = core._one, core._many
+
+
+SERVICERS = {c.__name__.removesuffix("Servicer"): c for c in
+             (PoseDetectionServicer, IKSolvingServicer, GeometryServicer, RenderingServicer)}
+
+
 def add_servicer(server: grpc.Server, stage: Stage) -> None:
-    s = StageServicer(stage)
-    adders = {
-        "pose": (pbg.add_PoseDetectionServicer_to_server, pbg.PoseDetectionServicer, "Detect", "DetectStream"),
-        "ik": (pbg.add_IKSolvingServicer_to_server, pbg.IKSolvingServicer, "Solve", "SolveStream"),
-        "geometry": (pbg.add_GeometryServicer_to_server, pbg.GeometryServicer, "Deform", "DeformStream"),
-        "render": (pbg.add_RenderingServicer_to_server, pbg.RenderingServicer, "Render", "RenderStream"),
-    }
-    add, base, unary, streaming = adders[stage.name]
-    servicer = type(f"{stage.name.title()}Servicer", (base,), {unary: lambda self, r, c: s._one(r, c),
-                                                               streaming: lambda self, r, c: s._many(r, c)})()
-    add(servicer, server)
+    """Serve ``stage`` as its gRPC service (the registry's ``service``: unary and streaming RPCs)."""
+    spec = stage_spec(stage.name)
+    servicer = SERVICERS[spec.service](StageServicer(stage))
+    getattr(pbg, f"add_{spec.service}Servicer_to_server")(servicer, server)
 
 
 def warm_up(stage: Stage, settings: ServiceSettings, log: logging.Logger) -> bool:
@@ -185,29 +206,26 @@ def serve(settings: ServiceSettings, stop: threading.Event | None = None) -> Non
     log = logging.getLogger("egoavatar.service")
     stage = build_stage(settings)
     bus = RedisBus.from_url(settings.redis_url, partitions=settings.partitions)
-    cfg = WorkerConfig(batch=settings.batch, stateful_batch=settings.stateful_batch, block_ms=settings.block_ms, claim_idle_ms=settings.claim_idle_ms,
-                       max_deliveries=settings.max_deliveries, lease_ms=settings.lease_ms,
-                       live_max_age_s=settings.live_max_age_s, gap_timeout_s=settings.gap_timeout_s)
-    worker = StageWorker(stage, bus, cfg)
+    worker = StageWorker(stage, bus, settings.worker_config())
     if stop is not None:
         worker.stop = stop
     server = None
     health_servicer = health.HealthServicer()
 
     def set_health(status) -> None:
-        for name in ("", SERVICE_NAMES[settings.stage]):
+        for name in ("", stage_spec(settings.stage).service_name):
             health_servicer.set(name, status)
 
     set_health(health_pb2.HealthCheckResponse.NOT_SERVING)  # the servicer starts SERVING; not before the warm-up
     spec = str(settings.grpc_port).strip()
-    spec = str(DEFAULT_GRPC_PORTS[settings.stage]) if spec == "-1" else spec
+    spec = str(stage_spec(settings.stage).grpc_port) if spec == "-1" else spec
     port = metrics = 0
     if spec != "0" or settings.health_socket:
         # no SO_REUSEPORT: a second replica must not share a port (and its health answers) with the first
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), options=[("grpc.so_reuseport", 0)])
         add_servicer(server, stage)
         health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-        names = (SERVICE_NAMES[settings.stage], health.SERVICE_NAME, reflection.SERVICE_NAME)
+        names = (stage_spec(settings.stage).service_name, health.SERVICE_NAME, reflection.SERVICE_NAME)
         reflection.enable_server_reflection(names, server)
         if spec != "0":
             port = bind_first_free(spec, lambda p: server.add_insecure_port(f"{settings.grpc_host}:{p}"))

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 from egoavatar.pipeline import state_codec
+from egoavatar.pipeline.registry import stage_spec
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 
@@ -21,6 +22,14 @@ class Stage:
     stateful: ClassVar[bool] = False
     input_type: ClassVar[type] = pb.EgoFrame
     output_type: ClassVar[type] = pb.PoseDetections
+
+    def __init_subclass__(cls, stage: str | None = None, **kwargs):
+        """``class PoseStage(Stage, stage="pose")``: name, wire types and statefulness from the registry."""
+        super().__init_subclass__(**kwargs)
+        if stage is not None:
+            spec = stage_spec(stage)
+            cls.name, cls.stateful, cls.input_type, cls.output_type = (spec.name, spec.stateful, spec.input_type,
+                                                                        spec.output_type)
 
     def process(self, msg: Any, state: Any | None) -> tuple[Any, Any | None]:
         """(input message, session state or None) -> (output message, new state)."""
@@ -49,6 +58,12 @@ class PassThrough(Stage):
     def __init__(self, name: str, input_type: type, output_type: type, stateful: bool = False, work_s: float = 0.0):
         self.name, self.input_type, self.output_type, self.stateful = name, input_type, output_type, stateful
         self.work_s = work_s
+
+    @classmethod
+    def of(cls, name: str, work_s: float = 0.0) -> PassThrough:
+        """A pass-through in the place of the registry's stage ``name`` (its types, whether it is stateful)."""
+        spec = stage_spec(name)
+        return cls(spec.name, spec.input_type, spec.output_type, spec.stateful, work_s)
 
     def process(self, msg, state):
         import time

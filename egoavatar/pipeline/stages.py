@@ -10,7 +10,7 @@ import re
 import tempfile
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +25,12 @@ from egoavatar.ego_deformer import EgoDeformerSession
 from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position, without_head
 from egoavatar.headset import ego_camera_at, headset_camera
-from egoavatar.ik_solver import IKSolver
+from egoavatar.ik_solver import IKSessionState, IKSolver
 from egoavatar.motion_deformer import MotionDeformer
 from egoavatar.motion_prior import MotionPrior, PriorState, prior_enabled, prior_path, refined_confidence
 from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.messages import matrix, next_header, pack_floats
+from egoavatar.pipeline.registry import stage_spec
 from egoavatar.pipeline.stage import Stage
 from egoavatar.pose_detector import EgoPoseDetector
 from egoavatar.splatting import save_ply
@@ -108,8 +109,7 @@ def _bundle(name: str) -> AvatarBundle:
 
 
 # ----------------------------------------------------------------------------- pose
-class PoseStage(Stage):
-    name, stateful, input_type, output_type = "pose", False, pb.EgoFrame, pb.PoseDetections
+class PoseStage(Stage, stage="pose"):
 
     def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, flip_test: bool = True):
         def load(name: str):
@@ -139,26 +139,21 @@ class PoseStage(Stage):
 state_codec.register(PriorState)
 
 
+state_codec.register(IKSessionState)
+
+
 @state_codec.register
 @dataclass
 class IKState:
-    """An IKSession's state between frames (the same field names)."""
+    """The ik stage's session state: the IK session's and the causal MotionPrior's window (None: no prior, or
+    the first frame)."""
 
-    theta: np.ndarray | None = None
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(S.NUM_DOF))
-    keypoints: np.ndarray | None = None
-    jump_count: int = 0
-    keypoints_before: np.ndarray | None = None  # J(θ^{τ−2}), E_Temporal's velocity term
-    prior: PriorState | None = None  # the causal MotionPrior's window (None: no prior, or the first frame)
+    session: IKSessionState | None = None
+    prior: PriorState | None = None
 
 
-_SESSION_FIELDS = tuple(f.name for f in fields(IKState) if f.name != "prior")
-
-
-class IKStage(Stage):
+class IKStage(Stage, stage="ik"):
     """The causal MotionPrior (unless ``EGOAVATAR_MOTION_PRIOR=off``), then the IKSolver."""
-
-    name, stateful, input_type, output_type = "ik", True, pb.PoseDetections, pb.Motion
 
     def __init__(self, max_avatars: int = 4, allow_paths: bool = False, motion_prior: bool | None = None, **_):
         self.solvers = AvatarCache(lambda name: IKSolver.from_bundle(_bundle(name)), max_avatars, allow_paths)
@@ -178,15 +173,13 @@ class IKStage(Stage):
         if self.prior is not None:
             joints, prior_state = self.prior.step(st.prior or PriorState(), joints, conf, matrix(msg.camera_to_world))
             conf = refined_confidence(conf, solver.config.min_valid_joints)
-        sess = solver.session()
-        for name in _SESSION_FIELDS:
-            setattr(sess, name, getattr(st, name))
+        sess = solver.session().restore(st.session)
         res = sess.step(joints, conf)
         out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette, width=msg.width, height=msg.height)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = pack_floats(res.theta[0])
         out.camera_to_world[:] = list(msg.camera_to_world)
-        return out, IKState(**{name: getattr(sess, name) for name in _SESSION_FIELDS}, prior=prior_state)
+        return out, IKState(sess.state(), prior_state)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -197,8 +190,7 @@ class GeometryState:
     refine: Any = None  # the EgoDeformer's per-session state (MLP weights, low-pass filter)
 
 
-class GeometryStage(Stage):
-    name, stateful, input_type, output_type = "geometry", True, pb.Motion, pb.DeformedMesh
+class GeometryStage(Stage, stage="geometry"):
 
     def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, **_):
         def load(name: str):
@@ -243,24 +235,12 @@ class GeometryStage(Stage):
         sess = self._sessions.get(key)
         if sess is None:
             sess = self._sessions[key] = EgoDeformerSession(char, preset)
-        sess.reset()
-        st = refine_state or {}
-        if st.get("mlp") is not None:
-            sess._fresh()
-            sess.mlp.load_state_dict(st["mlp"])
-            sess.opt.load_state_dict(st["opt"])
-        sess.filter.state = st.get("filter")
-        sess.frames = st.get("frames", 0)
-        res = sess.step(verts, mask, ego_camera_at(cam, cam.camera_to_world))
-        new_state = {"mlp": None if sess.mlp is None else sess.mlp.state_dict(),
-                     "opt": None if sess.opt is None else sess.opt.state_dict(),
-                     "filter": sess.filter.state, "frames": sess.frames}
-        return res.vertices, new_state
+        res = sess.restore(refine_state).step(verts, mask, ego_camera_at(cam, cam.camera_to_world))
+        return res.vertices, sess.state()
 
 
 # ----------------------------------------------------------------------------- render
-class RenderStage(Stage):
-    name, stateful, input_type, output_type = "render", False, pb.DeformedMesh, pb.RenderedFrame
+class RenderStage(Stage, stage="render"):
 
     def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, **_):
         self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars,
@@ -299,8 +279,7 @@ def gaussians_ply_bytes(g: dict) -> bytes:
         return path.read_bytes()
 
 
-STAGES = {"pose": PoseStage, "ik": IKStage, "geometry": GeometryStage, "render": RenderStage}
-
-
 def make_stage(name: str, **kw) -> Stage:
-    return STAGES[name](**kw)
+    """The stage object of the registry's stage ``name`` (keyword arguments: its constructor's)."""
+    classes = {c.name: c for c in (PoseStage, IKStage, GeometryStage, RenderStage)}
+    return classes[stage_spec(name).name](**kw)

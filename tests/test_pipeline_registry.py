@@ -1,0 +1,50 @@
+"""The stage registry is the one description of a stage: the stage objects, the transport, the services and the
+settings read it (issue #21)."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+
+import pytest
+
+from egoavatar.errors import InvalidInputError
+from egoavatar.pipeline import registry, transport
+from egoavatar.pipeline.service import SERVICERS, ServiceSettings
+from egoavatar.pipeline.stage import PassThrough
+from egoavatar.pipeline.stages import GeometryStage, IKStage, PoseStage, RenderStage
+from egoavatar.pipeline.worker import WorkerConfig
+from egoavatar.v1 import egoavatar_pb2_grpc as pbg
+
+
+def test_the_stage_objects_and_the_transport_follow_the_registry():
+    for cls, spec in zip((PoseStage, IKStage, GeometryStage, RenderStage), registry.STAGES, strict=True):
+        assert (cls.name, cls.stateful, cls.input_type, cls.output_type) == \
+            (spec.name, spec.stateful, spec.input_type, spec.output_type)
+        p = PassThrough.of(spec.name)
+        assert (p.name, p.stateful, p.input_type, p.output_type) == (cls.name, cls.stateful, cls.input_type,
+                                                                     cls.output_type)
+    assert set(transport.STATEFUL) == {s.name for s in registry.STAGES if s.stateful} == {"ik", "geometry"}
+    assert registry.STAGE_ORDER == ("pose", "ik", "geometry", "render")
+    assert [registry.next_stage(n) for n in registry.STAGE_ORDER] == ["ik", "geometry", "render", None]
+    with pytest.raises(InvalidInputError, match="unknown stage"):
+        registry.stage_spec("nope")
+
+
+def test_every_stage_has_a_named_servicer_with_its_two_rpcs():
+    for spec in registry.STAGES:
+        cls = SERVICERS[spec.service]
+        assert issubclass(cls, getattr(pbg, f"{spec.service}Servicer"))
+        servicer = cls(type("Core", (), {"_one": lambda *a: "one", "_many": lambda *a: "many"})())
+        assert getattr(servicer, spec.unary)() == "one" and getattr(servicer, spec.streaming)() == "many"
+    assert len({s.grpc_port for s in registry.STAGES}) == len(registry.STAGES)
+
+
+def test_the_service_settings_carry_every_worker_setting():
+    """A WorkerConfig field is configurable as EGOAVATAR_<FIELD>; the services read fewer entries per step."""
+    settings = ServiceSettings()
+    worker = settings.worker_config()
+    for f in fields(WorkerConfig):
+        assert f.name in ServiceSettings.model_fields, f.name
+        expected = 8 if f.name == "batch" else getattr(WorkerConfig(), f.name)
+        assert getattr(worker, f.name) == expected, f.name
+    assert ServiceSettings(lease_ms=1234).worker_config().lease_ms == 1234
