@@ -10,12 +10,13 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior p2-data p2-detector
+.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior p2-data p2-detector
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
 	@echo "make setup        create .venv and install egoavatar with pinned dependencies (+studio, dev)"
 	@echo "make test         run the test suite (what CI runs)"
+	@echo "make chaos        the reliability tests alone (kill -9 of gateways and Redis mid-job, API fuzzing)"
 	@echo "make lint         ruff"
 	@echo "make characters   rebuild the committed character files of s1, s2, s3 (needs anny)"
 	@echo "make docs         regenerate generated docs (docs/SKELETON.md)"
@@ -58,6 +59,11 @@ setup: $(VENV)/.installed protos $(VENV)/.kernels
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# issue #26's reliability tests alone (make test runs them too): kill -9 of a gateway, of one of two replicas and of
+# stack up's Redis mid-job, and the schemathesis run against /openapi.json
+chaos: setup
+	$(BIN)/python -m pytest -q tests/test_chaos.py tests/test_fuzz.py
 
 lint: setup
 	$(BIN)/ruff check .
