@@ -25,6 +25,7 @@ import pytest
 import redis
 from gateway_harness import stack_process, start_gateway, wait_ready
 
+from clients.headset import stream
 from egoavatar.pipeline.local_redis import RedisServer
 from egoavatar.pipeline.topology import LocalStack
 from egoavatar.v1 import egoavatar_pb2 as pb
@@ -234,8 +235,9 @@ def test_two_gateway_replicas_one_killed_mid_job_the_other_adopts_it(pipeline, c
 
 
 def test_kill_9_of_redis_under_stack_up_jobs_continue_and_rest_says_503(clip, tmp_path):
-    """`egoavatar stack up` (pass-through stages): kill -9 of its Redis mid-job; the stack restarts it from the
-    append-only file; every job from before the kill is kept and completes; REST meanwhile answers 503."""
+    """`egoavatar stack up` (pass-through stages): kill -9 of its Redis mid-job while a headset streams; the stack
+    restarts it from the append-only file; every job from before the kill is kept and completes; REST meanwhile
+    answers 503; the live session goes on (every frame answered, frames delivered again after the restart)."""
     env = {"EGOAVATAR_PASSTHROUGH_WORK_S": WORK_S, "EGOAVATAR_WARMUP": ""}
     with stack_process(tmp_path / "logs", TOKENS, passthrough=True, env=env) as st:
         jobs = [submit(st.url, clip, t) for t in ("tenantA", "tenantB", "tenantA")]  # 2 run, 1 waits (2 workers)
@@ -243,10 +245,11 @@ def test_kill_9_of_redis_under_stack_up_jobs_continue_and_rest_says_503(clip, tm
         url = _redis_url(st.proc.pid)  # with the password, which stack up does not print
         watches = [ResultWatch(url, j) for j in jobs]
         wait_progress(st.url, jobs[0], FRAMES // 4)
+        headset = LiveStream(st.grpc_target, TOKENS["tenantB"], frames=250)  # 10 s at 25 fps
         time.sleep(1.5)  # everysec: what is older than a second is on disk
         os.kill(redis_pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        during = httpx.get(f"{st.url}/v1/jobs/{jobs[0]}", headers=auth(), timeout=10)
+        during = httpx.get(f"{st.url}/v1/jobs/{jobs[0]}", headers=auth(), timeout=10)  # stack up waits 1 s
         assert during.status_code == 503, during.text
         assert "Redis" in during.json()["detail"] and int(during.headers["retry-after"]) >= 1
         client = redis.Redis.from_url(url)
@@ -257,6 +260,7 @@ def test_kill_9_of_redis_under_stack_up_jobs_continue_and_rest_says_503(clip, tm
             assert time.monotonic() - t_kill < 30, "stack up did not restart its Redis"
             time.sleep(0.1)
         FIGURES["redis_back_after_kill_s"] = round(time.monotonic() - t_kill, 1)
+        t_back = time.time()
         listed = httpx.get(f"{st.url}/v1/jobs", headers=auth(), timeout=10).json()
         assert {j["id"] for j in listed} >= {jobs[0], jobs[2]}  # no record from before the kill lost
         for job_id, tenant, watch in zip(jobs, ("tenantA", "tenantB", "tenantA"), watches, strict=True):
@@ -265,6 +269,38 @@ def test_kill_9_of_redis_under_stack_up_jobs_continue_and_rest_says_503(clip, tm
             check_every_frame_once_in_order(st.url, job_id, watch.close(), tmp_path, tenant)
         FIGURES["redis_kill_jobs_done_after_s"] = round(time.monotonic() - t_kill, 1)
         FIGURES["redis_kill_jobs_kept"] = len(jobs)
+        stats = headset.result()
+        assert stats.received == stats.sent == 250, stats.summary()  # one answer per frame, through the outage
+        after = sum(t > t_back for t in headset.delivered_at)
+        assert after > 0, stats.summary()
+        FIGURES["redis_kill_live_delivered_before_after"] = [len(headset.delivered_at) - after, after]
+
+
+class LiveStream:
+    """A headset streaming the sample at 25 fps (LIVE) from a thread; when each delivered frame came back."""
+
+    def __init__(self, target: str, token: str, frames: int):
+        self.delivered_at: list[float] = []
+        self.error: BaseException | None = None
+        self.stats = None
+        self.thread = threading.Thread(target=self._run, args=(target, token, frames), daemon=True)
+        self.thread.start()
+
+    def _run(self, target: str, token: str, frames: int) -> None:
+        def on_result(res: pb.FrameResult, t: float) -> None:
+            if res.WhichOneof("result") == "frame":
+                self.delivered_at.append(t)
+
+        try:
+            self.stats = stream(target, token, SAMPLE / "ego.mp4", max_frames=frames, on_result=on_result)
+        except BaseException as exc:
+            self.error = exc
+
+    def result(self):
+        self.thread.join(120)
+        if self.error is not None:
+            raise self.error
+        return self.stats
 
 
 def _redis_url(stack_pid: int) -> str:

@@ -93,10 +93,10 @@ def stream(target: str, token: str, source: str | int | Path, head_pose: np.ndar
                                                         flow=pb.LOSSLESS if lossless else pb.LIVE))
         t0 = time.time()
         for seq, img in enumerate(frames):
-            if realtime:  # the frame's capture moment at the native rate
-                delay = t0 + seq / rate - time.time()
-                if delay > 0:
-                    time.sleep(delay)
+            if call_done.is_set():  # the call ended (an error from the server): stop feeding it
+                return
+            if realtime and call_done.wait(max(0.0, t0 + seq / rate - time.time())):  # the native rate
+                return
             ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
             if not ok:
                 continue
@@ -111,33 +111,38 @@ def stream(target: str, token: str, source: str | int | Path, head_pose: np.ndar
             yield pb.HeadsetRequest(frame=f)
 
     t_start = time.time()
+    call_done = threading.Event()  # set when the call ends, so that gRPC's thread leaves requests() before exit
     with grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 64 * 2**20)]) as channel:
         responses = pbg.HeadsetStub(channel).Stream(requests(), metadata=(("authorization", f"Bearer {token}"),),
                                                     timeout=timeout_s)
-        for resp in responses:
-            if resp.WhichOneof("msg") == "session_id":
-                stats.session_id = resp.session_id
-                continue
-            t = time.time()
-            res = resp.result
-            kind = res.WhichOneof("result")
-            header = res.frame.header if kind == "frame" else res.error.header
-            with lock:
-                t_sent = sent_at.pop(int(header.seq), None)
-            stats.received += 1
-            if kind == "frame":
-                stats.delivered += 1
-                if t_sent is not None:
-                    stats.latencies_ms.append(1000 * (t - t_sent))
-                for s in header.trace.spans:
-                    stats.stage_ms.setdefault(s.stage, []).append(1000 * (s.end - s.start))
-                for v in res.frame.views:
-                    stats.views[v.name] += 1
-                    if out_dir is not None:
-                        (Path(out_dir) / f"{header.seq:06d}_{v.name}.jpg").write_bytes(v.image)
-            else:
-                stats.errors[res.error.code] += 1
-            if on_result is not None:
-                on_result(res, t)
+        try:
+            for resp in responses:
+                if resp.WhichOneof("msg") == "session_id":
+                    stats.session_id = resp.session_id
+                    continue
+                t = time.time()
+                res = resp.result
+                kind = res.WhichOneof("result")
+                header = res.frame.header if kind == "frame" else res.error.header
+                with lock:
+                    t_sent = sent_at.pop(int(header.seq), None)
+                stats.received += 1
+                if kind == "frame":
+                    stats.delivered += 1
+                    if t_sent is not None:
+                        stats.latencies_ms.append(1000 * (t - t_sent))
+                    for s in header.trace.spans:
+                        stats.stage_ms.setdefault(s.stage, []).append(1000 * (s.end - s.start))
+                    for v in res.frame.views:
+                        stats.views[v.name] += 1
+                        if out_dir is not None:
+                            (Path(out_dir) / f"{header.seq:06d}_{v.name}.jpg").write_bytes(v.image)
+                else:
+                    stats.errors[res.error.code] += 1
+                if on_result is not None:
+                    on_result(res, t)
+        finally:  # an error from the server ends the call: the request thread must not outlive it
+            call_done.set()
+            responses.cancel()
     stats.wall_s = time.time() - t_start
     return stats

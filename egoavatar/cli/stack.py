@@ -27,6 +27,7 @@ from egoavatar.cli.common import console, handle_errors
 from egoavatar.errors import InvalidInputError
 from egoavatar.pipeline.local_redis import RedisServer, redis_server
 
+REDIS_RESTART_S = 1.0  # before restarting a crashed Redis (the first time)
 app = typer.Typer(help="Run the service topology as local processes.", no_args_is_help=True)
 
 
@@ -135,9 +136,17 @@ def up(
             raise InvalidInputError(f"{exc}; logs in {log_dir}") from None
         console.print(f"headset gRPC: 127.0.0.1:{grpc_port}; tokens: {spec}" + ("; stages in pass-through" if passthrough else ""))
         print(f"gateway: {base}", flush=True)
+        redis_delay, redis_died = REDIS_RESTART_S, 0.0
         while not stop.wait(0.5):
             if own_redis is not None and not own_redis.alive():
-                console.print(f"redis exited with {own_redis.proc.returncode}; restarting it from its append-only file")
+                now = time.monotonic()
+                # a crash loop backs off (1 s, 2 s, ... 10 s); a crash after a quiet minute restarts after 1 s
+                redis_delay = REDIS_RESTART_S if now - redis_died > 60 else min(2 * redis_delay, 10.0)
+                redis_died = now
+                console.print(f"redis exited with {own_redis.proc.returncode}; restarting it from its append-only "
+                              f"file in {redis_delay:g} s")
+                if stop.wait(redis_delay):
+                    break
                 try:
                     own_redis.restart()
                 except InvalidInputError as exc:

@@ -65,6 +65,7 @@ class ServiceSettings(BaseSettings):
     live_max_age_s: float = WorkerConfig.live_max_age_s
     gap_timeout_s: float = WorkerConfig.gap_timeout_s
     batch_yield: float = WorkerConfig.batch_yield
+    live_gap_timeout_s: float = WorkerConfig.live_gap_timeout_s
 
     def worker_config(self) -> WorkerConfig:
         return WorkerConfig(**{f.name: getattr(self, f.name) for f in fields(WorkerConfig)})

@@ -66,6 +66,7 @@ class WorkerConfig:
     lease_ms: int = 3000
     live_max_age_s: float = 1.0  # live frames older than this on entering the pipeline are dropped
     gap_timeout_s: float = 30.0  # a stateful stage waits this long for a missing frame before skipping it
+    live_gap_timeout_s: float = 1.0  # the same for a live session's frames (lost in a Redis restart, say)
     batch_yield: float = 3.0  # while live sessions are active: pause this many times a batch frame's work after it
 
 
@@ -343,7 +344,11 @@ class StageWorker:
         """A frame that never comes (lost upstream) must not stall its session forever."""
         now = time.monotonic()
         for session, since in list(self._stash_since.items()):
-            if now - since > self.cfg.gap_timeout_s and self._stash.get(session):
+            stash = self._stash.get(session)
+            if not stash:
+                continue
+            live = self.bus.is_live(next(iter(stash.values())).stream)  # a live session waits little: newest first
+            if now - since > (self.cfg.live_gap_timeout_s if live else self.cfg.gap_timeout_s):
                 state, nxt = self._cache[session]
                 first = min(self._stash[session])
                 log.warning("session %s: frames %d..%d never arrived, skipping", session, nxt, first - 1)

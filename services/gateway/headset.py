@@ -13,6 +13,7 @@ the client).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import grpc
 import numpy as np
+import redis
 from grpc_health.v1 import health, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -31,14 +33,12 @@ from egoavatar.pipeline.client import result_header, submit
 from egoavatar.pipeline.messages import add_span
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
-from services.gateway.core.auth import bearer, peer_host
+from services.gateway.core.auth import bearer, peer_host, retry_after
 from services.gateway.core.errors import PayloadTooLargeError, RateLimitedError, UnavailableError, status_of
 from services.gateway.core.metrics import LIVE_FRAMES, LIVE_LATENCY, LIVE_SESSIONS
 from services.gateway.views import Orbit, root_hint_from_head, root_hint_from_theta, views_from_config
 
 if TYPE_CHECKING:
-    import redis
-
     from services.gateway.context import Gateway
 
 log = logging.getLogger("egoavatar.gateway.headset")
@@ -176,7 +176,12 @@ class LiveSession:
                 if self.stop.is_set():
                     break
                 if req.WhichOneof("msg") == "frame":
-                    self._frame(req.frame)
+                    try:
+                        self._frame(req.frame)
+                    except redis.RedisError as exc:  # Redis away: this frame is dropped, the session goes on
+                        f = req.frame
+                        self.outbox.put(frame_error(self.id, int(f.header.seq), float(f.header.capture_time or 0),
+                                                    "dropped", f"pipeline unavailable ({type(exc).__name__})"))
         except Exception as exc:  # the client went away mid-stream
             if not isinstance(exc, grpc.RpcError):
                 log.exception("session %s: reading frames failed", self.id)
@@ -186,7 +191,8 @@ class LiveSession:
     def _viewer_orbit(self) -> Orbit | None:
         t, orbit = self._viewer
         if time.monotonic() - t > 0.1:
-            orbit = self.gw.sessions.viewer(self.id)
+            with contextlib.suppress(redis.RedisError):  # Redis away: the last orbit holds
+                orbit = self.gw.sessions.viewer(self.id)
             self._viewer = (time.monotonic(), orbit)
         return orbit
 
@@ -245,7 +251,16 @@ class LiveSession:
         h.capture_time = cct if abs(cct - arrival) < self.s.clock_skew_s else arrival
         h.views.extend(views)
         add_span(h, "gateway", arrival)
-        submit(self.gw.bus, out)
+        try:
+            submit(self.gw.bus, out)
+        except redis.RedisError as exc:  # Redis away (restarting): the frame is dropped, its number given back
+            with self.cond:
+                self.pending.pop(pseq, None)
+                self.submitted -= 1  # the pipeline's numbers stay contiguous (only this thread submits)
+                self.dropped += 1
+            LIVE_FRAMES.labels("dropped_gateway").inc()
+            self.outbox.put(frame_error(self.id, cseq, cct, "dropped", f"pipeline unavailable ({type(exc).__name__}); "
+                                        "the session goes on when it is back"))
 
     # ------------------------------------------------------------------ results out
     def run(self, requests, context: grpc.ServicerContext):
@@ -268,16 +283,21 @@ class LiveSession:
                     drain_until = drain_until or time.monotonic() + self.s.live_drain_s
                     if time.monotonic() > drain_until:
                         break
-                resp = self.gw.bus.r.xread({stream: last_id}, count=64, block=20)
+                try:
+                    resp = self.gw.bus.r.xread({stream: last_id}, count=64, block=20)
+                    if time.monotonic() - last_update > 1.0:
+                        last_update = time.monotonic()
+                        self.gw.sessions.update(self.id, **self.counters())
+                except redis.RedisError:  # Redis away: ride it out (frames meanwhile are answered as dropped)
+                    resp = None
+                    time.sleep(0.1)
                 for _, items in resp or []:
                     for entry_id, fields in items:
                         last_id = entry_id
                         msg = self._result(fields[b"p"])
                         if msg is not None:
                             yield msg
-                if time.monotonic() - last_update > 1.0:
-                    last_update = time.monotonic()
-                    self.gw.sessions.update(self.id, **self.counters())
+                yield from self._expire_lost()
         finally:
             self.stop.set()
             with self.cond:
@@ -313,14 +333,37 @@ class LiveSession:
             LIVE_FRAMES.labels("dropped_pipeline" if res.error.code == "dropped" else "failed").inc()
         return pb.HeadsetResponse(result=res)
 
+    def _expire_lost(self):
+        """LIVE frames without a result for ``live_result_timeout_s`` (lost in a Redis restart's last second) are
+        answered as dropped, so that the in-flight window does not stay full for good."""
+        if self.flow != pb.LIVE:
+            return
+        cutoff = time.monotonic() - self.s.live_result_timeout_s
+        with self.cond:
+            lost = [(q, m) for q, m in self.pending.items() if m[2] < cutoff]
+            for q, _ in lost:
+                del self.pending[q]
+                self.answered += 1
+                self.dropped += 1
+                self.window.on_result(None, True, time.monotonic())
+            if lost:
+                self.cond.notify_all()
+        for _, (cseq, cct, _) in lost:
+            LIVE_FRAMES.labels("lost").inc()
+            yield frame_error(self.id, cseq, cct, "dropped",
+                              f"no result within {self.s.live_result_timeout_s:g} s (the pipeline restarted?)")
+
     def counters(self) -> dict[str, Any]:
         lat = self.latencies[-500:]
         return {"frames_in": self.frames_in, "frames_out": self.delivered, "dropped": self.dropped,
                 "inflight_limit": self.window.limit, "latency_p50_ms": round(1000 * float(np.median(lat)), 1) if lat else 0}
 
     def close(self) -> None:
-        self.gw.sessions.close(self.id, self.tenant, **self.counters())
-        self.gw.bus.r.delete(self.gw.bus.out_stream(self.id))
+        try:
+            self.gw.sessions.close(self.id, self.tenant, **self.counters())
+            self.gw.bus.r.delete(self.gw.bus.out_stream(self.id))
+        except redis.RedisError as exc:  # the record and the stream expire on their own
+            log.warning("session %s: closing its record failed (%s)", self.id, exc)
 
 
 class HeadsetServicer(pbg.HeadsetServicer):
@@ -353,8 +396,11 @@ class HeadsetServicer(pbg.HeadsetServicer):
         except EgoAvatarError as exc:
             _, code, _ = status_of(exc)
             if isinstance(exc, RateLimitedError):
-                context.set_trailing_metadata((("retry-after", f"{exc.retry_after_s:.1f}"),))
+                context.set_trailing_metadata((("retry-after", str(retry_after(exc.retry_after_s))),))
             context.abort(code, str(exc))
+        except redis.RedisError as exc:
+            context.abort(grpc.StatusCode.UNAVAILABLE, f"the session store (Redis) is unavailable "
+                                                       f"({type(exc).__name__}); retry in a few seconds")
         log.info("session %s opened (tenant %s)", session.id, session.tenant)
         try:
             yield pb.HeadsetResponse(session_id=session.id)
