@@ -17,14 +17,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import onnxruntime as ort
 import torch
 
 from egoavatar.bundle import AvatarBundle
-from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
+from egoavatar.dataset import StudioDataset
 from egoavatar.ego_deformer import EgoDeformerSession, body_target, preset
 from egoavatar.errors import BundleError
 from egoavatar.evaluation.geometry import SurfaceDistance
@@ -56,13 +55,12 @@ def record(out: dict, key: str, times: tuple[float, float], per: int = 1) -> Non
 def frames_from(dataset: Path | None, char, n: int):
     """(θ [n, 54], ego masks, ignore masks, ego cameras) from a dataset, or a synthetic walk-in-place."""
     if dataset is not None and (dataset / "dataset.json").is_file():
-        motion = np.load(dataset / "motion.npz")
-        cams = [Camera.from_json(c) for c in json.loads((dataset / "cameras.json").read_text())["cameras"]]
-        ego = next(c for c in cams if c.name == "ego")
+        data = StudioDataset(dataset)
+        motion, ego = data.motion(), data.ego_camera
         idx = np.arange(min(n, len(motion["theta"])))
         masks, ignores, egos = [], [], []
         for t in idx:
-            body, ignore = body_target(cv2.imread(str(dataset / "labels" / "ego" / f"{t:06d}.png"), 0))
+            body, ignore = body_target(data.labels("ego", int(t)))
             masks.append(body)
             ignores.append(ignore)
             egos.append(ego_camera_at(ego, motion["head_pose"][t]))
@@ -83,8 +81,8 @@ def realtime_accuracy(char, md: MotionDeformer, dataset: Path, n: int) -> dict:
     """The realtime EgoDeformer over the first n frames with ground-truth θ and masks (``eval geometry
     --theta gt --mask gt``, shortened): P2SD (cm, head excluded, every 2nd frame) and ego IoU before/after."""
     theta, masks, ignores, egos = frames_from(dataset, char, n)
-    meshes = np.load(dataset / "meshes.npz")
-    gt_v, gt_f = meshes["body_vertices"], meshes["body_faces"][: char.meta.get("body_main_faces") or None]
+    data = StudioDataset(dataset)
+    gt_v, gt_f = data.meshes()["body_vertices"], data.body_faces(char)
     p2s, keep = SurfaceDistance(gt_f, gt_v.shape[1]), (char.template.parts != S.PARTS.index("head")).numpy()
     md_v = md.clip(theta)
     sess = EgoDeformerSession(char, "realtime")

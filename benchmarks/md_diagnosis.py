@@ -16,6 +16,7 @@ import torch
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character import skeleton as S
+from egoavatar.dataset import StudioDataset
 from egoavatar.evaluation.detections import detector_joints
 from egoavatar.evaluation.geometry import SurfaceDistance
 from egoavatar.evaluation.paper import stream_ik
@@ -33,12 +34,11 @@ def main() -> None:
     t0 = time.time()
     bundle = AvatarBundle.open(args.avatar)
     char = bundle.character()
+    data = StudioDataset(args.dataset)
     det = np.load(detector_joints(args.avatar, args.dataset))
-    motion = np.load(args.dataset / "motion.npz")
-    theta = stream_ik(IKSolver.from_bundle(AvatarBundle.open(args.avatar)), det["joints_world"], det["confidence"]).astype(np.float32)
-    meshes = np.load(args.dataset / "meshes.npz")
-    main_faces = char.meta.get("body_main_faces")
-    p2s = SurfaceDistance(meshes["body_faces"][: main_faces or None], meshes["body_vertices"].shape[1])
+    motion, meshes = data.motion(), data.meshes()
+    theta = stream_ik(IKSolver.from_bundle(bundle), det["joints_world"], det["confidence"]).astype(np.float32)
+    p2s = SurfaceDistance(data.body_faces(char), meshes["body_vertices"].shape[1])
     parts = char.template.parts.numpy()
     keep = parts != S.PARTS.index("head")
     frames = np.arange(0, len(theta), args.every)
@@ -48,17 +48,13 @@ def main() -> None:
     def run_md(windows: np.ndarray) -> np.ndarray:
         return np.concatenate([md(windows[i:i + 64])["vertices"] for i in range(0, len(windows), 64)])
 
-    def lbs(th: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return torch.cat([char.pose(torch.from_numpy(th[i:i + 64])) for i in range(0, len(th), 64)]).numpy()
-
     def distances(v: np.ndarray) -> np.ndarray:  # [frames, V] cm
         return np.stack([np.asarray(p2s(v[t], truth[t])) for t in frames]) * 100
 
     gt = motion["theta"].astype(np.float32)
-    rows = {"lbs": lbs(theta), "motion_deformer": run_md(motion_windows(torch.from_numpy(theta)).numpy()),
+    rows = {"lbs": char.pose_clip(theta), "motion_deformer": run_md(motion_windows(torch.from_numpy(theta)).numpy()),
             "motion_deformer, velocities zeroed": run_md(np.repeat(theta[:, None], 3, 1)),
-            "gt θ: lbs": lbs(gt), "gt θ: motion_deformer": run_md(motion_windows(torch.from_numpy(gt)).numpy())}
+            "gt θ: lbs": char.pose_clip(gt), "gt θ: motion_deformer": run_md(motion_windows(torch.from_numpy(gt)).numpy())}
     d = {k: distances(v) for k, v in rows.items()}
     print(f"S1 test_hmd, {len(frames)} frames, detector + IK motion ({time.time() - t0:.0f} s)")
     print("| row | P2SD cm (head excluded) |\n|---|---|")

@@ -14,6 +14,7 @@ import numpy as np
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS
+from egoavatar.dataset import StudioDataset
 from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
@@ -27,7 +28,7 @@ def main() -> None:
     ap.add_argument("--blends", default="0.5,0.75", help="weights of the causal prior against the detector")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    m = np.load(a.dataset / "motion.npz")
+    m = StudioDataset(a.dataset).motion()
     gt, head = m["joints_world"].astype(np.float64), m["head_pose"].astype(np.float64)
     bundle = AvatarBundle.open(a.avatar)
     det = detections(bundle.path("pose_detector"), a.dataset, log=lambda m: None)

@@ -67,7 +67,7 @@ class EgoDeformerConfig:
     fps: float = 25.0
     seed: int = 0
     # torch intra-op threads while refining: each op is small ([V, 64]), and with 2 threads on a busy
-    # machine every op waits for a descheduled worker (realtime at load 7-8: 0.13-1.4 s a frame, not 30 ms)
+    # machine every op waits for a descheduled worker (docs/BENCHMARKS.md, "Figures from code comments")
     threads: int = 1
 
 

@@ -204,8 +204,8 @@ def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: Gau
     sh = g[..., 7:55].reshape(*g.shape[:2], 16, 3)
     # tangential scales stay at least half a texel spacing (base·e^-0.2 ≈ 0.49·√area): neighbouring splats then
     # tile the surface at any image resolution instead of relying on the 0.3 px² screen-space low-pass, which
-    # fills the gaps at the training resolution only (at 2× it left a body 20 % transparent); the normal
-    # axis may be thin (a surfel)
+    # fills the gaps at the training resolution only (at higher resolutions the body turned partly transparent);
+    # the normal axis may be thin (a surfel)
     lo = torch.tensor([-0.2, -0.2, -3.0], dtype=g.dtype)
     scales = base * torch.exp(torch.minimum(torch.maximum(g[..., 55:58], lo), torch.tensor(1.5, dtype=g.dtype)))
     # opacity ≥ 0.7: skin and cloth are opaque; free opacities drifted to ~0.25 at the training resolution

@@ -364,8 +364,8 @@ def _small_matmuls_as_reductions(model):
 
 def _reductions_as_matmuls(model):
     """Rewrite ReduceSum over one axis with static trailing dims as MatMul by a constant 0/1 matrix (same values)."""
-    # ONNX Runtime 1.31's CPU ReduceSum has a fixed cost of ~0.1-0.4 ms a call (0.37 ms for the embedded
-    # deformation's [1, V, 4, 3] -> [1, V, 3]); a MatMul with a 2-D right operand is one GEMM over all rows
+    # ONNX Runtime's CPU ReduceSum has a fixed cost per call that dominates these small reductions
+    # (docs/BENCHMARKS.md, "Figures from code comments"); a MatMul with a 2-D right operand is one GEMM over all rows
     import onnx
     from onnx import helper, numpy_helper
 

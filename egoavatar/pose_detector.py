@@ -237,7 +237,7 @@ class _TransformerBlock(nn.Module):
 
 @dataclass(frozen=True)
 class NetConfig:
-    """Widths of the network (the default runs in ≈ 10 ms per 256² frame on one core)."""
+    """Widths of the network (the default's speed: docs/BENCHMARKS.md, EgoPoseDetector)."""
 
     size: int = INPUT_SIZE
     widths: tuple[int, int, int] = (32, 64, 128)  # at strides 4, 8, 16

@@ -137,6 +137,12 @@ class Character:
                             t0 if translations is None else translations, offsets)
         return self.skin(q, T)
 
+    def pose_clip(self, theta: Tensor | np.ndarray, chunk: int = 64) -> np.ndarray:  # [T, 54] -> [T, V, 3]
+        """LBS of the template (``pose`` without deformation) over a whole clip, ``chunk`` frames at a time."""
+        th = torch.as_tensor(theta, dtype=torch.float32)
+        with torch.no_grad():
+            return torch.cat([self.pose(th[i:i + chunk]) for i in range(0, len(th), chunk)]).numpy()
+
     def pose_body(self, theta: Tensor) -> Tensor:
         """θ [B, 54] -> the full-resolution body skinned by the same skeleton [B, Vb, 3]."""
         if self._body_dense is None:

@@ -75,7 +75,7 @@ def eval_geometry(avatar: str | Path, dataset: str | Path, json_out: str | Path 
                              every, quality_frames, seed, log, mask)
 
 
-@app.command("eval")
+@app.command("eval", hidden=True)
 @handle_errors
 def eval_cmd(
     dataset: Annotated[Path, typer.Option(help="A studio test_hmd dataset (ego view + ground truth).")] = Path(

@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from egoavatar.cli.common import console, handle_errors
+from egoavatar.dataset import StudioDataset
 from egoavatar.errors import InvalidInputError
 from egoavatar.motion_prior import MotionPrior, prior_path
 from egoavatar.training import motion_prior as mp
@@ -26,9 +27,7 @@ def _runs(datasets: list[Path], log) -> list[dict]:
     """Every detector of each dataset's subject run over it (cached beside the dataset)."""
     runs = []
     for d in datasets:
-        if not (d / "dataset.json").is_file():
-            raise InvalidInputError(f"{d} is not a studio capture; make prior-data makes it")
-        subject = json.loads((d / "dataset.json").read_text())["subject"]
+        subject = StudioDataset(d, "; make prior-data makes it").meta["subject"]
         runs += [mp.detections(m, d, log) for m in mp.detector_models(subject)]
     return runs
 

@@ -8,15 +8,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from egoavatar.bundle import AvatarBundle
-from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
+from egoavatar.dataset import StudioDataset
 from egoavatar.ego_deformer import EgoDeformerSession, body_target
 from egoavatar.ego_deformer import preset as ego_preset
 from egoavatar.errors import InvalidInputError
@@ -156,19 +155,15 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
         raise InvalidInputError("every must be ≥ 1")
     if mask not in ("detector", "gt"):
         raise InvalidInputError(f"mask must be 'detector' or 'gt', got {mask!r}")
-    dataset = Path(dataset)
-    if not (dataset / "dataset.json").is_file():
-        raise InvalidInputError(f"{dataset} is not a finished studio dataset (no dataset.json)")
+    data = StudioDataset(dataset)
+    dataset = data.root
     bundle = AvatarBundle.open(avatar)
     char = bundle.character()
     md = MotionDeformer.from_bundle(bundle, threads=1)
-    motion = dict(np.load(dataset / "motion.npz"))
-    meshes = np.load(dataset / "meshes.npz")
-    body_v = meshes["body_vertices"]
-    main = char.meta.get("body_main_faces")
-    body_f = meshes["body_faces"][: main or None]
-    cams = [Camera.from_json(c) for c in json.loads((dataset / "cameras.json").read_text())["cameras"]]
-    ego0 = next(c for c in cams if c.name == "ego")
+    motion = data.motion()
+    body_v = data.meshes()["body_vertices"]
+    body_f = data.body_faces(char)
+    ego0 = data.ego_camera
     T = len(motion["theta"])
     frames = np.arange(0, T, every)
     keep = (char.template.parts != S.PARTS.index("head")).numpy()
@@ -183,10 +178,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
         detected = np.load(detector_joints(str(avatar), dataset))["silhouette"]
 
     def ego_labels(t: int):
-        labels = cv2.imread(str(dataset / "labels" / "ego" / f"{t:06d}.png"), cv2.IMREAD_GRAYSCALE)
-        if labels is None:
-            raise InvalidInputError(f"{dataset}: missing labels/ego/{t:06d}.png")
-        return body_target(labels)
+        return body_target(data.labels("ego", t))
 
     def ego_inputs(t: int):
         body, ignore = ego_labels(t)
@@ -217,8 +209,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
     th = theta_source(theta, char, motion, seed, avatar, dataset)
     log(f"θ source {theta}: {time.perf_counter() - t0:.1f} s")
     windows = motion_windows(torch.from_numpy(th))
-    with torch.no_grad():
-        lbs = torch.cat([char.pose(windows[i:i + 64, -1]) for i in range(0, T, 64)]).numpy()
+    lbs = char.pose_clip(th)
     md_v = md.clip(th)
     ms = {"lbs_only": _median_ms(lambda: char.pose(windows[:1, -1]), 20),
           "motion_deformer": _median_ms(lambda: md(windows[:1].numpy()), 50)}
@@ -258,8 +249,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
         gt_th = np.asarray(motion["theta"], dtype=np.float32)
         gt_md = md.clip(gt_th)
         gt_ref, _ = run_ego(gt_md, ego_preset("realtime"), np.arange(T))
-        with torch.no_grad():
-            gt_lbs = torch.cat([char.pose(torch.from_numpy(gt_th[i:i + 64])) for i in range(0, T, 64)]).numpy()
+        gt_lbs = char.pose_clip(gt_th)
         p2sd["gt_motion"] = p2sd_cm(gt_ref[frames], frames)
         gt_stages = {"lbs_only": p2sd_cm(gt_lbs[frames], frames), "motion_deformer": p2sd_cm(gt_md[frames], frames)}
     result["p2sd_cm"] = p2sd

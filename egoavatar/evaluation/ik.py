@@ -11,6 +11,7 @@ import numpy as np
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS
+from egoavatar.dataset import StudioDataset
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
 
@@ -20,7 +21,7 @@ GROUPS = {"knees": KEYPOINT_GROUPS["knees"], "ankles_toes": KEYPOINT_GROUPS["ank
 def eval_ik(avatar: str, dataset: Path, joints: str = "gt-noisy", seed: int = 0, prior: str = "on") -> dict:
     """MPJPE of IK on a studio dataset, on noisy GT joints (and detector joints when given): with the causal
     MotionPrior (the pipeline's), the windowed one, without the prior, and without E_Reg."""
-    m = np.load(dataset / "motion.npz")
+    m = StudioDataset(dataset).motion()
     gt = m["joints_world"].astype(np.float64)
     head = m["head_pose"].astype(np.float64)
     solver = IKSolver.from_bundle(AvatarBundle.open(avatar))

@@ -19,7 +19,6 @@ temporal).
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -32,8 +31,9 @@ import torch
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
+from egoavatar.dataset import StudioDataset
 from egoavatar.ego_deformer import EgoDeformerSession, body_target
-from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.errors import NotFoundError
 from egoavatar.evaluation.detections import detector_joints
 from egoavatar.evaluation.geometry import SurfaceDistance
 from egoavatar.evaluation.metrics import masked_psnr_ssim
@@ -87,8 +87,8 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     """θ, meshes and their MPJPE / P2SD for the ``rows`` of Table 3 (meshes kept for the appearance)."""
     bundle = AvatarBundle.open(avatar)
     char = bundle.character()
-    motion = dict(np.load(dataset / "motion.npz"))
-    meshes = np.load(dataset / "meshes.npz")
+    data = StudioDataset(dataset)
+    motion, meshes = data.motion(), data.meshes()
     T = len(motion["theta"])
     gt_joints = motion["joints_world"].astype(np.float64)
     t0 = time.perf_counter()
@@ -110,30 +110,19 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
              for k, th in theta.items()}
     md = MotionDeformer.from_bundle(bundle, threads=1)
     md_v = {k: md.clip(th.astype(np.float32)) for k, th in theta.items()}
-    cams = json.loads((dataset / "cameras.json").read_text())["cameras"]
-    ego0 = Camera.from_json(next(c for c in cams if c["name"] == "ego"))
-    ego_cams = [ego_camera_at(ego0, motion["head_pose"][t]) for t in range(T)]
-    ignores = []
-    for t in range(T):
-        labels = cv2.imread(str(dataset / "labels" / "ego" / f"{t:06d}.png"), cv2.IMREAD_GRAYSCALE)
-        if labels is None:
-            raise InvalidInputError(f"{dataset}: missing labels/ego/{t:06d}.png")
-        ignores.append(body_target(labels)[1])  # the headset's pixels: known from the device, not detected
+    ego_cams = [ego_camera_at(data.ego_camera, motion["head_pose"][t]) for t in range(T)]
+    # the headset's pixels: known from the device, not detected
+    ignores = [body_target(data.labels("ego", t))[1] for t in range(T)]
     masks = det["silhouette"] > 0
     verts = {"w/o EgoDeformer": md_v["full"]}
     for row in ("full", "w/o E_Reg", "w/o MotionDeformer", "w/ GT motion"):
         if row not in rows:
             continue
-        if row == "w/o MotionDeformer":  # LBS of the full method's θ
-            with torch.no_grad():
-                th_full = torch.from_numpy(theta["full"].astype(np.float32))
-                base = torch.cat([char.pose(th_full[i:i + 64]) for i in range(0, T, 64)]).numpy()
-        else:
-            base = md_v[ROW_THETA[row]]
+        # w/o MotionDeformer: LBS of the full method's θ
+        base = char.pose_clip(theta["full"].astype(np.float32)) if row == "w/o MotionDeformer" else md_v[ROW_THETA[row]]
         verts[row] = _ego_refine(char, base, masks, ignores, ego_cams)
         log(f"EgoDeformer {row}: {time.perf_counter() - t0:.0f} s")
-    main = char.meta.get("body_main_faces")
-    p2s = SurfaceDistance(meshes["body_faces"][: main or None], meshes["body_vertices"].shape[1])
+    p2s = SurfaceDistance(data.body_faces(char), meshes["body_vertices"].shape[1])
     keep = (char.template.parts != S.PARTS.index("head")).numpy()
     frames = np.arange(0, T, every)
     body_v = meshes["body_vertices"]
@@ -144,12 +133,9 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
 
 
 def _require_dataset(dataset: Path, subject: str, extra: str = "") -> Path:
-    dataset = Path(dataset)
-    if not (dataset / "dataset.json").is_file():
-        raise InvalidInputError(f"{dataset} is not a finished studio dataset (make it with: egoavatar studio capture "
-                                f"--subject {subject} --sequence test_hmd{extra} --views holdout --size 256 "
-                                f"--out {dataset})")
-    return dataset
+    hint = (f"; make it with: egoavatar studio capture --subject {subject} --sequence test_hmd{extra} --views holdout "
+            f"--size 256 --out {dataset}")
+    return StudioDataset(dataset, hint).root
 
 
 def holdout_selection(data, frames: int) -> tuple[list[Camera], np.ndarray]:
@@ -313,8 +299,8 @@ def _contact_sheet(subject: str, dataset: Path, geo: dict, path: Path, frames: i
     cam = next((c for c in data.cameras if c.name.startswith("holdout")), data.cameras[0])
     rows = []
     for f in np.linspace(0, len(data) - 1, frames).round().astype(int):
-        ego = cv2.imread(str(dataset / "images" / "ego" / f"{f:06d}.jpg"))
-        gt = cv2.imread(str(dataset / "images" / cam.name / f"{f:06d}.jpg"))
+        ego = data.studio.image("ego", f)[:, :, ::-1]  # BGR, as cv2 writes the sheet
+        gt = data.studio.image(cam.name, f)[:, :, ::-1]
         g = gp.predict(geo["vertices"]["full"][f], root_position(geo["theta"]["full"][f], gp.char))
         rgb, _ = render_gaussians(g, cam)
         ours = (rgb.numpy()[:, :, ::-1] * 255).astype(np.uint8)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
+from egoavatar.character.skeleton import NUM_DOF
 from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.registry import stage_spec
 from egoavatar.v1 import egoavatar_pb2 as pb
@@ -75,7 +76,7 @@ class PassThrough(Stage):
         out = self.output_type()
         out.header.CopyFrom(msg.header)
         if self.output_type is pb.RenderedFrame:
-            out.theta[:] = [0.0] * 54  # a real, decodable image per requested view (grey)
+            out.theta[:] = [0.0] * NUM_DOF  # a real, decodable image per requested view (grey)
             import cv2
             import numpy as np
 

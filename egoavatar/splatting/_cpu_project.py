@@ -2,8 +2,7 @@
 
 The same EWA projection and 3DGS spherical harmonics as ``egoavatar.splatting.projection`` (which autograd
 differentiates, and which stays the definition), fused into one pass per Gaussian and camera: torch's
-~100 element-wise ops on [C, N] tensors cost ~6 ms for 20k Gaussians, almost all of it per-op overhead, and
-run on one core. Arithmetic is float64 whatever the input dtype. ``tests/test_splatting.py`` holds the
+~100 element-wise ops on [C, N] tensors cost almost only their per-op overhead, on one core. Arithmetic is float64 whatever the input dtype. ``tests/test_splatting.py`` holds the
 two implementations equal.
 """
 

@@ -22,7 +22,7 @@ from egoavatar.splatting.rasterize import _as, _f64
 
 
 def left_multiply(A: Tensor, X: Tensor) -> Tensor:  # [C, m, k], [C, N, k, n] -> [C, N, m, n]
-    """A[c] @ X[c, i] for all i as one GEMM per camera (a batched matmul over N tiny matrices is ~7× slower)."""
+    """A[c] @ X[c, i] for all i as one GEMM per camera (a batched matmul over N tiny matrices is much slower)."""
     C, N, k, n = X.shape
     return (X.transpose(-1, -2).reshape(C, N * n, k) @ A.transpose(-1, -2)).reshape(C, N, n, A.shape[1]).transpose(-1, -2)
 

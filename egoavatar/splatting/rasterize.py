@@ -64,8 +64,8 @@ def bin_tiles(
 ) -> tuple[np.ndarray, np.ndarray]:
     """-> (offsets [C·tiles + 1], ids [M] = c·N + g): every tile's Gaussians, sorted by depth (ties by index)."""
     tiles_x, tiles_y = tile_grid(width, height)
-    # one cheap iteration per Gaussian: static scheduling (the tile kernels' small dynamic chunks would make
-    # scheduling cost 30× the work here)
+    # one cheap iteration per Gaussian: static scheduling (the tile kernels' small dynamic chunks would cost
+    # more to schedule than the work here)
     with numba.parallel_chunksize(0):
         rect = K.tile_rects(means2d, radii, TILE_SIZE, tiles_x, tiles_y)
     return K.bin_gaussians(rect, depths, tiles_x, tiles_y)

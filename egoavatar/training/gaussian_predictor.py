@@ -20,13 +20,14 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from kornia.losses import ssim_loss
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
+from egoavatar.character import skeleton as S
+from egoavatar.dataset import StudioDataset
 from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.gaussian_predictor import (
     GaussianConfig,
@@ -37,6 +38,7 @@ from egoavatar.gaussian_predictor import (
     render_gaussians,
     texel_geometry,
 )
+from egoavatar.headset import LABEL_HEADSET
 from egoavatar.perceptual import IDMRFLoss, VGG19Features
 from egoavatar.training.curves import Panel, plot_panels
 
@@ -67,24 +69,23 @@ class ViewDataset:
     """Frames of a studio dataset with their dome images, masks and registered GT template meshes."""
 
     def __init__(self, root: Path):
-        self.root = root
-        cams = json.loads((root / "cameras.json").read_text())["cameras"]
-        self.cameras = [Camera.from_json(c) for c in cams if c["name"] != "ego"]
+        self.studio = StudioDataset(root)
+        self.root = self.studio.root
+        self.cameras = self.studio.dome_cameras
         if not self.cameras:
             raise InvalidInputError(f"{root} has no studio views (capture with --views N)")
-        meshes = np.load(root / "meshes.npz")
-        self.vertices = meshes["template_vertices"]
-        self.theta = np.load(root / "motion.npz")["theta"]
+        self.vertices = self.studio.meshes()["template_vertices"]
+        self.theta = self.studio.motion()["theta"]
 
     def __len__(self) -> int:
         return len(self.vertices)
 
     def image(self, cam: Camera, frame: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> (rgb [H, W, 3] in [0, 1] on black, body mask [H, W], head mask [H, W])."""
-        img = cv2.imread(str(self.root / "images" / cam.name / f"{frame:06d}.jpg"))[:, :, ::-1].astype(np.float32) / 255
-        mask = cv2.imread(str(self.root / "masks" / cam.name / f"{frame:06d}.png"), cv2.IMREAD_GRAYSCALE) > 127
-        labels = cv2.imread(str(self.root / "labels" / cam.name / f"{frame:06d}.png"), cv2.IMREAD_GRAYSCALE)
-        head = (labels == 2) | (labels == 11)  # head part (1 + PARTS.index("head")) and headset
+        img = self.studio.image(cam.name, frame).astype(np.float32) / 255
+        mask = self.studio.mask(cam.name, frame) > 127
+        labels = self.studio.labels(cam.name, frame)
+        head = (labels == 1 + S.PARTS.index("head")) | (labels == LABEL_HEADSET)
         return torch.from_numpy(img * mask[..., None]), torch.from_numpy(mask), torch.from_numpy(head)
 
 

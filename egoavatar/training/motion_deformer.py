@@ -27,15 +27,14 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
 from egoavatar.bundle import register_component
-from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
+from egoavatar.dataset import StudioDataset
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.motion_deformer import (
     MotionDeformerConfig,
@@ -126,35 +125,20 @@ class GeometryData:
         return int(self.windows.shape[0])
 
 
-def dataset_frames(dataset: Path) -> int:
-    meta = json.loads((Path(dataset) / "dataset.json").read_text())
-    return int(meta["frames"])
-
-
-def load_dome_cameras(dataset: Path) -> list[Camera]:
-    cams = [Camera.from_json(c) for c in json.loads((Path(dataset) / "cameras.json").read_text())["cameras"]]
-    return [c for c in cams if c.name != "ego"]
-
-
 def load_geometry_data(dataset: Path, max_frames: int | None = None, masks: bool = True) -> GeometryData:
     """Read motion, meshes and the dome views' masks of a studio dataset."""
-    dataset = Path(dataset)
-    if not (dataset / "dataset.json").is_file():
-        raise InvalidInputError(f"{dataset} is not a finished studio dataset (no dataset.json)")
-    theta = np.load(dataset / "motion.npz")["theta"].astype(np.float32)
-    meshes = np.load(dataset / "meshes.npz")
+    data = StudioDataset(dataset)
+    theta = data.motion()["theta"].astype(np.float32)
+    meshes = data.meshes()
     T = len(theta) if max_frames is None else min(len(theta), max_frames)
-    cams = load_dome_cameras(dataset)
+    cams = data.dome_cameras
     if masks and not cams:
         raise InvalidInputError(f"{dataset} has no studio views for the silhouette loss")
     m = np.zeros((T, len(cams), cams[0].height if cams else 0, cams[0].width if cams else 0), np.uint8)
     if masks:
         for i in range(T):
             for c, cam in enumerate(cams):
-                img = cv2.imread(str(dataset / "masks" / cam.name / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
-                if img is None:
-                    raise InvalidInputError(f"{dataset}: missing mask {cam.name}/{i:06d}.png")
-                m[i, c] = img
+                m[i, c] = data.mask(cam.name, i)
     return GeometryData(
         windows=motion_windows(torch.from_numpy(theta))[:T],
         template_vertices=torch.from_numpy(meshes["template_vertices"][:T].astype(np.float32)),

@@ -27,7 +27,9 @@ import torch
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, KEYPOINT_NAMES, NUM_KEYPOINTS
+from egoavatar.dataset import StudioDataset
 from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.headset import head_poses
 from egoavatar.motion_prior import (
     FEATURES,
     FORMAT_VERSION,
@@ -43,7 +45,6 @@ from egoavatar.motion_prior import (
 from egoavatar.pose_detector import EgoPoseDetector
 from egoavatar.studio.mocap import load_clip, prior_training_clips
 from egoavatar.studio.retarget import retarget
-from egoavatar.studio.rig import head_poses
 from egoavatar.training.curves import Panel, plot_panels
 from egoavatar.training.pose_detector import detect_dataset, generic_model_path
 
@@ -115,7 +116,7 @@ def detections(model: Path, dataset: Path, log: Log = print) -> dict[str, np.nda
     """A detector's output over a studio capture (cached beside it): joints_world, confidence, plus the truth."""
     dataset = Path(dataset)
     out = dataset / f"prior_detections_{model.parent.name}_{model.stem}.npz"
-    m = np.load(dataset / "motion.npz")
+    m = StudioDataset(dataset).motion()
     truth = {"gt": m["joints_world"].astype(np.float64), "head": m["head_pose"].astype(np.float64)}
     if out.is_file() and out.stat().st_mtime > model.stat().st_mtime:
         with np.load(out) as d:

@@ -1,0 +1,86 @@
+"""The reader of a studio capture (the dataset format of docs/STUDIO.md): metadata, cameras, motion, meshes and the
+per-camera images, masks and part labels, for every training and evaluation path."""
+
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from egoavatar.cameras import Camera
+from egoavatar.character.model import Character
+from egoavatar.errors import InvalidInputError
+
+
+class StudioDataset:
+    """One studio capture directory (``dataset.json`` is written last: a directory without it is unfinished)."""
+
+    def __init__(self, root: str | Path, hint: str = ""):
+        """``hint``: what to run to make a missing dataset, added to the error."""
+        self.root = Path(root)
+        if not (self.root / "dataset.json").is_file():
+            raise InvalidInputError(f"{self.root} is not a finished studio dataset (no dataset.json){hint}")
+
+    @cached_property
+    def meta(self) -> dict[str, Any]:
+        """``dataset.json``: subject, sequence, frames, fps, views, clips, configuration."""
+        return json.loads((self.root / "dataset.json").read_text())
+
+    @property
+    def frames(self) -> int:
+        return int(self.meta["frames"])
+
+    @cached_property
+    def cameras(self) -> list[Camera]:
+        """Every camera of ``cameras.json``: the dome's and ``ego`` (its per-frame pose is ``head_pose``)."""
+        return [Camera.from_json(c) for c in json.loads((self.root / "cameras.json").read_text())["cameras"]]
+
+    @property
+    def dome_cameras(self) -> list[Camera]:
+        """The studio views (every camera but the ego one)."""
+        return [c for c in self.cameras if c.name != "ego"]
+
+    @property
+    def ego_camera(self) -> Camera:
+        """The fisheye's intrinsics (world_to_camera: identity; ``headset.ego_camera_at`` places it per frame)."""
+        for c in self.cameras:
+            if c.name == "ego":
+                return c
+        raise InvalidInputError(f"{self.root}/cameras.json has no ego camera")
+
+    def motion(self) -> dict[str, np.ndarray]:
+        """``motion.npz``: theta [T, 54], joints_world [T, 25, 3], head_pose [T, 4, 4] (camera_to_world), ..."""
+        with np.load(self.root / "motion.npz") as m:
+            return dict(m)
+
+    def meshes(self) -> np.lib.npyio.NpzFile:
+        """``meshes.npz`` (each array read when first indexed): body_vertices [T, Vb, 3], body_faces,
+        template_vertices [T, V, 3], template_faces, template_body_vertex."""
+        return np.load(self.root / "meshes.npz")
+
+    def body_faces(self, char: Character) -> np.ndarray:
+        """The ground-truth body's faces without its small disconnected pieces (the character's ``body_main_faces``),
+        the surface P2SD measures to."""
+        return self.meshes()["body_faces"][: char.meta.get("body_main_faces") or None]
+
+    def _read(self, kind: str, camera: str, frame: int, ext: str, flags: int) -> np.ndarray:
+        img = cv2.imread(str(self.root / kind / camera / f"{frame:06d}.{ext}"), flags)
+        if img is None:
+            raise InvalidInputError(f"{self.root}: missing {kind}/{camera}/{frame:06d}.{ext}")
+        return img
+
+    def image(self, camera: str, frame: int) -> np.ndarray:
+        """RGB uint8 [H, W, 3]."""
+        return self._read("images", camera, frame, "jpg", cv2.IMREAD_COLOR)[:, :, ::-1]
+
+    def mask(self, camera: str, frame: int) -> np.ndarray:
+        """Alpha uint8 [H, W]: 255 on the body and headset."""
+        return self._read("masks", camera, frame, "png", cv2.IMREAD_GRAYSCALE)
+
+    def labels(self, camera: str, frame: int) -> np.ndarray:
+        """Part labels uint8 [H, W]: 0 background, 1 + part index on the body, ``headset.LABEL_HEADSET``."""
+        return self._read("labels", camera, frame, "png", cv2.IMREAD_GRAYSCALE)
