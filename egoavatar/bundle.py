@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from egoavatar.character.model import Character
 from egoavatar.errors import BundleError, NotFoundError
 from egoavatar.paths import avatars_dir
 
@@ -109,7 +110,5 @@ class AvatarBundle:
                 f"(has: {', '.join(self.manifest['components'])})"
             ) from None
 
-    def character(self):
-        from egoavatar.character.model import Character
-
+    def character(self) -> Character:
         return Character.load(self.path("character"))

@@ -37,6 +37,7 @@ LAYERS = {
     "egoavatar.pose_detector": MODELS,
     "egoavatar.motion_prior": MODELS,
     "egoavatar.ik_solver": MODELS,
+    "egoavatar.ik_kinematics": MODELS,
     "egoavatar.motion_deformer": MODELS,
     "egoavatar.silhouette": MODELS,
     "egoavatar.ego_deformer": MODELS,
