@@ -201,6 +201,7 @@ def test_kill_9_of_the_gateway_mid_job_the_restarted_gateway_finishes_it(pipelin
             job = wait_finished(back.url, job_id, timeout_s=60)
             FIGURES["gateway_restart_s"] = round(t_back - t_kill, 1)
             FIGURES["gateway_kill_job_done_after_return_s"] = round(time.monotonic() - t_back, 1)
+            FIGURES["gateway_kill_job_done_after_kill_s"] = round(time.monotonic() - t_kill, 1)
             assert job["state"] == "done", job
             assert time.monotonic() - t_back < 30
             assert job["frames_done"] == FRAMES

@@ -15,9 +15,9 @@ from services.gateway.artifacts import Characters
 from services.gateway.core.auth import Auth
 from services.gateway.core.config import Settings
 from services.gateway.core.errors import UnavailableError
-from services.gateway.headset import SessionRegistry
 from services.gateway.jobs import JobRunner, JobStore
 from services.gateway.media import remove_tree
+from services.gateway.sessions import SessionRegistry
 
 log = logging.getLogger("egoavatar.gateway")
 

@@ -28,7 +28,7 @@ import redis
 from grpc_health.v1 import health, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from egoavatar.errors import EgoAvatarError, InvalidInputError, NotFoundError
+from egoavatar.errors import EgoAvatarError, InvalidInputError
 from egoavatar.pipeline.client import result_header, submit
 from egoavatar.pipeline.messages import add_span
 from egoavatar.v1 import egoavatar_pb2 as pb
@@ -36,6 +36,7 @@ from egoavatar.v1 import egoavatar_pb2_grpc as pbg
 from services.gateway.core.auth import bearer, peer_host, retry_after
 from services.gateway.core.errors import PayloadTooLargeError, RateLimitedError, UnavailableError, status_of
 from services.gateway.core.metrics import LIVE_FRAMES, LIVE_LATENCY, LIVE_SESSIONS
+from services.gateway.sessions import SessionRegistry
 from services.gateway.views import Orbit, root_hint_from_head, root_hint_from_theta, views_from_config
 
 if TYPE_CHECKING:
@@ -44,71 +45,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("egoavatar.gateway.headset")
 SERVICE_NAME = "egoavatar.v1.Headset"
 ENCODINGS = ("jpeg", "png", "raw_rgb8")
-
-
-class SessionRegistry:
-    """Live sessions in Redis (``ea:gw:session:<id>``, per-tenant index), and each session's viewer camera."""
-
-    def __init__(self, r: redis.Redis, prefix: str = "ea:gw", ttl_s: int = 3600):
-        self.r, self.prefix, self.ttl = r, prefix, ttl_s
-
-    def _key(self, sid: str) -> str:
-        return f"{self.prefix}:session:{sid}"
-
-    def _index(self, tenant: str) -> str:
-        return f"{self.prefix}:sessions:{tenant}"
-
-    def open(self, sid: str, tenant: str, avatar: str, views: list[str], flow: str) -> None:
-        now = time.time()
-        pipe = self.r.pipeline()
-        pipe.hset(self._key(sid), mapping={"id": sid, "tenant": tenant, "avatar": avatar, "views": ",".join(views),
-                                           "flow": flow, "state": "live", "started": now, "frames_in": 0,
-                                           "frames_out": 0, "dropped": 0, "latency_p50_ms": 0})
-        pipe.expire(self._key(sid), self.ttl)
-        pipe.zadd(self._index(tenant), {sid: now})
-        pipe.expire(self._index(tenant), self.ttl)
-        pipe.execute()
-
-    def update(self, sid: str, **values: Any) -> None:
-        pipe = self.r.pipeline()
-        pipe.hset(self._key(sid), mapping={k: str(v) for k, v in values.items()})
-        pipe.expire(self._key(sid), self.ttl)
-        pipe.execute()
-
-    def close(self, sid: str, tenant: str, **values: Any) -> None:
-        pipe = self.r.pipeline()
-        pipe.hset(self._key(sid), mapping={"state": "closed", "ended": time.time(), **values})
-        pipe.expire(self._key(sid), 300)
-        pipe.zrem(self._index(tenant), sid)
-        pipe.delete(f"{self.prefix}:viewer:{sid}")
-        pipe.execute()
-
-    def get(self, tenant: str, sid: str) -> dict[str, str]:
-        raw = self.r.hgetall(self._key(sid)) if len(sid) <= 64 else {}
-        d = {k.decode(): v.decode() for k, v in raw.items()}
-        if not d or d.get("tenant") != tenant:
-            raise NotFoundError(f"session {sid!r} not found")
-        return d
-
-    def list(self, tenant: str) -> list[dict[str, str]]:
-        ids = [i.decode() for i in self.r.zrevrange(self._index(tenant), 0, 99)]
-        out = []
-        for sid in ids:
-            try:
-                out.append(self.get(tenant, sid))
-            except NotFoundError:
-                self.r.zrem(self._index(tenant), sid)
-        return out
-
-    def set_viewer(self, sid: str, orbit: Orbit) -> None:
-        self.r.set(f"{self.prefix}:viewer:{sid}", f"{orbit.azimuth},{orbit.elevation},{orbit.distance}", ex=120)
-
-    def viewer(self, sid: str) -> Orbit | None:
-        raw = self.r.get(f"{self.prefix}:viewer:{sid}")
-        if not raw:
-            return None
-        az, el, dist = (float(x) for x in raw.decode().split(","))
-        return Orbit(az, el, dist)
+__all__ = ["SERVICE_NAME", "HeadsetServicer", "LiveSession", "LiveWindow", "SessionRegistry", "build_server"]
 
 
 class LiveWindow:

@@ -30,9 +30,10 @@ from egoavatar.pipeline.client import ResultReader
 from egoavatar.pipeline.messages import STAGE_ORDER, add_span
 from egoavatar.pipeline.transport import LEASE_RELEASE, LEASE_RENEW, RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
+from egoavatar.video import Mp4Writer
 from services.gateway.core.errors import ConflictError
 from services.gateway.core.metrics import JOB_SECONDS, JOBS, JOBS_RUNNING
-from services.gateway.media import Mp4Writer, decode_frames, remove_tree
+from services.gateway.media import decode_frames, remove_tree
 from services.gateway.views import ViewSpec, root_hint_from_head, root_hint_from_theta
 
 log = logging.getLogger("egoavatar.gateway.jobs")

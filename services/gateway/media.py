@@ -17,6 +17,8 @@ import numpy as np
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from egoavatar.errors import InvalidInputError
+from egoavatar.video import Mp4Writer as Mp4Writer  # kept importable here (the writer moved to egoavatar.video)
+from egoavatar.video import read_video
 from services.gateway.core.errors import PayloadTooLargeError, RequestTimeoutError, UnsupportedMediaError
 
 MAX_FIELD_BYTES = 256 * 1024
@@ -238,43 +240,9 @@ def probe_video(path: Path, *, max_width: int, max_height: int, max_fps: float, 
 
 
 def decode_frames(path: Path) -> Iterator[np.ndarray]:
-    """BGR uint8 frames [H, W, 3] of a validated video, in order."""
-    import av
-
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for frame in container.decode(stream):
-            yield frame.to_ndarray(format="bgr24")
-
-
-class Mp4Writer:
-    """H.264 MP4 (yuv420p, +faststart for progressive playback), frames written as they come."""
-
-    def __init__(self, path: Path, fps: Fraction, width: int, height: int, crf: int = 20):
-        import av
-
-        self.w, self.h = width + width % 2, height + height % 2
-        self.container = av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"})
-        self.stream = self.container.add_stream("libx264", rate=fps)
-        self.stream.width, self.stream.height, self.stream.pix_fmt = self.w, self.h, "yuv420p"
-        self.stream.options = {"crf": str(crf), "preset": "veryfast"}
-
-    def write(self, rgb: np.ndarray) -> None:
-        import av
-
-        h, w = rgb.shape[:2]
-        if (h, w) != (self.h, self.w):
-            canvas = np.zeros((self.h, self.w, 3), np.uint8)
-            canvas[: min(h, self.h), : min(w, self.w)] = rgb[: self.h, : self.w]
-            rgb = canvas
-        for packet in self.stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")):
-            self.container.mux(packet)
-
-    def close(self) -> None:
-        for packet in self.stream.encode():
-            self.container.mux(packet)
-        self.container.close()
+    """BGR uint8 frames [H, W, 3] of a validated video, in order (egoavatar.video.read_video)."""
+    for bgr, _fps in read_video(path, pixel_format="bgr24"):
+        yield bgr
 
 
 # ---------------------------------------------------------------------------------------------- head pose
