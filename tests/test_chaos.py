@@ -235,6 +235,23 @@ def test_two_gateway_replicas_one_killed_mid_job_the_other_adopts_it(pipeline, c
         assert time.monotonic() - t_kill < 30 + 20  # the lease (10 s) + the rest of the job
 
 
+def test_sigterm_hands_a_running_job_to_the_other_replica_at_once(pipeline, clip, tmp_path):
+    with gateways(pipeline, tmp_path, 2) as gws:
+        job_id = submit(gws[0].url, clip)
+        watch = ResultWatch(pipeline.url, job_id)
+        wait_progress(gws[0].url, job_id, FRAMES // 4)
+        victim = next(g for g in gws if g.proc.pid == runner_pid(pipeline.url, job_id))
+        survivor = next(g for g in gws if g is not victim)
+        t_term = time.monotonic()
+        victim.proc.send_signal(signal.SIGTERM)
+        assert victim.proc.wait(60) == 0
+        job = wait_finished(survivor.url, job_id, timeout_s=60)
+        assert job["state"] == "done", job
+        check_every_frame_once_in_order(survivor.url, job_id, watch.close(), tmp_path)
+        FIGURES["replica_sigterm_job_done_after_s"] = round(time.monotonic() - t_term, 1)
+        assert runner_pid(pipeline.url, job_id) == survivor.proc.pid
+
+
 def test_kill_9_of_redis_under_stack_up_jobs_continue_and_rest_says_503(clip, tmp_path):
     """`egoavatar stack up` (pass-through stages): kill -9 of its Redis mid-job while a headset streams; the stack
     restarts it from the append-only file; every job from before the kill is kept and completes; REST meanwhile

@@ -67,7 +67,7 @@ class WorkerConfig:
     live_max_age_s: float = 1.0  # live frames older than this on entering the pipeline are dropped
     gap_timeout_s: float = 30.0  # a stateful stage waits this long for a missing frame before skipping it
     live_gap_timeout_s: float = 1.0  # the same for a live session's frames (lost in a Redis restart, say)
-    batch_yield: float = 3.0  # while live sessions are active: pause this many times a batch frame's work after it
+    batch_yield: float = 9.0  # while live sessions are active: pause this many times a batch frame's work after it
 
 
 class StageWorker:
