@@ -330,5 +330,66 @@ def _redis_url(stack_pid: int) -> str:
     raise AssertionError("no service of stack up has EGOAVATAR_REDIS_URL")
 
 
+@pytest.fixture(scope="module")
+def long_clip(clip, tmp_path_factory) -> Path:
+    """The clip five times over (300 frames): REST jobs that outlast a live measurement."""
+    with av.open(str(clip)) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    path = tmp_path_factory.mktemp("long") / "long.mp4"
+    w = Mp4Writer(path, Fraction(25), 160, 128)
+    for f in frames * 5:
+        w.write(f)
+    w.close()
+    return path
+
+
+@pytest.fixture()
+def light_pipeline(tmp_path):
+    """Like ``pipeline``, with 10 ms of work per frame and stage: a live headset alone does not saturate it (with
+    40 ms every stage is busy all the time with the headset's 25 frames/s alone, and any other work costs it frames,
+    as CPU-bound stages at full load do: docs/BENCHMARKS.md has the real stages)."""
+    server = RedisServer("chaos-light-pw", durable=True)
+    server.start()
+    env = {"EGOAVATAR_PASSTHROUGH": "1", "EGOAVATAR_PASSTHROUGH_WORK_S": "0.01"}
+    try:
+        with LocalStack(server.url, env=env, log_dir=tmp_path / "stage-logs", services=STAGES) as stack:
+            stack.up(timeout_s=180)
+            yield server
+    finally:
+        server.stop()
+
+
+def test_a_live_headset_keeps_its_rate_beside_two_tenants_rest_jobs(light_pipeline, long_clip, tmp_path):
+    """One headset at 25 fps (LIVE), alone and while tenant A's and tenant B's REST jobs run: at least 80 % of its
+    alone frame rate, p95 latency within 1.5x of alone (+ 50 ms for the machine's noise); alone is measured before
+    and after (the mean of both: the shared machine's load drifts)."""
+    with gateways(light_pipeline, tmp_path, 1) as [gw]:
+        def headset() -> dict:
+            s = stream(gw.grpc_target, TOKENS["tenantA"], SAMPLE / "ego.mp4", max_frames=150, views=("front",))
+            assert s.received == s.sent == 150
+            return {"fps": s.summary()["fps_out"], "p95_ms": float(np.percentile(s.latencies_ms, 95))}
+
+        stream(gw.grpc_target, TOKENS["tenantA"], SAMPLE / "ego.mp4", max_frames=10, realtime=False, lossless=True)
+        alone = headset()
+        jobs = [submit(gw.url, long_clip, t) for t in ("tenantA", "tenantB")]
+        wait_progress(gw.url, jobs[0], 10)
+        beside = headset()
+        states = [job_state(gw.url, j, t) for j, t in zip(jobs, ("tenantA", "tenantB"), strict=True)]
+        assert [s["state"] for s in states] == ["running", "running"]  # the jobs ran all along
+        # fair shares: the tenants' jobs take turns, a job's in-flight window (32 frames) at a time; neither starves
+        deadline = time.monotonic() + 60
+        while min(job_state(gw.url, j, t)["frames_done"] for j, t in zip(jobs, ("tenantA", "tenantB"), strict=True)) < 40:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        for j, t in zip(jobs, ("tenantA", "tenantB"), strict=True):
+            httpx.delete(f"{gw.url}/v1/jobs/{j}", headers=auth(t), timeout=10)
+        after = headset()
+        alone = {k: (alone[k] + after[k]) / 2 for k in alone}
+        FIGURES["live_alone_fps_p95_ms"] = [round(alone["fps"], 2), round(alone["p95_ms"], 1)]
+        FIGURES["live_beside_two_jobs_fps_p95_ms"] = [beside["fps"], round(beside["p95_ms"], 1)]
+        assert beside["fps"] >= 0.8 * alone["fps"], (alone, beside)
+        assert beside["p95_ms"] <= 1.5 * alone["p95_ms"] + 50, (alone, beside)
+
+
 def test_zz_figures():
     print(json.dumps(FIGURES))

@@ -282,10 +282,14 @@ class StageWorker:
         """Stash a read batch, then process each session's frames in sequence (a live frame whose successor
         is in the same batch is dropped, so the whole batch has to be seen first)."""
         stashed = [e for e in entries if self._stash_entry(e)]
-        stashed.sort(key=lambda e: not self.bus.is_live(e.stream))  # live sessions first
-        for session in dict.fromkeys(e.session for e in stashed):
+        sessions = dict.fromkeys(e.session for e in stashed)
+        live = {e.session for e in stashed if self.bus.is_live(e.stream)}
+        for session in [s for s in sessions if s in live]:  # live sessions first, each all it has
             if session in self._stash:
                 self._drain(session)
+        batch = [s for s in sessions if s not in live]
+        while batch:  # batch sessions (one per upload) take turns, a frame each: fair shares between tenants
+            batch = [s for s in batch if s in self._stash and self._drain(s, limit=1)]
 
     def _stash_entry(self, e: Entry) -> bool:
         if e.seq < 0 or not e.session:
@@ -309,21 +313,28 @@ class StageWorker:
         self._stash_since.setdefault(e.session, time.monotonic())
         return True
 
-    def _drain(self, session: str) -> None:
+    def _drain(self, session: str, limit: int | None = None) -> bool:
+        """Process the session's stashed frames that are next in sequence (at most ``limit``); -> whether it
+        stopped at the limit (more may be ready)."""
         try:
-            self._drain_stash(session)
+            return self._drain_stash(session, limit)
         except LeaseLostError as exc:  # e.g. a frame outlasted lease_ms and another worker took over
             log.warning("%s; leaving its frames to the new owner", exc)
             self._lose(exc.partition)
+            return False
 
-    def _drain_stash(self, session: str) -> None:
+    def _drain_stash(self, session: str, limit: int | None = None) -> bool:
         stash = self._stash[session]
         newest = max((q for q, x in stash.items() if x.kind != "FrameError"), default=-1)  # upstream errors aside
+        done = 0
         while not self.stop.is_set():  # on SIGTERM the rest stays pending for the next owner
+            if limit is not None and done >= limit:
+                return True
             state, nxt = self._cache[session]
             e = stash.pop(nxt, None)
             if e is None:
                 break
+            done += 1
             msg = self._frame(e)
             if msg is not None and self._stale(msg, newest > nxt):
                 self._drop(e, msg, state)  # a newer frame of the session is already here: skip this one's work
@@ -333,12 +344,13 @@ class StageWorker:
             else:
                 new_state = self._batch_turn(partial(self._handle, e, state, msg))
                 if session not in self._cache:  # the live entries served meanwhile lost this partition
-                    return
+                    return False
             self._cache[session] = (new_state, nxt + 1)
             self._stash_since[session] = time.monotonic()
         if not stash:
             self._stash.pop(session, None)
             self._stash_since.pop(session, None)
+        return False
 
     def _flush_gaps(self) -> None:
         """A frame that never comes (lost upstream) must not stall its session forever."""
