@@ -188,12 +188,8 @@ def test_no_lower_layer_imports_a_higher_one():
     assert not bad, "imports against the layers (docs/ARCHITECTURE.md):\n" + "\n".join(bad)
 
 
-# left to issue #26 (the gateway's reliability work): the gateway's context and Headset servicer import each other
-KNOWN_CYCLES = [["services.gateway.context", "services.gateway.headset"]]
-
-
 def test_no_import_cycles():
-    found = [c for c in cycles(_sources()) if c not in KNOWN_CYCLES]
+    found = cycles(_sources())
     assert not found, f"import cycles among top-of-file imports: {found}"
 
 
