@@ -24,6 +24,7 @@ LAYERS = {
     "egoavatar.views": CORE,
     "egoavatar.headset": CORE,
     "egoavatar.subjects": CORE,
+    "egoavatar.lru": CORE,
     "egoavatar.character": CORE,
     "egoavatar.v1": CORE,
     "egoavatar.character.export": IO,

@@ -48,3 +48,14 @@ def test_the_service_settings_carry_every_worker_setting():
         expected = 8 if f.name == "batch" else getattr(WorkerConfig(), f.name)
         assert getattr(worker, f.name) == expected, f.name
     assert ServiceSettings(lease_ms=1234).worker_config().lease_ms == 1234
+
+
+def test_the_lru_keeps_the_most_recently_used_and_loads_once():
+    from egoavatar.lru import LRU
+
+    loads = []
+    cache = LRU(2)
+    for key in ("a", "b", "a", "c"):  # "b" is the least recently used when "c" arrives
+        cache.get_or_load(key, lambda k: loads.append(k) or k.upper())
+    assert list(cache) == ["a", "c"] and loads == ["a", "b", "c"] and cache["a"] == "A"
+    assert cache.get("b", "gone") == "gone" and "b" not in cache and len(cache) == 2

@@ -11,7 +11,6 @@ import signal
 import sys
 import threading
 import time
-from collections import OrderedDict
 from concurrent import futures
 from dataclasses import fields
 
@@ -23,6 +22,7 @@ from prometheus_client import start_http_server
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from egoavatar.errors import InternalError, InvalidInputError, NotFoundError
+from egoavatar.lru import LRU
 from egoavatar.pipeline.messages import add_span
 from egoavatar.pipeline.registry import stage_spec
 from egoavatar.pipeline.stage import PassThrough, Stage
@@ -102,7 +102,7 @@ class StageServicer:
 
     def __init__(self, stage: Stage, max_sessions: int = 1024):
         self.stage, self.max_sessions = stage, max_sessions
-        self.states: OrderedDict[str, object] = OrderedDict()
+        self.states = LRU(max_sessions)
         self.lock = threading.Lock()
 
     def _one(self, msg, context):
@@ -112,10 +112,7 @@ class StageServicer:
                 state = self.states.get(msg.header.session_id) if self.stage.stateful else None
                 out, new_state = self.stage.process(msg, state)
                 if self.stage.stateful:
-                    self.states[msg.header.session_id] = new_state
-                    self.states.move_to_end(msg.header.session_id)
-                    while len(self.states) > self.max_sessions:
-                        self.states.popitem(last=False)
+                    self.states.put(msg.header.session_id, new_state)
         except NotFoundError as exc:
             context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
         except InvalidInputError as exc:

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import re
 import tempfile
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position, without_head
 from egoavatar.headset import ego_camera_at, headset_camera
 from egoavatar.ik_solver import IKSessionState, IKSolver
+from egoavatar.lru import LRU
 from egoavatar.motion_deformer import MotionDeformer
 from egoavatar.motion_prior import MotionPrior, PriorState, prior_enabled, prior_path, refined_confidence
 from egoavatar.pipeline import state_codec
@@ -50,25 +49,15 @@ class AvatarCache:
     """
 
     def __init__(self, loader, max_items: int = 4, allow_paths: bool = False):
-        self.loader, self.max, self.allow_paths = loader, max_items, allow_paths
-        self.items: OrderedDict[str, Any] = OrderedDict()
-        self.lock = threading.Lock()
+        self.loader, self.allow_paths = loader, allow_paths
+        self.items = LRU(max_items)
 
     def get(self, name: str):
         if not name:
             raise InvalidInputError("frame names no avatar")
         if not self.allow_paths and (not AVATAR_NAME.fullmatch(name) or ".." in name):
             raise InvalidInputError(f"avatar {name[:80]!r} is not a bundle name (letters, digits, '_', '-', '.')")
-        with self.lock:
-            if name in self.items:
-                self.items.move_to_end(name)
-                return self.items[name]
-        value = self.loader(name)  # outside the lock: loading may take a while
-        with self.lock:
-            self.items[name] = value
-            while len(self.items) > self.max:
-                self.items.popitem(last=False)
-        return value
+        return self.items.get_or_load(name, self.loader)
 
 
 def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndarray:
