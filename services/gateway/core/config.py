@@ -79,7 +79,7 @@ class Settings(BaseSettings):
     live_max_inflight: int = 4  # frames in the pipeline per session; newer frames are dropped beyond it
     live_target_latency_s: float = 0.5  # LIVE: results later than this shrink the session's in-flight window
     live_drain_s: float = 3.0  # after the client half-closes, wait this long for in-flight results
-    live_result_timeout_s: float = 5.0  # LIVE: a frame without a result this long is answered as dropped (lost)
+    live_result_timeout_s: float = 3.0  # LIVE: a frame without a result this long is answered as dropped (lost)
     live_max_frame_mb: float = 8.0
     clock_skew_s: float = 2.0  # client capture times further off than this are replaced by the arrival time
 
