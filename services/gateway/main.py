@@ -11,7 +11,6 @@ import redis
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from starlette.routing import compile_path
 
 from egoavatar.errors import EgoAvatarError
 from services.gateway.api.main import api_router
@@ -24,6 +23,11 @@ from services.gateway.core.metrics import REDIS_UNAVAILABLE, REQUEST_SECONDS, RE
 
 STATIC = Path(__file__).parent / "static"
 REDIS_RETRY_S = 2
+
+
+def _path_regex(template: str) -> re.Pattern:
+    """An OpenAPI path template ('/v1/jobs/{job_id}') as a regex that matches its concrete paths."""
+    return re.compile(re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
 
 
 def create_app(gateway: Gateway | None = None, settings: Settings | None = None) -> FastAPI:
@@ -70,7 +74,7 @@ def create_app(gateway: Gateway | None = None, settings: Settings | None = None)
         """OPTIONS on an API path: 204 with the methods its routes take (not the web page mount's GET, HEAD)."""
         if request.method == "OPTIONS" and request.url.path.startswith("/v1/"):
             if not api_methods:  # the API's paths and methods, as the OpenAPI schema states them
-                api_methods.extend((compile_path(path)[0], {m.upper() for m in ops})
+                api_methods.extend((_path_regex(path), {m.upper() for m in ops})
                                    for path, ops in app.openapi()["paths"].items())
             allowed = {m for regex, methods in api_methods if regex.match(request.url.path) for m in methods}
             if allowed:
