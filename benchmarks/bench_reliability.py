@@ -18,13 +18,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
-from gateway_harness import stack_process  # noqa: E402
 
 from clients.headset import stream  # noqa: E402
 from clients.rest import EgoAvatarClient  # noqa: E402
 from egoavatar.head_pose import read_head_pose_csv  # noqa: E402
+from egoavatar.pipeline.topology import stack_process  # noqa: E402
 
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
 TOKENS = {"headset": "tokH-bench-reliability-0001", "tenantA": "tokA-bench-reliability-0002",

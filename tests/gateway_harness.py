@@ -2,15 +2,14 @@
 
 ``local_gateway``: the gateway in-process over model-free (pass-through) stage workers: real ports
 (uvicorn and the gRPC server in threads), a private password-protected redis-server, and the four
-stages as worker threads. ``stack_process``: ``egoavatar stack up`` itself as a child process (every
-service a process, the real stages unless ``passthrough``).
+stages as worker threads. ``stack_process`` (egoavatar.pipeline.topology, re-exported): ``egoavatar stack up``
+itself as a child process (every service a process, the real stages unless ``passthrough``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import re
 import secrets
 import subprocess
 import sys
@@ -26,13 +25,15 @@ from egoavatar.paths import REPO_ROOT
 from egoavatar.pipeline.local_redis import redis_server
 from egoavatar.pipeline.messages import STAGE_ORDER, STAGE_TYPES
 from egoavatar.pipeline.stage import PassThrough
-from egoavatar.pipeline.topology import free_port
+from egoavatar.pipeline.topology import StackProcess, free_port, stack_process
 from egoavatar.pipeline.transport import STATEFUL, RedisBus
 from egoavatar.pipeline.worker import StageWorker, WorkerConfig
 from services.gateway.context import Gateway
 from services.gateway.core.config import Settings
 from services.gateway.server import serve
 
+__all__ = ["GatewayProcess", "LocalGateway", "StackProcess", "local_gateway", "pass_through_workers", "stack_process",
+           "start_gateway", "wait_ready"]
 TOKENS = {"tenantA": "tokA-test-0001", "tenantB": "tokB-test-0002"}
 
 
@@ -93,50 +94,6 @@ def local_gateway(data_dir: Path, tokens: dict[str, str] | None = None, stages: 
         finally:
             stop.set()
             thread.join(30)
-
-
-@dataclass
-class StackProcess:
-    proc: subprocess.Popen  # `egoavatar stack up`
-    url: str  # http://127.0.0.1:P
-    grpc_target: str  # 127.0.0.1:G
-    redis_url: str  # with the password when the caller gave the Redis; else host and port only
-    logs: Path  # the services' logs, stack.err (the command's stderr)
-
-
-@contextlib.contextmanager
-def stack_process(logs: Path, tokens: dict[str, str], passthrough: bool = False, redis_url: str | None = None,
-                  replicas: str = "", env: dict[str, str] | None = None, timeout_s: float = 300.0) -> Iterator[StackProcess]:
-    """Run ``egoavatar stack up`` (its own redis-server unless ``redis_url``) until it prints the gateway line;
-    SIGTERM on exit (and SIGKILL if it has not stopped after a minute)."""
-    logs.mkdir(parents=True, exist_ok=True)
-    port, grpc_port = free_port(), free_port()
-    cmd = [sys.executable, "-m", "egoavatar.cli.stack", "up", "--port", str(port), "--grpc-port", str(grpc_port),
-           "--log-dir", str(logs), "--timeout", str(timeout_s)]
-    cmd += [a for tenant, token in tokens.items() for a in ("--token", f"{tenant}:{token}")]
-    cmd += ["--passthrough"] * passthrough + ["--redis-url", redis_url] * bool(redis_url) + ["--replicas", replicas] * bool(replicas)
-    err = (logs / "stack.err").open("w+")
-    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
-                            env={**os.environ, **(env or {})})
-    try:
-        line = proc.stdout.readline()  # blocks until every service is ready, or the command gives up
-        if line != f"gateway: http://127.0.0.1:{port}\n":
-            proc.wait(30)
-            err.seek(0)
-            raise RuntimeError(f"egoavatar stack up did not start ({line!r}, exit {proc.returncode}): {err.read()[-3000:]}")
-        err.seek(0)
-        found = re.search(r"redis: (127\.0\.0\.1:\d+)", err.read())
-        yield StackProcess(proc, f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}",
-                           redis_url or f"redis://{found.group(1) if found else '?'}/0", logs)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
-        err.close()
 
 
 @dataclass

@@ -194,8 +194,7 @@ def test_no_import_cycles():
     assert not found, f"import cycles among top-of-file imports: {found}"
 
 
-# left to issue #26: the gateway benchmarks start their stacks with the tests' harness
-TESTS_ON_PATH = {"benchmarks/bench_gateway.py", "benchmarks/bench_reliability.py"}
+TESTS_ON_PATH: set[str] = set()  # the gateway benchmarks start their stacks with egoavatar.pipeline.topology
 
 
 def test_no_source_puts_the_tests_on_its_path():

@@ -1,6 +1,7 @@
 """The compose topology as local processes: same services, commands and environment as
 docker-compose.yml, with the container-only settings (hostnames, fixed ports) replaced by local ones.
-Used by `egoavatar stack up`, the end-to-end tests and the benchmarks."""
+Used by `egoavatar stack up`, the end-to-end tests and the benchmarks; ``stack_process`` runs `egoavatar stack up`
+itself as a child process (the tests' and the benchmarks' whole stack)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,3 +145,47 @@ class LocalStack:
 
     def __exit__(self, *exc) -> None:
         self.down()
+
+
+@dataclass
+class StackProcess:
+    proc: subprocess.Popen  # `egoavatar stack up`
+    url: str  # http://127.0.0.1:P
+    grpc_target: str  # 127.0.0.1:G
+    redis_url: str  # with the password when the caller gave the Redis; else host and port only
+    logs: Path  # the services' logs, stack.err (the command's stderr)
+
+
+@contextlib.contextmanager
+def stack_process(logs: Path, tokens: dict[str, str], passthrough: bool = False, redis_url: str | None = None,
+                  replicas: str = "", env: dict[str, str] | None = None, timeout_s: float = 300.0) -> Iterator[StackProcess]:
+    """Run ``egoavatar stack up`` (its own redis-server unless ``redis_url``) until it prints the gateway line;
+    SIGTERM on exit (and SIGKILL if it has not stopped after a minute)."""
+    logs.mkdir(parents=True, exist_ok=True)
+    port, grpc_port = free_port(), free_port()
+    cmd = [sys.executable, "-m", "egoavatar.cli.stack", "up", "--port", str(port), "--grpc-port", str(grpc_port),
+           "--log-dir", str(logs), "--timeout", str(timeout_s)]
+    cmd += [a for tenant, token in tokens.items() for a in ("--token", f"{tenant}:{token}")]
+    cmd += ["--passthrough"] * passthrough + ["--redis-url", redis_url] * bool(redis_url) + ["--replicas", replicas] * bool(replicas)
+    err = (logs / "stack.err").open("w+")
+    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+                            env={**os.environ, **(env or {})})
+    try:
+        line = proc.stdout.readline()  # blocks until every service is ready, or the command gives up
+        if line != f"gateway: http://127.0.0.1:{port}\n":
+            proc.wait(30)
+            err.seek(0)
+            raise RuntimeError(f"egoavatar stack up did not start ({line!r}, exit {proc.returncode}): {err.read()[-3000:]}")
+        err.seek(0)
+        found = re.search(r"redis: (127\.0\.0\.1:\d+)", err.read())
+        yield StackProcess(proc, f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}",
+                           redis_url or f"redis://{found.group(1) if found else '?'}/0", logs)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+        err.close()
