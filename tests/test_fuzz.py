@@ -36,7 +36,7 @@ def schemathesis_run(url: str, report: Path, headers: list[str]) -> dict:
            "--continue-on-failure"]
     for h in headers:
         cmd += ["-H", h]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=report.parent)  # its .schemathesis/ there
     assert report.is_file(), proc.stdout[-4000:] + proc.stderr[-2000:]
     return {"rc": proc.returncode, "out": proc.stdout, "report": json.loads(report.read_text())}
 
