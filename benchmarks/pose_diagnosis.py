@@ -16,8 +16,8 @@ import numpy as np
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_NAMES
-from egoavatar.pose_detector import EgoPoseDetector
-from egoavatar.training.pose_detector import generic_model_path, load_ego_camera, load_motion
+from egoavatar.dataset import StudioDataset
+from egoavatar.pose_detector import EgoPoseDetector, generic_model_path
 
 
 def group_of(name: str) -> str:
@@ -27,8 +27,8 @@ def group_of(name: str) -> str:
 
 def diagnose(model: Path, dataset: Path, every: int, flip_test: bool = True) -> dict:
     det = EgoPoseDetector(model, threads=1, providers=["CPUExecutionProvider"], flip_test=flip_test)
-    cam = load_ego_camera(dataset)
-    joints_cam, _, c2w = load_motion(dataset)
+    cam = StudioDataset(dataset).ego_camera
+    joints_cam, _, c2w = StudioDataset(dataset).ego_joints()
     meta = json.loads((dataset / "dataset.json").read_text())
     stride = int(meta.get("stride", 1))
     frames = np.arange(0, len(joints_cam), every)

@@ -15,6 +15,24 @@ from egoavatar.cameras import Camera
 from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
 
+BODY_LABELS = (1, 10)  # part-label values of the body (the headset's label is above them)
+
+
+def body_mask(labels: np.ndarray) -> np.ndarray:
+    """Part labels [H, W] uint8 -> [H, W] bool: the body without the headset."""
+    return (labels >= BODY_LABELS[0]) & (labels <= BODY_LABELS[1])
+
+
+def find_datasets(root: str | Path) -> list[Path]:
+    """A studio dataset, or a directory of them (a parted capture, ``studio generic`` output) -> the finished ones."""
+    root = Path(root)
+    if (root / "dataset.json").is_file():
+        return [root]
+    found = sorted(p.parent for p in root.glob("*/dataset.json"))
+    if not found:
+        raise InvalidInputError(f"{root} holds no studio dataset (no dataset.json in it or its subfolders)")
+    return found
+
 
 class StudioDataset:
     """One studio capture directory (``dataset.json`` is written last: a directory without it is unfinished)."""
@@ -56,6 +74,21 @@ class StudioDataset:
         """``motion.npz``: theta [T, 54], joints_world [T, 25, 3], head_pose [T, 4, 4] (camera_to_world), ..."""
         with np.load(self.root / "motion.npz") as m:
             return dict(m)
+
+    def ego_joints(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> joints in the ego camera frame [T, 25, 3] float32 (m), ego keypoints [T, 25, 2] float32 (pixels),
+        head_pose [T, 4, 4] (ego camera_to_world)."""
+        try:
+            m = self.motion()
+            joints_world, kp2d, c2w = m["joints_world"], m["ego_keypoints_2d"], m["head_pose"]
+        except (OSError, KeyError, ValueError) as exc:
+            raise InvalidInputError(f"{self.root}: cannot read motion.npz ({exc})") from None
+        if joints_world.ndim != 3 or joints_world.shape[2] != 3 or c2w.shape != (len(joints_world), 4, 4):
+            raise InvalidInputError(f"{self.root}: joints_world {joints_world.shape} / head_pose {c2w.shape} are not "
+                                    "[T, J, 3] / [T, 4, 4]")
+        w2c = np.linalg.inv(c2w)
+        joints_cam = np.einsum("tij,tkj->tki", w2c[:, :3, :3], joints_world) + w2c[:, None, :3, 3]
+        return joints_cam.astype(np.float32), kp2d.astype(np.float32), c2w
 
     def meshes(self) -> np.lib.npyio.NpzFile:
         """``meshes.npz`` (each array read when first indexed): body_vertices [T, Vb, 3], body_faces,

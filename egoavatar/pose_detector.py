@@ -50,6 +50,7 @@ from egoavatar.cameras import Camera, transform, unproject_fisheye_np
 from egoavatar.character.skeleton import KEYPOINT_MIRROR, KEYPOINT_NAMES
 from egoavatar.errors import InvalidInputError
 from egoavatar.onnx_model import load_onnx_model
+from egoavatar.paths import assets_dir
 
 NUM_JOINTS = len(KEYPOINT_NAMES)  # 25: 15 mo2cap2 body joints + 10 finger roots
 INPUT_SIZE = 256
@@ -58,6 +59,7 @@ SILHOUETTE_STRIDE = 2
 CROP_FRACTION = 1.0  # crop side / image height (EgoWholeMocap: 1024 of 1024)
 DIST_MEAN_M, DIST_STD_M = 0.9, 0.4  # distance-map parameterisation: d = mean + std · raw
 META_KEY = "egoavatar.pose_detector"
+GENERIC_MODEL = "pose_detector_generic"  # under assets/models/: .onnx (inference) + .safetensors (fine-tuning)
 FORMAT_VERSION = 1
 OUTPUT_NAMES = ("joints_cam", "confidence", "silhouette", "uv", "distance")
 IMAGE_MEAN = (0.45, 0.45, 0.45)
@@ -414,3 +416,8 @@ class EgoPoseDetector:
         c2w = ego_camera.camera_to_world if camera_to_world is None else camera_to_world
         return Detections(joints, out["confidence"][0].astype(np.float64), sil, camera_to_world_points(joints, c2w),
                           spec.to_original(out["uv"][0]), ms)
+
+
+def generic_model_path(kind: str = ".onnx") -> Path:
+    """The shared generic detector under assets/models/ (``.onnx`` to run, ``.safetensors`` to fine-tune)."""
+    return assets_dir() / "models" / f"{GENERIC_MODEL}{kind}"

@@ -13,6 +13,7 @@ import torch
 from egoavatar.cameras import Camera, project_fisheye_np
 from egoavatar.character.skeleton import KEYPOINT_MIRROR, KEYPOINT_NAMES
 from egoavatar.errors import ArtifactError, InvalidInputError
+from egoavatar.evaluation.pose import eval_pose
 from egoavatar.pose_detector import (
     HEATMAP_STRIDE,
     NUM_JOINTS,
@@ -380,7 +381,7 @@ def test_training_resumes_deterministically_and_evaluates(tmp_path):
     from egoavatar.bundle import register_component
 
     register_component(bundle, "pose_detector", "pose_detector.onnx", "test", "s1")
-    res = T.eval_pose(bundle, test_ds, tmp_path / "eval.json", generic=gen)
+    res = eval_pose(bundle, test_ds, tmp_path / "eval.json", generic=gen)
     saved = json.loads((tmp_path / "eval.json").read_text())
     for key in ("mpjpe_cm_generic", "mpjpe_cm_personalized", "pa_mpjpe_cm_personalized", "silhouette_iou", "frames",
                 "ms_per_frame_onnx"):

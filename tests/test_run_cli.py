@@ -22,7 +22,7 @@ def clip(tmp_path_factory):
     d = tmp_path_factory.mktemp("clip")
     with av.open(str(SAMPLE / "ego.mp4")) as src:
         frames = [f.to_ndarray(format="rgb24") for _, f in zip(range(N), src.decode(video=0), strict=False)]
-    from egoavatar.studio.capture import write_video
+    from egoavatar.video import write_video
 
     write_video(d / "ego.mp4", frames, 25.0)
     lines = (SAMPLE / "head_pose.csv").read_text().splitlines()

@@ -13,7 +13,7 @@ from egoavatar.cli.geometry import eval_geometry
 from egoavatar.evaluation.detections import detector_joints
 from egoavatar.evaluation.ik import eval_ik
 from egoavatar.evaluation.paper import appearance_report, markdown, orderings, paper_tables, robustness
-from egoavatar.training.pose_detector import eval_pose
+from egoavatar.evaluation.pose import eval_pose
 
 app = typer.Typer(help="Evaluate components on studio datasets (paper metrics).", no_args_is_help=True)
 

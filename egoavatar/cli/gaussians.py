@@ -14,9 +14,9 @@ import typer
 from egoavatar.bundle import AvatarBundle, register_component
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.gaussian_predictor import GaussianConfig, GaussianPredictor, export_onnx, render_gaussians, root_position
-from egoavatar.studio.capture import write_video
 from egoavatar.training.gaussian_predictor import TrainConfig, ViewDataset, checkpoint_config, load_net
 from egoavatar.training.gaussian_predictor import train as run
+from egoavatar.video import write_video
 from egoavatar.views import preset_camera
 
 app = typer.Typer(help="The GaussianPredictor (appearance): training, export, evaluation.", no_args_is_help=True)

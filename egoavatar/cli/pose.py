@@ -10,8 +10,11 @@ from typing import Annotated
 
 import typer
 
+from egoavatar.bundle import resolve_bundle_dir
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.errors import InvalidInputError
+from egoavatar.evaluation.pose import eval_pose
+from egoavatar.training import pose_detector as T
 
 app = typer.Typer(help="The EgoPoseDetector: generic pretraining, personalisation, ONNX export, evaluation.",
                   no_args_is_help=True)
@@ -52,7 +55,6 @@ def pretrain(
     resume: ResumeOpt = True,
 ) -> None:
     """Pretrain the generic detector on many random people; export it to ONNX."""
-    from egoavatar.training import pose_detector as T
 
     cfg = T.preset(preset, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads,
                    lr=lr, warmup_steps=warmup_steps)
@@ -89,8 +91,6 @@ def personalize(
 ) -> None:
     """Fine-tune the detector on the subject's data; adopt it into the bundle as `pose_detector` (with fp16 weights
     to continue from and the chain of runs in the manifest) when it validates better than the committed one."""
-    from egoavatar.bundle import resolve_bundle_dir
-    from egoavatar.training import pose_detector as T
 
     bundle_dir = bundle or resolve_bundle_dir(subject)
     datasets = T.find_datasets(data)
@@ -121,7 +121,6 @@ def export(
     weights: Annotated[bool, typer.Option(help="Also write .safetensors weights beside it.")] = False,
 ) -> None:
     """Export a checkpoint to ONNX (opset 17) with the detector's metadata."""
-    from egoavatar.training import pose_detector as T
 
     T.export_onnx(checkpoint, out, out.with_suffix(".safetensors") if weights else None)
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
@@ -139,7 +138,6 @@ def evaluate(
     flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
 ) -> None:
     """Generic vs personalised MPJPE (cm), PA-MPJPE, silhouette IoU and ms/frame on a test dataset."""
-    from egoavatar.training.pose_detector import eval_pose
 
     console.print_json(json.dumps(eval_pose(avatar, data, json_out, generic, threads, every, flip_test)))
 

@@ -6,6 +6,8 @@ import json
 import shlex
 import shutil
 import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -15,6 +17,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.errors import InvalidInputError
 from egoavatar.paths import assets_dir
+from egoavatar.studio.appearance import make_skin_detail
+from egoavatar.studio.capture import FPS, CaptureConfig
+from egoavatar.studio.capture import capture as run_capture
+from egoavatar.studio.generic import capture_generic
+from egoavatar.studio.mocap import import_clips
+from egoavatar.studio.parts import capture_parts
+from egoavatar.studio.protocol import protocol_report
 
 app = typer.Typer(help="The virtual capture studio: motion, clothing, cameras, ray-cast datasets.", no_args_is_help=True)
 
@@ -50,9 +59,6 @@ def capture(
 ) -> None:
     """Render a studio dataset (ego fisheye video + dome views + ground truth). Protocol 2, --shard or --phases
     write a parted capture (resumable: rerun the same command to continue; docs/STUDIO.md)."""
-    from egoavatar.studio.capture import CaptureConfig
-    from egoavatar.studio.capture import capture as run_capture
-    from egoavatar.studio.parts import capture_parts
 
     parted = protocol != 1 or shard is not None or phases > 1
     if out.exists() and any(out.iterdir()):
@@ -64,7 +70,6 @@ def capture(
     cfg = CaptureConfig(subject=subject, sequence=sequence, motion=list(motion or []), frames=frames, views=views,
                         size=size, ego_scale=ego_scale, outdoor=outdoor, seed=seed, workers=max(1, workers),
                         stride=stride, command=command)
-    import time
 
     if parted:
         try:
@@ -125,7 +130,6 @@ def generic(
         "simulated through every frame of the motion; 0 = the whole motion)."))] = 0.0,
 ) -> None:
     """Ego-only datasets of random people for detector pretraining (resumable; needs the 'studio' extra)."""
-    from egoavatar.studio.generic import capture_generic
 
     try:
         k, n = (int(x) for x in shard.split("/"))
@@ -149,7 +153,6 @@ def protocol(
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Per test clip, the PA-MPJPE of its poses to the nearest training pose (how unseen the test motions are)."""
-    from egoavatar.studio.protocol import protocol_report
 
     rep = protocol_report(number, subject, max(1, every))
     for clip, r in rep["clips"].items():
@@ -170,7 +173,6 @@ def import_mocap(
     out: Annotated[Path, typer.Option(help="Where the compact clips go.")] = assets_dir() / "mocap",
 ) -> None:
     """Copy BVH clips into the project as compact .npz files (with the CMU acknowledgment)."""
-    from egoavatar.studio.mocap import import_clips
 
     written = import_clips([str(s) for s in sources], out)
     console.print(f"wrote {len(written)} clips to {out}")
@@ -180,7 +182,6 @@ def import_mocap(
 @handle_errors
 def textures() -> None:
     """Rebuild assets/studio/skin_detail.png from anny's MakeHuman skin maps (needs the 'studio' extra)."""
-    from egoavatar.studio.appearance import make_skin_detail
 
     console.print(f"wrote {make_skin_detail()}")
 
@@ -192,10 +193,7 @@ def sample(
     seconds: Annotated[float, typer.Option(help="Length of the clip.")] = 12.0,
 ) -> None:
     """The committed demo sample: S1's test_hmd egocentric video (+ head_pose.csv), ego camera only."""
-    import tempfile
 
-    from egoavatar.studio.capture import FPS, CaptureConfig
-    from egoavatar.studio.capture import capture as run_capture
 
     frames = round(seconds * FPS)
     cfg = CaptureConfig(subject="s1", sequence="test_hmd", frames=frames, views="0", command="egoavatar studio sample")

@@ -6,7 +6,7 @@
 - ``geometry``: point-to-surface distance, P2SD and ego IoU of LBS / MotionDeformer / EgoDeformer (``eval geometry``);
 - ``paper``: the paper's Tables 1-3 composed from them (``eval paper``, ``eval appearance``).
 
-The detector's own evaluation (``eval pose``) is ``egoavatar.training.pose_detector.eval_pose``.
+The detector's own evaluation (``eval pose``) is ``egoavatar.evaluation.pose.eval_pose``.
 """
 
 from egoavatar.evaluation.paper import ROWS, appearance, appearance_report, markdown, orderings, paper_tables

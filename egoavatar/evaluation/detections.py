@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from egoavatar.bundle import AvatarBundle
+from egoavatar.evaluation.pose import detect_dataset
 from egoavatar.ik_solver import IKSolver
 from egoavatar.pose_detector import EgoPoseDetector
-from egoavatar.training.pose_detector import detect_dataset
 
 
 def detector_joints(avatar: str | Path, dataset: Path) -> Path:

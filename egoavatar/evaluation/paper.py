@@ -37,6 +37,7 @@ from egoavatar.errors import NotFoundError
 from egoavatar.evaluation.detections import detector_joints
 from egoavatar.evaluation.geometry import SurfaceDistance
 from egoavatar.evaluation.metrics import masked_psnr_ssim
+from egoavatar.evaluation.pose import eval_pose
 from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
 from egoavatar.headset import ego_camera_at
 from egoavatar.ik_solver import IKSolver
@@ -44,7 +45,6 @@ from egoavatar.motion_deformer import MotionDeformer
 from egoavatar.motion_prior import MotionPrior, prior_enabled, prior_path, refined_confidence
 from egoavatar.perceptual import fid, inception_features, load_network, lpips_distance
 from egoavatar.training.gaussian_predictor import ViewDataset
-from egoavatar.training.pose_detector import eval_pose
 
 Log = Callable[[str], None]
 ROWS = ("w/o E_Reg", "w/o MotionDeformer", "w/o EgoDeformer", "full", "w/ GT motion")

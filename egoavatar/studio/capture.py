@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import roma
 import torch
+from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
@@ -28,9 +29,12 @@ from egoavatar.errors import InvalidInputError
 from egoavatar.head_pose import read_head_pose_csv, write_head_pose_csv  # noqa: F401  (re-exported)
 from egoavatar.studio.appearance import OUTDOOR, STUDIO, Appearance
 from egoavatar.studio.clothing import ClothSimulator
+from egoavatar.studio.mocap import load_clip, sequence_clips
 from egoavatar.studio.render import Raycaster
+from egoavatar.studio.retarget import retarget
 from egoavatar.studio.rig import dome_cameras, ego_camera, ego_mount, head_poses
 from egoavatar.studio.scene import LABEL_HEADSET, build_scene, room_mesh
+from egoavatar.video import write_video
 
 SEQUENCES = ("train_nohmd", "train_hmd", "test_hmd", "generic", "prior_pairs", "prior_val")
 HMD_SEQUENCES = ("train_hmd", "test_hmd", "prior_pairs", "prior_val")  # recorded with the headset on
@@ -80,9 +84,6 @@ def _blend(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
 
 def sequence_motion(char: Character, clips: list[str]) -> tuple[np.ndarray, list[dict]]:
     """Retarget and concatenate clips: -> θ [T, 54] at 25 fps and per-clip spans."""
-    from egoavatar.studio.mocap import load_clip
-    from egoavatar.studio.retarget import retarget
-
     thetas, spans, t = [], [], 0
     for name in clips:
         if name in CALIBRATION_POSES:  # a calibration pose on its own, held for two seconds
@@ -177,8 +178,6 @@ def _render_frame(i: int) -> dict:
 
 def _keypoint_visibility(char, body: np.ndarray, T_head, ego: Camera, joints: np.ndarray, pix: np.ndarray,
                          hmd: bool) -> np.ndarray:
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
-
     scene = build_scene(char, body, T_head if hmd else None, None)
     rays = RayMeshIntersector(scene.mesh())
     c2w = ego.camera_to_world
@@ -207,8 +206,6 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
     t0 = time.perf_counter()
     views = select_views(cfg.views, cfg.size)
     char = char or AvatarBundle.open(cfg.subject).character()
-    from egoavatar.studio.mocap import sequence_clips
-
     clips = cfg.motion or sequence_clips(cfg.sequence)
     if motion is None:
         theta, spans = sequence_motion(char, clips)
@@ -315,26 +312,6 @@ def capture(cfg: CaptureConfig, out: Path, progress: Progress | None = None, cha
     (out / "dataset.json").write_text(json.dumps(meta, indent=1))
     (out / "README.md").write_text(dataset_readme(meta))
     return meta
-
-
-def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
-    """RGB uint8 frames -> H.264 MP4 (PyAV); even sizes are padded."""
-    import av
-
-    h, w = frames[0].shape[:2]
-    ph, pw = h + h % 2, w + w % 2
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=round(fps))
-        stream.width, stream.height, stream.pix_fmt = pw, ph, "yuv420p"
-        stream.options = {"crf": "18", "preset": "fast"}
-        for f in frames:
-            if (ph, pw) != (h, w):
-                f = np.pad(f, ((0, ph - h), (0, pw - w), (0, 0)))
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
 
 
 def dataset_readme(meta: dict) -> str:

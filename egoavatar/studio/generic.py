@@ -33,11 +33,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from egoavatar.character import skeleton as S
+from egoavatar.character.build import build_character
 from egoavatar.errors import InvalidInputError
 from egoavatar.studio.appearance import Lighting, Look, random_lighting, random_look
 from egoavatar.studio.capture import FPS, CaptureConfig, capture, sequence_motion
+from egoavatar.studio.mocap import sequence_clips
 from egoavatar.subjects import Subject, random_subject
 
 ARM_DOFS = {side: np.array([i for i, n in enumerate(S.DOF_NAMES) if n.startswith(f"{side}_") and
@@ -95,8 +98,6 @@ def ground_feet(
 
 def character_keypoints(char) -> Callable[[np.ndarray], np.ndarray]:
     """``char.keypoints`` with numpy in and out: θ [T, 54] -> world keypoints [T, 25, 3]."""
-    import torch
-
     def run(theta: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             return char.keypoints(torch.from_numpy(np.asarray(theta, np.float32))).numpy()
@@ -141,8 +142,6 @@ class PersonPlan:
 
 def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
     """The ``people`` random people of a generic capture with ``seed``, in order (pure: no files, no meshes)."""
-    from egoavatar.studio.mocap import sequence_clips
-
     rng = np.random.default_rng(seed)
     pool = sequence_clips("generic")
     plans = []
@@ -172,8 +171,6 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
     k, n = shard
     if not (n >= 1 and 0 <= k < n):
         raise InvalidInputError(f"shard must be k/n with 0 ≤ k < n, got {k}/{n}")
-    from egoavatar.character.build import build_character
-
     out.mkdir(parents=True, exist_ok=True)
     mine = [p for p in plan_people(people, seed) if p.index % n == k]
     for done, plan in enumerate(mine, 1):

@@ -29,6 +29,7 @@ from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, KEYPOINT_NAMES, NUM_KEYPOINTS
 from egoavatar.dataset import StudioDataset
 from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.evaluation.pose import detect_dataset
 from egoavatar.headset import head_poses
 from egoavatar.motion_prior import (
     FEATURES,
@@ -42,11 +43,10 @@ from egoavatar.motion_prior import (
     refine_clip,
     window_features,
 )
-from egoavatar.pose_detector import EgoPoseDetector
+from egoavatar.pose_detector import EgoPoseDetector, generic_model_path
 from egoavatar.studio.mocap import load_clip, prior_training_clips
 from egoavatar.studio.retarget import retarget
 from egoavatar.training.curves import Panel, plot_panels
-from egoavatar.training.pose_detector import detect_dataset, generic_model_path
 
 Log = Callable[[str], None]
 SUBJECTS = ("s1", "s2", "s3")

@@ -10,6 +10,7 @@ distance L1 (m), 3D joint error (m), silhouette BCE + Dice. A run directory hold
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import time
@@ -20,29 +21,35 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnx
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import save_file
 from torch import Tensor
 
+from egoavatar.bundle import register_component
 from egoavatar.cameras import Camera
+from egoavatar.character.skeleton import KEYPOINT_MIRROR
+from egoavatar.dataset import StudioDataset, body_mask, find_datasets
 from egoavatar.errors import ArtifactError, InvalidInputError
+from egoavatar.evaluation.pose import evaluate_model
+from egoavatar.paths import REPO_ROOT
 from egoavatar.pose_detector import (
     CROP_FRACTION,
     HEATMAP_STRIDE,
     META_KEY,
-    NUM_JOINTS,
     OUTPUT_NAMES,
     SILHOUETTE_STRIDE,
     CropSpec,
-    EgoPoseDetector,
     NetConfig,
     PoseNet,
+    generic_model_path,
     mirror_is_exact,
     model_metadata,
 )
+from egoavatar.training.curves import Panel, plot_panels
 
-BODY_LABELS = (1, 10)  # labels/ego values of the body parts (11 = headset, excluded)
-GENERIC_MODEL = "pose_detector_generic"  # under assets/models/: .onnx (inference) + .safetensors (fine-tuning)
 CHAIN_KEY = "egoavatar.training_chain"  # safetensors metadata: the runs and per-epoch history a model came from
 Log = Callable[[str], None]
 
@@ -72,55 +79,14 @@ class FrameSet:
                         [n for s in sets for n in s.source])
 
 
-def find_datasets(root: Path) -> list[Path]:
-    """A studio dataset directory, or a directory of them (``studio generic`` output) -> dataset dirs."""
-    root = Path(root)
-    if (root / "dataset.json").is_file():
-        return [root]
-    found = sorted(p.parent for p in root.glob("*/dataset.json"))
-    if not found:
-        raise InvalidInputError(f"{root} holds no studio dataset (no dataset.json in it or its subfolders)")
-    return found
-
-
-def load_ego_camera(dataset: Path) -> Camera:
-    """The ego camera (intrinsics; identity pose) of a studio dataset."""
-    try:
-        cams = json.loads((Path(dataset) / "cameras.json").read_text())["cameras"]
-    except (OSError, KeyError, json.JSONDecodeError) as exc:
-        raise InvalidInputError(f"{dataset}: cannot read cameras.json ({exc})") from None
-    ego = [c for c in cams if c.get("name") == "ego"]
-    if not ego:
-        raise InvalidInputError(f"{dataset}/cameras.json has no ego camera")
-    return Camera.from_json(ego[0])
-
-
-def load_motion(dataset: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """-> joints_cam [T, 25, 3], ego keypoints [T, 25, 2] (original pixels), head_pose [T, 4, 4]."""
-    try:
-        m = np.load(Path(dataset) / "motion.npz")
-        joints_world, kp2d, c2w = m["joints_world"], m["ego_keypoints_2d"], m["head_pose"]
-    except (OSError, KeyError, ValueError) as exc:
-        raise InvalidInputError(f"{dataset}: cannot read motion.npz ({exc})") from None
-    if joints_world.shape[1:] != (NUM_JOINTS, 3):
-        raise InvalidInputError(f"{dataset}: joints_world is {joints_world.shape}, expected [T, {NUM_JOINTS}, 3]")
-    w2c = np.linalg.inv(c2w)
-    joints_cam = np.einsum("tij,tkj->tki", w2c[:, :3, :3], joints_world) + w2c[:, None, :3, 3]
-    return joints_cam.astype(np.float32), kp2d.astype(np.float32), c2w
-
-
-def body_mask(labels: np.ndarray) -> np.ndarray:
-    """labels [H, W] uint8 -> [H, W] bool body without headset."""
-    return (labels >= BODY_LABELS[0]) & (labels <= BODY_LABELS[1])
-
-
 def load_frames(dataset: Path, size: int, crop_fraction: float = CROP_FRACTION, every: int = 1,
                 limit: int | None = None) -> tuple[FrameSet, CropSpec, Camera]:
     """Every ``every``-th frame (at most ``limit``) of a studio dataset as network-ready arrays."""
     dataset = Path(dataset)
-    cam = load_ego_camera(dataset)
+    ds = StudioDataset(dataset)
+    cam = ds.ego_camera
     spec = CropSpec.for_camera(cam, size, crop_fraction)
-    joints_cam, kp2d, _ = load_motion(dataset)
+    joints_cam, kp2d, _ = ds.ego_joints()
     frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
     half = size // SILHOUETTE_STRIDE
     images = np.empty((len(frames), size, size, 3), dtype=np.uint8)
@@ -172,8 +138,6 @@ def to_batch(fs: FrameSet, idx: np.ndarray) -> dict[str, Tensor]:
 
 def mirror_permutation() -> np.ndarray:
     """[25] joint index of each joint's left/right counterpart (itself for the neck)."""
-    from egoavatar.character.skeleton import KEYPOINT_MIRROR
-
     return np.asarray(KEYPOINT_MIRROR)
 
 
@@ -393,8 +357,6 @@ def load_weights(path: Path) -> tuple[dict[str, Tensor], NetConfig, dict]:
         raise ArtifactError(f"pose detector weights {path} do not exist")
     try:
         if path.suffix == ".safetensors":
-            from safetensors import safe_open
-
             with safe_open(str(path), "pt") as fh:
                 meta = json.loads(fh.metadata()[META_KEY])
                 state = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open has no __iter__)
@@ -550,8 +512,6 @@ def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | N
 # ----------------------------------------------------------------------------- curves (OpenCV; no matplotlib)
 def plot_curves(history: list[dict], path: Path, title: str = "") -> None:
     """Train/val loss (log scale) and validation MPJPE per epoch, as a PNG."""
-    from egoavatar.training.curves import Panel, plot_panels
-
     ep = list(range(1, len(history) + 1))
     split = lambda key: [(s, [r[s][key] for r in history]) for s in ("train", "val")]  # noqa: E731
     plot_panels(path, [Panel("loss (log)", ep, split("loss"), True, "epoch"),
@@ -563,8 +523,6 @@ def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = N
                 half: bool = False, chain: dict | None = None) -> Path:
     """A checkpoint -> ONNX (dynamic batch, metadata for EgoPoseDetector) and optionally .safetensors weights
     (``half``: fp16, what resuming a training chain needs; ``chain``: its runs and curves, kept in the metadata)."""
-    import onnx
-
     state, net_cfg, meta = load_weights(checkpoint)
     K = np.array(meta["K_crop"])
     crop_cam = Camera("ego_crop", "opencv_fisheye", net_cfg.size, net_cfg.size, K, np.eye(4), np.array(meta["D"]),
@@ -586,8 +544,6 @@ def export_onnx(checkpoint: Path, onnx_path: Path, weights_path: Path | None = N
     onnx.checker.check_model(model)
     onnx.save(model, str(onnx_path))
     if weights_path is not None:
-        from safetensors.torch import save_file
-
         tensors = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in state.items()}
         metadata = {META_KEY: json.dumps(meta), **({CHAIN_KEY: json.dumps(chain)} if chain is not None else {})}
         save_file(tensors, str(weights_path), metadata=metadata)
@@ -601,8 +557,6 @@ def read_chain(weights: Path) -> dict:
     epochs, in order). Empty lists when the weights carry none."""
     weights = Path(weights)
     if weights.suffix == ".safetensors" and weights.is_file():
-        from safetensors import safe_open
-
         with safe_open(str(weights), "pt") as fh:
             raw = (fh.metadata() or {}).get(CHAIN_KEY)
         if raw:
@@ -637,11 +591,6 @@ def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_di
     datasets of motions outside the training data) is lower than the committed detector's (no ``val``: always).
     Adopting writes the ONNX, the fp16 weights carrying the chain, the manifest's ``runs`` and the chain's curves.
     Returns the run's summary (``adopted``, validation figures, ``candidate`` ONNX)."""
-    import datetime
-
-    from egoavatar.bundle import register_component
-    from egoavatar.paths import REPO_ROOT
-
     committed = bundle_dir / "pose_detector.safetensors"
     init_path = init or (committed if committed.is_file() else generic_model_path(".safetensors"))
     chain = read_chain(committed) if init_path == committed else {"runs": [], "history": []}
@@ -673,89 +622,3 @@ def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_di
     curves = curves or REPO_ROOT / "docs" / "media" / f"pose_detector_{subject}_curves.png"
     plot_chain(chain, curves, f"{subject} pose detector")
     return {**summary, "run": len(chain["runs"]), "candidate": str(candidate), "curves": str(curves)}
-
-
-# ----------------------------------------------------------------------------- evaluation
-def detect_dataset(det: EgoPoseDetector, dataset: Path) -> list:
-    """A detector over every ego frame of a studio dataset -> its Detections, in frame order."""
-    dataset = Path(dataset)
-    cam = load_ego_camera(dataset)
-    _, _, c2w = load_motion(dataset)
-    out = []
-    for i in range(len(c2w)):
-        bgr = cv2.imread(str(dataset / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InvalidInputError(f"{dataset}: ego frame {i} is missing or unreadable")
-        out.append(det.detect(np.ascontiguousarray(bgr[:, :, ::-1]), cam, c2w[i]))
-    return out
-
-
-def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
-                   limit: int | None = None, flip_test: bool = True) -> dict[str, float]:
-    """Run an exported detector over a studio dataset or a parted capture (every finished part): MPJPE / PA-MPJPE
-    (camera frame, cm) overall, per joint group and per clip, silhouette IoU, ms per frame."""
-    from egoavatar.character.skeleton import KEYPOINT_GROUPS
-    from egoavatar.metrics import mpjpe, pa_mpjpe
-
-    det = EgoPoseDetector(model, threads=threads, providers=["CPUExecutionProvider"], flip_test=flip_test)
-    preds, gts, clip_of, world_err, inter, union, ms = [], [], [], [], 0, 0, []
-    for part in find_datasets(Path(dataset)):
-        cam = load_ego_camera(part)
-        joints_cam, _, c2w = load_motion(part)
-        clips = json.loads((part / "dataset.json").read_text()).get("clips") or [{"clip": part.name}]
-        frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
-        for i in frames:
-            bgr = cv2.imread(str(part / "images" / "ego" / f"{i:06d}.jpg"), cv2.IMREAD_COLOR)
-            lab = cv2.imread(str(part / "labels" / "ego" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
-            if bgr is None or lab is None:
-                raise InvalidInputError(f"{part}: frame {i} image or label is missing or unreadable")
-            d = det.detect(np.ascontiguousarray(bgr[:, :, ::-1]), cam, c2w[i])
-            preds.append(d.joints_cam)
-            ms.append(d.ms)
-            gt_world = (c2w[i, :3, :3] @ joints_cam[i].T).T + c2w[i, :3, 3]
-            world_err.append(np.linalg.norm(d.joints_world - gt_world, axis=-1).mean())
-            sil, gt = d.silhouette >= 0.5, body_mask(lab)
-            inter += int((sil & gt).sum())
-            union += int((sil | gt).sum())
-        gts.append(joints_cam[frames].astype(np.float64))
-        clip_of += [clips[0]["clip"]] * len(frames)
-    pred, gt = np.stack(preds).astype(np.float64), np.concatenate(gts)
-    err = np.linalg.norm(pred - gt, axis=-1) * 100  # [F, J] cm
-    clip_of = np.array(clip_of)
-    timed = ms[min(5, len(ms) - 1):]  # the first runs warm the session up
-    return {"mpjpe_cm": float(np.mean(mpjpe(pred, gt)) * 100), "pa_mpjpe_cm": float(np.mean(pa_mpjpe(pred, gt)) * 100),
-            "mpjpe_world_cm": float(np.mean(world_err) * 100), "silhouette_iou": inter / max(union, 1),
-            "groups_cm": {g: float(err[:, list(idx)].mean()) for g, idx in KEYPOINT_GROUPS.items()},
-            "clips_cm": {c: float(err[clip_of == c].mean()) for c in dict.fromkeys(clip_of)},
-            "frames": len(pred), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads,
-            "flip_test": det.flip_test}
-
-
-def generic_model_path(kind: str = ".onnx") -> Path:
-    from egoavatar.paths import assets_dir
-
-    return assets_dir() / "models" / f"{GENERIC_MODEL}{kind}"
-
-
-def eval_pose(avatar: str | Path, dataset: str | Path, json_out: str | Path | None = None,
-              generic: str | Path | None = None, threads: int = 1, every: int = 1, flip_test: bool = True) -> dict:
-    """Generic vs personalised detector on a test_hmd dataset -> the metrics dict (also written as JSON)."""
-    from egoavatar.bundle import AvatarBundle
-
-    bundle = AvatarBundle.open(avatar)
-    personal = evaluate_model(bundle.path("pose_detector"), Path(dataset), threads, every, flip_test=flip_test)
-    gen = evaluate_model(Path(generic) if generic else generic_model_path(), Path(dataset), threads, every,
-                         flip_test=flip_test)
-    result = {"avatar": bundle.subject, "dataset": str(dataset),
-              "mpjpe_cm_generic": gen["mpjpe_cm"], "mpjpe_cm_personalized": personal["mpjpe_cm"],
-              "pa_mpjpe_cm_generic": gen["pa_mpjpe_cm"], "pa_mpjpe_cm_personalized": personal["pa_mpjpe_cm"],
-              "mpjpe_world_cm_personalized": personal["mpjpe_world_cm"],
-              "silhouette_iou": personal["silhouette_iou"], "silhouette_iou_generic": gen["silhouette_iou"],
-              "groups_cm_personalized": personal["groups_cm"], "groups_cm_generic": gen["groups_cm"],
-              "clips_cm_personalized": personal["clips_cm"], "clips_cm_generic": gen["clips_cm"],
-              "frames": personal["frames"], "ms_per_frame_onnx": personal["ms_per_frame_onnx"], "threads": threads,
-              "flip_test": personal["flip_test"]}
-    if json_out:
-        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps(result, indent=1) + "\n")
-    return result
