@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from egoavatar.bundle import AvatarBundle
+from egoavatar.headset import head_poses
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MotionPrior, PriorState, prior_path, refined_confidence
 from egoavatar.studio.capture import sequence_motion
 from egoavatar.studio.mocap import SEQUENCES
-from egoavatar.studio.rig import head_poses
 
 
 def main() -> None:

@@ -25,8 +25,8 @@ import torch
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.errors import EgoAvatarError
+from egoavatar.headset import ego_camera
 from egoavatar.pose_detector import CropSpec, EgoPoseDetector, NetConfig, PoseNet, model_metadata
-from egoavatar.studio.rig import ego_camera
 from egoavatar.training.pose_detector import export_onnx
 
 

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from egoavatar.cameras import Camera, project_fisheye, unproject_fisheye_np
-from egoavatar.studio.rig import EGO_D, dome_cameras, ego_camera
+from egoavatar.headset import EGO_D, ego_camera
+from egoavatar.studio.rig import dome_cameras
 
 
 def _points(n=500, seed=0):

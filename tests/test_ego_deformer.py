@@ -23,6 +23,7 @@ from egoavatar.ego_deformer import (
     rigid_fit,
 )
 from egoavatar.errors import InvalidInputError
+from egoavatar.headset import ego_camera, head_poses
 from egoavatar.silhouette import (
     RenderCameras,
     SoftRasterSettings,
@@ -33,7 +34,7 @@ from egoavatar.silhouette import (
     soft_silhouette,
     soft_silhouette_torch,
 )
-from egoavatar.studio.rig import dome_cameras, ego_camera, head_poses
+from egoavatar.studio.rig import dome_cameras
 
 
 def _sphere(radius: float = 0.3, centre=(0.0, 1.0, 0.0)) -> tuple[torch.Tensor, torch.Tensor]:

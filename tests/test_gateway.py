@@ -228,7 +228,7 @@ def test_job_lifecycle_and_results(gw, http, media):
     assert http.get(f"/v1/jobs/{job_id}/frames/20", headers=h).status_code == 404
     assert http.get(f"/v1/jobs/{job_id}/frames/0", params={"view": "side"}, headers=h).status_code == 404
     bvh = http.get(f"/v1/jobs/{job_id}/motion.bvh", headers=h)
-    from egoavatar.studio.bvh import parse_bvh
+    from egoavatar.bvh import parse_bvh
 
     assert bvh.headers["x-egoavatar-motion"] == "pipeline" and parse_bvh(bvh.text).num_frames == 20
     glb = http.get(f"/v1/jobs/{job_id}/mesh/3.glb", headers=h)

@@ -97,8 +97,8 @@ def run_client(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 def test_real_stages_end_to_end(real_stack, short_clip, tmp_path):
     import json
 
+    from egoavatar.bvh import parse_bvh
     from egoavatar.splatting import load_ply
-    from egoavatar.studio.bvh import parse_bvh
 
     video, head_pose = short_clip
     out = tmp_path / "results"

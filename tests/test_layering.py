@@ -50,7 +50,6 @@ LAYERS = {
     "egoavatar.training": BESIDE,
     "egoavatar.evaluation": BESIDE,
     "egoavatar.evaluation.metrics": CORE,  # pure functions (the studio picks its test motions with one)
-    "egoavatar.metrics": CORE,
     "egoavatar.cli": TOP,
     "services": TOP,
     "clients": TOP,

@@ -11,6 +11,7 @@ import torch
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_NAMES
 from egoavatar.errors import InvalidInputError
+from egoavatar.headset import head_poses
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import (
     MotionPrior,
@@ -33,7 +34,6 @@ from egoavatar.studio.mocap import (
     prior_training_clips,
 )
 from egoavatar.studio.retarget import retarget
-from egoavatar.studio.rig import head_poses
 from egoavatar.training import motion_prior as mp
 from egoavatar.v1 import egoavatar_pb2 as pb
 

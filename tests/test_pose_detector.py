@@ -14,6 +14,7 @@ from egoavatar.cameras import Camera, project_fisheye_np
 from egoavatar.character.skeleton import KEYPOINT_MIRROR, KEYPOINT_NAMES
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.evaluation.pose import eval_pose
+from egoavatar.headset import ego_camera
 from egoavatar.pose_detector import (
     HEATMAP_STRIDE,
     NUM_JOINTS,
@@ -28,7 +29,6 @@ from egoavatar.pose_detector import (
     sample_rays,
     soft_argmax_2d,
 )
-from egoavatar.studio.rig import ego_camera
 from egoavatar.training import pose_detector as T
 
 SMALL = NetConfig(size=64, widths=(8, 16, 32), blocks=(1, 1), transformer_layers=1, heads=2, decoder=16)

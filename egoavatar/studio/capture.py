@@ -27,12 +27,13 @@ from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
 from egoavatar.head_pose import read_head_pose_csv, write_head_pose_csv  # noqa: F401  (re-exported)
+from egoavatar.headset import ego_camera, ego_mount, head_poses
 from egoavatar.studio.appearance import OUTDOOR, STUDIO, Appearance
 from egoavatar.studio.clothing import ClothSimulator
 from egoavatar.studio.mocap import load_clip, sequence_clips
 from egoavatar.studio.render import Raycaster
 from egoavatar.studio.retarget import retarget
-from egoavatar.studio.rig import dome_cameras, ego_camera, ego_mount, head_poses
+from egoavatar.studio.rig import dome_cameras
 from egoavatar.studio.scene import LABEL_HEADSET, build_scene, room_mesh
 from egoavatar.video import write_video
 

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from egoavatar.bvh import Bvh, bvh_rest_positions, read_bvh
 from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.paths import REPO_ROOT, assets_dir
-from egoavatar.studio.bvh import Bvh, bvh_rest_positions, read_bvh
 from egoavatar.studio.retarget import has_calibration_frame
 
 CMU_ACKNOWLEDGMENT = ("The data used in this project was obtained from mocap.cs.cmu.edu. "

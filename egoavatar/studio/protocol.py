@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from egoavatar.bundle import AvatarBundle
-from egoavatar.metrics import nearest_pa_mpjpe
+from egoavatar.evaluation.metrics import nearest_pa_mpjpe
 from egoavatar.studio.capture import sequence_motion
 from egoavatar.studio.mocap import sequence_clips
 

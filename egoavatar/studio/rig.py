@@ -1,23 +1,11 @@
-"""The studio's cameras: a dome of pinhole cameras around the capture volume, and the headset's fisheye
-(``egoavatar.headset``, re-exported here for the studio's modules)."""
+"""The studio's cameras: a dome of pinhole cameras around the capture volume (the headset's fisheye is
+``egoavatar.headset``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from egoavatar.cameras import Camera, look_at, pinhole_K
-from egoavatar.headset import (  # noqa: F401  (re-exported: the studio's ego camera is the headset's)
-    EGO_BELOW_CROWN_M,
-    EGO_D,
-    EGO_FOCAL_PX,
-    EGO_FOV_DEG,
-    EGO_FRONT_OF_FACE_M,
-    EGO_NATIVE,
-    EGO_TILT_DEG,
-    ego_camera,
-    ego_mount,
-    head_poses,
-)
 
 DOME_RADIUS_M = 4.0
 DOME_CENTRE = np.array([0.0, 1.0, 0.0])
