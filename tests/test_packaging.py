@@ -213,17 +213,18 @@ def test_a_service_starts_from_site_packages_through_its_entry_point(installed, 
     with redis_server() as url:
         env |= {"EGOAVATAR_REDIS_URL": url, "EGOAVATAR_GRPC_PORT": str(port), "EGOAVATAR_WARMUP": "s1",
                 "NUMBA_CACHE_DIR": str(tmp_path / "numba"), "OMP_WAIT_POLICY": "PASSIVE"}
-        log = (tmp_path / "pose.log").open("w+")
+        # the child appends (O_APPEND) and the test reads the file by name: a shared file offset would let the
+        # test's reads rewind the child's writes over its own earlier lines
+        path = tmp_path / "pose.log"
+        log = path.open("ab")
         proc = subprocess.Popen([str(installed / "bin" / "egoavatar-service"), "pose"], cwd=tmp_path, env=env,
                                 stdout=log, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + 300
             while not check("127.0.0.1", port, timeout=1.0):
-                log.seek(0)
-                assert proc.poll() is None and time.monotonic() < deadline, log.read()[-3000:]
+                assert proc.poll() is None and time.monotonic() < deadline, path.read_text()[-3000:]
                 time.sleep(0.5)
-            log.seek(0)
-            assert "stage pose warm in" in log.read()
+            assert "stage pose warm in" in path.read_text()
         finally:
             proc.terminate()
             proc.wait(30)
