@@ -18,3 +18,9 @@ def assets_dir() -> Path:
 
 def avatars_dir() -> Path:
     return assets_dir() / "avatars"
+
+
+def repo_relative(path: str | Path) -> str:
+    """A path as manifests and READMEs show it: relative to the repository when inside it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO_ROOT)) if p.is_relative_to(REPO_ROOT) else str(path)

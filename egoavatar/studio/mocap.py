@@ -19,7 +19,7 @@ import numpy as np
 
 from egoavatar.bvh import Bvh, bvh_rest_positions, read_bvh
 from egoavatar.errors import InvalidInputError, NotFoundError
-from egoavatar.paths import REPO_ROOT, assets_dir
+from egoavatar.paths import assets_dir, repo_relative
 from egoavatar.studio.retarget import has_calibration_frame
 
 CMU_ACKNOWLEDGMENT = ("The data used in this project was obtained from mocap.cs.cmu.edu. "
@@ -391,19 +391,10 @@ def import_clips(
         written.append(save_clip(clip, out / f"{name}.npz"))
         rows.append(clip)
     sources = src_dir_or_files if isinstance(src_dir_or_files, list) else [src_dir_or_files]
-    cmd = command or ("egoavatar studio import-mocap " + " ".join(shlex.quote(_shown(s)) for s in sources)
-                      + f" --out {shlex.quote(_shown(out))}")
+    cmd = command or ("egoavatar studio import-mocap " + " ".join(shlex.quote(repo_relative(s)) for s in sources)
+                      + f" --out {shlex.quote(repo_relative(out))}")
     (out / "README.md").write_text(_readme(rows, cmd))
     return written
-
-
-def _shown(path: str | Path) -> str:
-    """A path as the README shows it: relative to the repository when inside it."""
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(REPO_ROOT))
-    except ValueError:
-        return str(path)
 
 
 def _sequence_of(name: str) -> str:

@@ -39,6 +39,12 @@ class PartPlan:
     start: int
     frames: int
     phase: int
+    phases: int  # the chunk is recorded every ``phases``-th frame from ``phase``
+
+    @property
+    def recorded(self) -> int:
+        """How many frames this part records."""
+        return len(range(self.phase, self.frames, self.phases))
 
     @property
     def name(self) -> str:
@@ -58,7 +64,7 @@ def plan_parts(clip_frames: dict[str, int], chunk: int = 500, phases: int = 1) -
     # round robin over the clips (every clip's first chunk, then every second chunk, ...): any prefix of the
     # parts spreads over all the motions instead of exhausting the first clips
     chunks = [c[i] for i in range(max(map(len, per_clip), default=0)) for c in per_clip if i < len(c)]
-    return [PartPlan(p * len(chunks) + c, clip, c, start, frames, p)
+    return [PartPlan(p * len(chunks) + c, clip, c, start, frames, p, phases)
             for p in range(phases) for c, (clip, start, frames) in enumerate(chunks)]
 
 
@@ -84,24 +90,22 @@ def capture_parts(cfg: CaptureConfig, out: Path, protocol: int = 2, chunk: int =
     plans = plan_parts({c: len(th) for c, th in motions.items()}, chunk, phases)
     mine = [p for p in plans if p.index % n == k]
     out.mkdir(parents=True, exist_ok=True)
-    total = sum(len(range(p.phase, p.frames, phases)) for p in mine)
+    total = sum(p.recorded for p in mine)
     done = recorded = 0
     for plan in mine:
         target = out / plan.name
-        frames = len(range(plan.phase, plan.frames, phases))
         if not (target / "dataset.json").is_file():
             theta, spans = window_motion(motions[plan.clip], [{"clip": plan.clip, "start": 0, "frames": len(motions[plan.clip])}],
                                          plan.start, plan.frames)
-            part_cfg = replace(cfg, motion=[plan.clip], stride=phases, offset=plan.phase, seed=cfg.seed * 10007 + plan.chunk,
-                               workers=cfg.workers)
+            part_cfg = replace(cfg, motion=[plan.clip], stride=phases, offset=plan.phase, seed=cfg.seed * 10007 + plan.chunk)
             capture(part_cfg, target, None, char=char, motion=(theta, spans))
-            recorded += frames
-        done += frames
+            recorded += plan.recorded
+        done += plan.recorded
         if progress:
             progress(done, total)
     finished = finished_parts(out)
     index = {"protocol": protocol, "subject": cfg.subject, "sequence": cfg.sequence, "chunk": chunk, "phases": phases,
-             "clips": clips, "parts": [p.name for p in plans], "frames": sum(len(range(p.phase, p.frames, phases)) for p in plans),
+             "clips": clips, "parts": [p.name for p in plans], "frames": sum(p.recorded for p in plans),
              "finished_parts": len(finished), "config": asdict(cfg), "command": cfg.command,
              "this_shard": {"shard": f"{k}/{n}", "recorded_frames": recorded, "seconds": time.perf_counter() - t0}}
     if {p.name for p in finished} >= {p.name for p in plans}:

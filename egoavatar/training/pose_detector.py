@@ -34,7 +34,7 @@ from egoavatar.character.skeleton import KEYPOINT_MIRROR
 from egoavatar.dataset import StudioDataset, body_mask, find_datasets
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.evaluation.pose import evaluate_model
-from egoavatar.paths import REPO_ROOT
+from egoavatar.paths import REPO_ROOT, repo_relative
 from egoavatar.pose_detector import (
     CROP_FRACTION,
     HEATMAP_STRIDE,
@@ -583,12 +583,6 @@ def plot_chain(chain: dict, path: Path, title: str = "") -> None:
         plot_curves(chain["history"], path, title + f" ({len(chain['runs'])} runs, {len(chain['history'])} epochs)")
 
 
-def _shown(path: Path) -> str:
-    """A path as the manifest records it: relative to the repository when inside it."""
-    path = Path(path).resolve()
-    return str(path.relative_to(REPO_ROOT)) if path.is_relative_to(REPO_ROOT) else str(path)
-
-
 def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_dir: Path, subject: str, command: str,
                 init: Path | None = None, val: list[Path] | None = None, rehearsal: Path | None = None,
                 log: Log = print, curves: Path | None = None, resume: bool = True) -> dict:
@@ -612,7 +606,7 @@ def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_di
     summary = {"command": command, "date": datetime.date.today().isoformat(),
                "data": sorted({str(d.parent if d.name.startswith("part_") else d) for d in datasets}),
                "frames": sum(dataset_frames(d) for d in datasets), "val": [str(v) for v in (val or [])],
-               "init": _shown(init_path), "run_dir": str(run_dir), "steps": history[-1]["step"] if history else 0,
+               "init": repo_relative(init_path), "run_dir": str(run_dir), "steps": history[-1]["step"] if history else 0,
                "minutes": round(history[-1]["minutes"], 1) if history else 0.0,
                "val_mpjpe_cm": None if new is None else round(new, 3),
                "committed_val_mpjpe_cm": None if old is None else round(old, 3), "adopted": old is None or new < old}
