@@ -215,8 +215,8 @@ def test_kill_9_of_stateful_and_render_workers_with_real_models(tmp_path):
 
 
 def _serve_in_thread(url: str, warmup: str):
-    from egoavatar.pipeline.service import ServiceSettings, serve
     from egoavatar.pipeline.topology import free_port
+    from services.stage import ServiceSettings, serve
 
     port, stop = free_port(), threading.Event()
     s = ServiceSettings(stage="render", redis_url=url, grpc_port=port, warmup=warmup, block_ms=50)

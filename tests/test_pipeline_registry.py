@@ -9,11 +9,11 @@ import pytest
 
 from egoavatar.errors import InvalidInputError
 from egoavatar.pipeline import registry, transport
-from egoavatar.pipeline.service import SERVICERS, ServiceSettings
 from egoavatar.pipeline.stage import PassThrough
 from egoavatar.pipeline.stages import GeometryStage, IKStage, PoseStage, RenderStage
 from egoavatar.pipeline.worker import WorkerConfig
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
+from services.stage import SERVICERS, ServiceSettings
 
 
 def test_the_stage_objects_and_the_transport_follow_the_registry():

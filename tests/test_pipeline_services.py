@@ -113,8 +113,8 @@ def test_sigterm_is_graceful(tmp_path):
 
 def test_direct_calls_keep_state_for_a_bounded_number_of_sessions():
     from egoavatar.pipeline.messages import STAGE_TYPES
-    from egoavatar.pipeline.service import StageServicer
     from egoavatar.pipeline.stage import PassThrough
+    from services.stage import StageServicer
 
     servicer = StageServicer(PassThrough("ik", *STAGE_TYPES["ik"], stateful=True), max_sessions=3)
     for s in ("a", "b", "c", "a", "d"):  # "b" is the least recently used when "d" arrives

@@ -18,11 +18,11 @@ from test_pipeline_real import _Records
 from egoavatar.cli.stack import _port_free
 from egoavatar.errors import InternalError
 from egoavatar.pipeline.healthcheck import check, check_target
-from egoavatar.pipeline.service import ServiceSettings, bind_first_free, candidate_ports, serve
 from egoavatar.pipeline.topology import free_port
 from services.gateway.context import Gateway
 from services.gateway.core.config import Settings
 from services.gateway.main import create_app
+from services.stage import ServiceSettings, bind_first_free, candidate_ports, serve
 
 
 def _wait(predicate, timeout_s: float, what: str) -> None:

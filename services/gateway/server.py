@@ -17,11 +17,11 @@ import uvicorn
 from grpc_health.v1 import health_pb2
 from pydantic import ValidationError
 
-from egoavatar.pipeline.service import setup_logging
 from services.gateway.context import Gateway
 from services.gateway.core.config import Settings
 from services.gateway.headset import SERVICE_NAME, build_server
 from services.gateway.main import create_app
+from services.logs import setup_logging
 
 log = logging.getLogger("egoavatar.gateway")
 

@@ -1,6 +1,6 @@
-"""The ik stage service: thin wiring around egoavatar.pipeline (configuration: EGOAVATAR_* env)."""
+"""The ik stage service: thin wiring around services.stage (configuration: EGOAVATAR_* env)."""
 
-from egoavatar.pipeline.service import main as serve_stage
+from services.stage import main as serve_stage
 
 
 def main() -> None:

@@ -1,14 +1,12 @@
-"""One stage as a service: the Redis worker loop, a gRPC server (unary + streaming RPCs for direct
-calls, standard health and reflection), Prometheus metrics and JSON logs; configured from the
-environment (``EGOAVATAR_*``). ``services/<stage>/server.py`` (run by ``egoavatar-service <stage>``) wraps ``main``.
+"""What every stage service owns: its settings (``EGOAVATAR_*``), the Redis worker loop around the pipeline's stage,
+a gRPC server (unary + streaming RPCs for direct calls, standard health and reflection), Prometheus metrics and JSON
+logs. ``services/<stage>/server.py`` (run by ``egoavatar-service <stage>``) calls ``main`` with its stage's name.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import signal
-import sys
 import threading
 import time
 from concurrent import futures
@@ -31,6 +29,7 @@ from egoavatar.pipeline.transport import RedisBus
 from egoavatar.pipeline.warmup import warm_stage
 from egoavatar.pipeline.worker import StageWorker, WorkerConfig
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
+from services.logs import setup_logging
 
 
 class ServiceSettings(BaseSettings):
@@ -69,23 +68,6 @@ class ServiceSettings(BaseSettings):
 
     def worker_config(self) -> WorkerConfig:
         return WorkerConfig(**{f.name: getattr(self, f.name) for f in fields(WorkerConfig)})
-
-
-class JsonFormatter(logging.Formatter):
-    def format(self, record: logging.LogRecord) -> str:
-        out = {"ts": round(record.created, 3), "level": record.levelname, "logger": record.name, "msg": record.getMessage()}
-        for key in ("stage", "session", "seq"):
-            if hasattr(record, key):
-                out[key] = getattr(record, key)
-        if record.exc_info:
-            out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out)
-
-
-def setup_logging(level: str) -> None:
-    h = logging.StreamHandler(sys.stdout)
-    h.setFormatter(JsonFormatter())
-    logging.basicConfig(level=level.upper(), handlers=[h], force=True)
 
 
 def build_stage(settings: ServiceSettings) -> Stage:
@@ -264,6 +246,3 @@ def main(stage: str | None = None) -> None:
     settings = ServiceSettings(**({"stage": stage} if stage else {}))
     serve(settings)
 
-
-if __name__ == "__main__":
-    main()
