@@ -19,14 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.headset import stream
+from clients.rest import EgoAvatarClient
+from egoavatar.head_pose import read_head_pose_csv
+from egoavatar.pipeline.topology import stack_process
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-
-from clients.headset import stream  # noqa: E402
-from clients.rest import EgoAvatarClient  # noqa: E402
-from egoavatar.pipeline.topology import stack_process  # noqa: E402
-from egoavatar.studio.capture import read_head_pose_csv  # noqa: E402
 
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
 TOKEN = "bench-token-0001"

@@ -34,7 +34,7 @@ from egoavatar.pipeline.topology import LocalStack
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.video import read_video
-from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera
+from egoavatar.views import REST_ROOT, camera_to_proto, named_view
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
@@ -56,7 +56,7 @@ class Clip:
     def frame(self, session: str, seq: int, flow: int) -> pb.EgoFrame:
         k = seq % len(self.images)
         view = pb.VirtualCamera()
-        camera_to_proto(preset_camera("front", REST_ROOT, seq, size=self.view), view)
+        camera_to_proto(named_view("front", REST_ROOT, seq, size=self.view), view)
         return ego_frame(self.images[k], "jpeg", self.w, self.h, self.poses[k], session_id=session, seq=seq,
                          avatar="s1", flow=flow, views=[view])
 

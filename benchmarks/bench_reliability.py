@@ -9,21 +9,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from clients.headset import stream
+from clients.rest import EgoAvatarClient
+from egoavatar.head_pose import read_head_pose_csv
+from egoavatar.pipeline.topology import stack_process
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-
-from clients.headset import stream  # noqa: E402
-from clients.rest import EgoAvatarClient  # noqa: E402
-from egoavatar.head_pose import read_head_pose_csv  # noqa: E402
-from egoavatar.pipeline.topology import stack_process  # noqa: E402
 
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
 TOKENS = {"headset": "tokH-bench-reliability-0001", "tenantA": "tokA-bench-reliability-0002",

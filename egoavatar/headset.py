@@ -64,7 +64,7 @@ def head_poses(char: Character, theta: torch.Tensor) -> np.ndarray:
 
 def headset_camera(width: int, height: int, camera_to_world) -> Camera:
     """The headset's fisheye at this frame size and pose (``camera_to_world``: 16 values or [4, 4]), checked."""
-    if abs(width / height - EGO_NATIVE[0] / EGO_NATIVE[1]) > 0.01:
+    if width <= 0 or height <= 0 or abs(width / height - EGO_NATIVE[0] / EGO_NATIVE[1]) > 0.01:
         raise InvalidInputError(f"the headset camera is {EGO_NATIVE[0]}×{EGO_NATIVE[1]} (5:4); got {width}×{height}")
     c2w = np.asarray(camera_to_world, dtype=np.float64)
     if c2w.size != 16:

@@ -1,4 +1,4 @@
-"""Virtual output cameras: presets (front, orbit, ego) and JSON/protobuf camera descriptions."""
+"""Virtual output cameras: the named views (front, orbit, side, back, ego) and JSON/protobuf camera descriptions."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 from egoavatar.cameras import Camera, look_at, pinhole_K
 from egoavatar.errors import InvalidInputError
 
-PRESETS = ("front", "orbit", "ego", "side", "back")
+NAMED_VIEWS = ("front", "orbit", "ego", "side", "back")
 DEFAULT_SIZE = 256
 ORBIT_DEG_PER_FRAME = 3.0
 REST_ROOT = np.array([0.0, 0.9, 0.0])  # the root of a standing avatar: the views' target before the first pose
@@ -18,8 +18,8 @@ def _pinhole(name: str, size: int, eye: np.ndarray, target: np.ndarray, fov_deg:
     return Camera(name, "pinhole", size, size, pinhole_K(f, size, size), look_at(eye, target))
 
 
-def preset_camera(name: str, root: np.ndarray, seq: int, ego: Camera | None = None, size: int = DEFAULT_SIZE) -> Camera:
-    """A preset view following the avatar: root [3] is the skeleton root (pelvis) position in world."""
+def named_view(name: str, root: np.ndarray, seq: int, ego: Camera | None = None, size: int = DEFAULT_SIZE) -> Camera:
+    """A named view following the avatar: root [3] is the skeleton root (pelvis) position in world."""
     target = np.array([root[0], max(root[1], 0.5), root[2]])
     dist = 3.0
     if name == "ego":
@@ -36,7 +36,7 @@ def preset_camera(name: str, root: np.ndarray, seq: int, ego: Camera | None = No
     elif name == "back":
         eye = target + np.array([0.0, 0.3, -dist])
     else:
-        raise InvalidInputError(f"unknown view preset {name!r}; known: {', '.join(PRESETS)}")
+        raise InvalidInputError(f"unknown named view {name!r}; known: {', '.join(NAMED_VIEWS)}")
     return _pinhole(name, size, eye, target)
 
 

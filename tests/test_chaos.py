@@ -29,7 +29,7 @@ from clients.headset import stream
 from egoavatar.pipeline.local_redis import RedisServer
 from egoavatar.pipeline.topology import LocalStack
 from egoavatar.v1 import egoavatar_pb2 as pb
-from services.gateway.media import Mp4Writer
+from egoavatar.video import Mp4Writer
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]

@@ -41,7 +41,8 @@ def test_there_are_committed_manifests():
 
 
 def test_the_two_pose_evaluation_commands_take_the_same_options():
-    """`egoavatar pose eval` and `egoavatar eval pose` both take --dataset, --avatar, --json, --generic."""
+    """`egoavatar eval pose` and its old spelling `egoavatar pose eval` (hidden, the same function) take --dataset,
+    --avatar, --json, --generic."""
     for words in (["pose", "eval"], ["eval", "pose"]):
         r = CliRunner().invoke(app, [*words, "--help"], terminal_width=200)
         assert r.exit_code == 0, r.output

@@ -13,7 +13,7 @@ from gateway_harness import local_gateway
 from clients.headset.__main__ import main as headset_main
 from clients.rest import ApiError, EgoAvatarClient
 from clients.rest.__main__ import main as rest_main
-from services.gateway.media import Mp4Writer
+from egoavatar.video import Mp4Writer
 
 SAMPLE = Path(__file__).resolve().parents[1] / "assets" / "samples" / "s1_test_hmd"
 A = "tokA-test-0001"

@@ -25,7 +25,7 @@ from test_readiness import _free_run
 from egoavatar.pipeline.topology import free_port
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
-from services.gateway.media import Mp4Writer
+from egoavatar.video import Mp4Writer
 
 pytestmark = pytest.mark.skipif(os.environ.get("EGOAVATAR_COMPOSE_TEST") != "1",
                                 reason="needs the Docker engine and the images: make compose-test")

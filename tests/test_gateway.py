@@ -26,6 +26,7 @@ from clients.headset import stream
 from egoavatar.errors import ArtifactError, InvalidInputError, NotFoundError
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
+from egoavatar.video import Mp4Writer
 from services.gateway.core.config import Settings
 from services.gateway.core.errors import (
     PayloadTooLargeError,
@@ -35,7 +36,6 @@ from services.gateway.core.errors import (
     status_of,
 )
 from services.gateway.main import create_app
-from services.gateway.media import Mp4Writer
 from services.gateway.views import parse_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -155,7 +155,7 @@ def test_view_specs():
     assert parse_views(json.dumps([rows]), 6, 10**6).cameras == spec.cameras
     views = spec.cameras_for(3, np.array([0.0, 0.9, 0.0]), np.eye(4), (320, 256))
     assert [v.name for v in views] == ["orbit", "top"] and len(views[1].world_to_camera) == 16
-    for bad, msg in [("sideways", "unknown view preset"), ("[1]", "preset name or a camera"), ("[{", "not valid JSON"),
+    for bad, msg in [("sideways", "unknown named view"), ("[1]", "view name or a camera"), ("[{", "not valid JSON"),
                      (json.dumps([{**cam, "width": 4}]), "8..4096"), (json.dumps([{**cam, "name": "a b"}]), "name"),
                      (json.dumps([{**cam, "world_to_camera": (2 * np.eye(4)).ravel().tolist()}]), "rigid"),
                      (json.dumps([{**cam, "name": "viewer"}]), "reserved"),
@@ -274,7 +274,7 @@ def test_a_tenant_sees_only_its_own_jobs(http, media):
     ("nan_json", 422, "NaN"),
     ("short_pose", 422, "has 5 poses; the video has 20 frames"),
     ("avatar", 422, "unknown avatar 'nobody'"),
-    ("views", 422, "unknown view preset"),
+    ("views", 422, "unknown named view"),
     ("preset", 422, "preset must be realtime or quality"),
     ("field", 422, "unknown form field"),
 ])
@@ -340,7 +340,8 @@ def test_failed_authentication_is_rate_limited_per_address(gw):
 
     invalid, blocked = AUTH_FAILURES.labels("invalid"), AUTH_FAILURES.labels("blocked")
     before = invalid._value.get(), blocked._value.get()
-    s = gw.gateway.settings.model_copy(update={"auth_fail_burst": 20})
+    # a refill slow enough that no slow machine earns a 21st try during the 200 requests (0.2/s would in 5 s)
+    s = gw.gateway.settings.model_copy(update={"auth_fail_burst": 20, "auth_fail_per_s": 1e-4})
     with TestClient(create_app(settings=s)) as c:
         codes = [c.get("/v1/jobs", headers=auth("wrong-token-0000")).status_code for _ in range(200)]
         assert set(codes[:20]) == {401} and set(codes[20:]) == {429}, codes[:25]
@@ -471,23 +472,24 @@ def _raw_stream(target: str, requests: list[pb.HeadsetRequest], token: str | Non
 
 
 def test_headset_refuses_bad_calls(gw):
-    cfg = pb.HeadsetRequest(config=pb.SessionConfig(avatar="s1", view_presets=["front"]))
+    cfg = pb.HeadsetRequest(config=pb.SessionConfig(avatar="s1", named_views=["front"]))
     for token in (None, "wrong-token"):
         with pytest.raises(grpc.RpcError) as e:
             _raw_stream(gw.grpc_target, [cfg], token)
         assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
     bad = [([pb.HeadsetRequest(frame=pb.EgoFrame())], "first message"),
            ([pb.HeadsetRequest(config=pb.SessionConfig(avatar="nobody"))], "unknown avatar"),
-           ([pb.HeadsetRequest(config=pb.SessionConfig(view_presets=["sideways"]))], "unknown view preset")]
+           ([pb.HeadsetRequest(config=pb.SessionConfig(named_views=["sideways"]))], "unknown named view")]
     for reqs, msg in bad:
         with pytest.raises(grpc.RpcError) as e:
             _raw_stream(gw.grpc_target, reqs)
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and msg in e.value.details()
     # a bad frame is answered (invalid_input) and the session goes on
     img = cv2.imencode(".jpg", np.zeros((256, 320, 3), np.uint8))[1].tobytes()
-    good = pb.EgoFrame(image=img, encoding="jpeg", width=320, height=256)
+    good = pb.EgoFrame(image=img, encoding="jpeg", header=pb.FrameHeader(image_width=320, image_height=256))
     good.header.seq, good.header.capture_time = 1, time.time()
-    nan = pb.EgoFrame(image=img, encoding="jpeg", width=320, height=256, camera_to_world=[float("nan")] * 16)
+    nan = pb.EgoFrame(image=img, encoding="jpeg",
+                      header=pb.FrameHeader(image_width=320, image_height=256, camera_to_world=[float("nan")] * 16))
     out = _raw_stream(gw.grpc_target, [cfg, pb.HeadsetRequest(frame=nan), pb.HeadsetRequest(frame=good)])
     assert out[0].WhichOneof("msg") == "session_id"
     results = {r.result.WhichOneof("result"): r.result for r in out[1:]}

@@ -245,7 +245,7 @@ def test_the_body_stays_opaque_at_four_times_the_resolution(s1):
     import cv2
 
     from egoavatar.gaussian_predictor import render_gaussians
-    from egoavatar.views import preset_camera
+    from egoavatar.views import named_view
 
     cfg = GaussianConfig(uv_resolution=128, width=0.125)
     table = TexelTable.build(s1, 128)
@@ -255,8 +255,8 @@ def test_the_body_stays_opaque_at_four_times_the_resolution(s1):
         net.base[:, 55:59] = -10.0  # what free training drifted to: tiny splats, low opacity
         g = {k: v[0] for k, v in assemble(net(normal_map(n, table), torch.zeros(1, 3)), table, pos, q, cfg).items()}
     root = s1.joint_centers[0].numpy()
-    _, a_lo = render_gaussians(g, preset_camera("front", root, 0, size=96))
-    _, a_hi = render_gaussians(g, preset_camera("front", root, 0, size=384))
+    _, a_lo = render_gaussians(g, named_view("front", root, 0, size=96))
+    _, a_hi = render_gaussians(g, named_view("front", root, 0, size=384))
     inside = cv2.resize((a_lo.numpy() > 0.5).astype(np.uint8), (384, 384), interpolation=cv2.INTER_NEAREST) > 0
     inside = cv2.erode(inside.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # away from the contour
     assert inside.sum() > 2000

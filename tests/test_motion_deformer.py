@@ -29,7 +29,7 @@ from egoavatar.training.motion_deformer import (
     geometry_losses,
     graph_consistency_cm2,
     plot_losses,
-    preset,
+    recipe,
     train,
 )
 
@@ -207,7 +207,7 @@ def test_training_reduces_the_vertex_error_and_resumes(s1, tmp_path, monkeypatch
 
     data = _synthetic_data(s1)
     monkeypatch.setattr(T, "load_geometry_data", lambda *a, **k: data)
-    cfg = preset("tiny", steps=10, batch=2, eval_every=5, checkpoint_every=5, eg_only_fraction=0.0, lr=1e-2,
+    cfg = recipe("tiny", steps=10, batch=2, eval_every=5, checkpoint_every=5, eg_only_fraction=0.0, lr=1e-2,
                  max_minutes=10.0, val_fraction=0.0, chamfer_points=64)
     cfg.weights.silhouette = 0.0
     ck = train(cfg, tmp_path / "ds", tmp_path / "run", s1, log=lambda m: None)
@@ -215,7 +215,7 @@ def test_training_reduces_the_vertex_error_and_resumes(s1, tmp_path, monkeypatch
     assert hist[-1]["train"]["vertex"] < 0.8 * hist[0]["train"]["vertex"]
     assert (tmp_path / "run" / "loss.png").is_file()
     # resume: continue from step 10 to 12
-    cfg2 = preset("tiny", steps=12, batch=2, eval_every=2, checkpoint_every=2, eg_only_fraction=0.0, lr=1e-2,
+    cfg2 = recipe("tiny", steps=12, batch=2, eval_every=2, checkpoint_every=2, eg_only_fraction=0.0, lr=1e-2,
                   max_minutes=10.0, val_fraction=0.0, chamfer_points=64)
     cfg2.weights.silhouette = 0.0
     lines: list[str] = []
@@ -228,7 +228,7 @@ def test_losses_include_every_term(s1):
     data = _synthetic_data(s1, 4)
     m = MotionDeformerNet(s1)
     _randomise(m, 0.01)
-    loss, parts = geometry_losses(m, data, torch.arange(2), None, preset("tiny").weights, torch.Generator(), 64)
+    loss, parts = geometry_losses(m, data, torch.arange(2), None, recipe("tiny").weights, torch.Generator(), 64)
     assert set(parts) == {"vertex", "chamfer", "graph", "laplacian", "offset", "loss"}
     loss.backward()
     assert m.node_w.grad is not None and m.vert_head.weight.grad is not None

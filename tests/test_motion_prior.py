@@ -139,11 +139,10 @@ def test_refined_confidence_keeps_frames_without_detections_missing():
 def _ik_stage_run(stage: IKStage, joints, conf, head, frames: int) -> np.ndarray:
     state, thetas = None, []
     for t in range(frames):
-        msg = pb.PoseDetections(width=320, height=256)
-        msg.header.avatar = "s1"
+        msg = pb.PoseDetections(header=pb.FrameHeader(avatar="s1", image_width=320, image_height=256))
         msg.joints_world[:] = joints[t].ravel().tolist()
         msg.confidence[:] = conf[t].tolist()
-        msg.camera_to_world[:] = head[t].ravel().tolist()
+        msg.header.camera_to_world[:] = head[t].ravel().tolist()
         out, state = stage.process(msg, state)
         thetas.append(np.array(out.theta))
     return np.stack(thetas)

@@ -14,11 +14,12 @@ from test_pipeline_services import sample_frames
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.pipeline.client import ResultReader, result_header, submit
+from egoavatar.pipeline.messages import ego_frame
 from egoavatar.pipeline.topology import LocalStack
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.studio.capture import read_head_pose_csv
 from egoavatar.v1 import egoavatar_pb2 as pb
-from egoavatar.views import camera_to_proto, preset_camera
+from egoavatar.views import camera_to_proto, named_view
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 30
@@ -36,12 +37,9 @@ def test_sample_clip_through_the_real_stage_services(tmp_path):
         bus = RedisBus.from_url(url)
         t0 = time.time()
         for i, img in enumerate(images):
-            f = pb.EgoFrame(image=img, encoding="jpeg", width=320, height=256)
-            f.camera_to_world[:] = poses[i].ravel().tolist()
-            h = f.header
-            h.session_id, h.seq, h.avatar, h.preset, h.flow = "e2e", i, "s1", "realtime", pb.LOSSLESS
-            camera_to_proto(preset_camera("front", np.array([0.0, 0.9, 0.0]), i, size=96), h.views.add())
-            submit(bus, f)
+            view = pb.VirtualCamera()
+            camera_to_proto(named_view("front", np.array([0.0, 0.9, 0.0]), i, size=96), view)
+            submit(bus, ego_frame(img, "jpeg", 320, 256, poses[i], session_id="e2e", seq=i, avatar="s1", views=[view]))
         res = ResultReader(bus, "e2e").collect(N, 600)
         elapsed = time.time() - t0
     assert [result_header(r).seq for r in res] == list(range(N))

@@ -20,12 +20,13 @@ from test_pipeline_services import sample_frames
 
 from egoavatar.pipeline.client import ResultReader, result_header, submit
 from egoavatar.pipeline.healthcheck import check
+from egoavatar.pipeline.messages import ego_frame as make_ego_frame
 from egoavatar.pipeline.topology import LocalStack
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.studio.capture import read_head_pose_csv
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
-from egoavatar.views import camera_to_proto, preset_camera
+from egoavatar.views import camera_to_proto, named_view
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = ["pose", "ik", "geometry", "render"]
@@ -39,12 +40,10 @@ def head_poses() -> np.ndarray:
 
 def ego_frame(session: str, seq: int, image: bytes, camera_to_world, avatar: str = "s1", width: int = 320,
               height: int = 256) -> pb.EgoFrame:
-    f = pb.EgoFrame(image=image, encoding="jpeg", width=width, height=height)
-    f.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
-    h = f.header
-    h.session_id, h.seq, h.avatar, h.preset, h.flow = session, seq, avatar, "realtime", pb.LOSSLESS
-    camera_to_proto(preset_camera("front", np.array([0.0, 0.9, 0.0]), seq, size=VIEW), h.views.add())
-    return f
+    view = pb.VirtualCamera()
+    camera_to_proto(named_view("front", np.array([0.0, 0.9, 0.0]), seq, size=VIEW), view)
+    return make_ego_frame(image, "jpeg", width, height, camera_to_world, session_id=session, seq=seq, avatar=avatar,
+                          views=[view])
 
 
 def assert_rendered(res: pb.FrameResult) -> None:

@@ -16,6 +16,7 @@ from redis_server import redis_server
 
 from egoavatar.pipeline.client import ResultReader, result_header, submit
 from egoavatar.pipeline.healthcheck import check
+from egoavatar.pipeline.messages import ego_frame
 from egoavatar.pipeline.topology import LocalStack, interpolate, load_compose
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
@@ -39,9 +40,7 @@ def sample_frames(n: int) -> list[bytes]:
 
 def push(bus: RedisBus, session: str, images: list[bytes], start: int = 0, delay_s: float = 0.0) -> None:
     for i, img in enumerate(images, start):
-        f = pb.EgoFrame(image=img, encoding="jpeg", width=320, height=256)
-        f.header.session_id, f.header.seq, f.header.avatar = session, i, "s1"
-        submit(bus, f)
+        submit(bus, ego_frame(img, "jpeg", 320, 256, session_id=session, seq=i, avatar="s1"))
         if delay_s:
             time.sleep(delay_s)
 

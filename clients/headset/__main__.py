@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--token", default=os.environ.get("EGOAVATAR_TOKEN", ""))
     ap.add_argument("--head-pose", type=Path, default=None, help="head_pose.csv (else the gateway assumes a static pose)")
     ap.add_argument("--avatar", default="s1")
-    ap.add_argument("--views", default="front", help="presets, comma-separated: front, orbit, ego")
+    ap.add_argument("--views", default="front", help="named views, comma-separated: front, orbit, ego")
     ap.add_argument("--preset", default="realtime", choices=["realtime", "quality"])
     ap.add_argument("--fps", type=float, default=None, help="send rate (default: the video's native rate)")
     ap.add_argument("--frames", type=int, default=None, help="stop after this many frames")

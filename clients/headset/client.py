@@ -89,7 +89,7 @@ def stream(target: str, token: str, source: str | int | Path, head_pose: np.ndar
         Path(out_dir).mkdir(parents=True, exist_ok=True)
 
     def requests() -> Iterator[pb.HeadsetRequest]:
-        yield pb.HeadsetRequest(config=pb.SessionConfig(avatar=avatar, view_presets=list(views), preset=preset,
+        yield pb.HeadsetRequest(config=pb.SessionConfig(avatar=avatar, named_views=list(views), preset=preset,
                                                         flow=pb.LOSSLESS if lossless else pb.LIVE))
         t0 = time.time()
         for seq, img in enumerate(frames):
@@ -100,9 +100,10 @@ def stream(target: str, token: str, source: str | int | Path, head_pose: np.ndar
             ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
             if not ok:
                 continue
-            f = pb.EgoFrame(image=jpg.tobytes(), encoding="jpeg", width=img.shape[1], height=img.shape[0])
+            f = pb.EgoFrame(image=jpg.tobytes(), encoding="jpeg")
+            f.header.image_width, f.header.image_height = img.shape[1], img.shape[0]
             if head_pose is not None and len(head_pose):
-                f.camera_to_world.extend(np.asarray(head_pose[min(seq, len(head_pose) - 1)], float).ravel().tolist())
+                f.header.camera_to_world.extend(np.asarray(head_pose[min(seq, len(head_pose) - 1)], float).ravel().tolist())
             now = time.time()
             f.header.seq, f.header.capture_time = seq, now
             with lock:

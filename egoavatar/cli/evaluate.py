@@ -36,9 +36,12 @@ def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out:
          generic: Annotated[Path | None, typer.Option(help="Generic ONNX to compare with (default "
                                                           "assets/models/pose_detector_generic.onnx).")] = None,
          flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
+         threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
+         every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
          ) -> None:
-    """EgoPoseDetector: MPJPE generic vs personalised, PA-MPJPE, silhouette IoU, ONNX ms/frame."""
-    _emit(eval_pose(avatar, dataset, json_out, generic, flip_test=flip_test), None)
+    """EgoPoseDetector: MPJPE generic vs personalised (per joint group and clip), PA-MPJPE, silhouette IoU,
+    ONNX ms/frame."""
+    _emit(eval_pose(avatar, dataset, json_out, generic, threads, every, flip_test), None)
 
 
 @app.command()

@@ -17,7 +17,7 @@ from egoavatar.gaussian_predictor import GaussianConfig, GaussianPredictor, expo
 from egoavatar.training.gaussian_predictor import TrainConfig, ViewDataset, checkpoint_config, load_net
 from egoavatar.training.gaussian_predictor import train as run
 from egoavatar.video import write_video
-from egoavatar.views import preset_camera
+from egoavatar.views import named_view
 
 app = typer.Typer(help="The GaussianPredictor (appearance): training, export, evaluation.", no_args_is_help=True)
 
@@ -135,7 +135,7 @@ def media(
     for k, f in enumerate(track(idx, description="orbit", console=console)):
         g = gp.predict(data.vertices[f], root_position(data.theta[f], gp.char))
         root = root_position(data.theta[f], gp.char)
-        rgb, _ = render_gaussians(g, preset_camera("orbit", root, 4 * k, size=size))
+        rgb, _ = render_gaussians(g, named_view("orbit", root, 4 * k, size=size))
         video.append((rgb.numpy() * 255).astype(np.uint8))
     mp4 = out / f"gaussian_predictor_{bundle.subject}_orbit.mp4"
     write_video(mp4, video, 25.0 / stride)

@@ -33,9 +33,9 @@ def train(
     out: Annotated[Path, typer.Option(help="Run directory (checkpoint.pt, log.jsonl, loss.png).")] = Path(
         "runs/motion_deformer/default"),
     avatar: AvatarOpt = "s1",
-    preset: Annotated[str, typer.Option(help="tiny (minutes) or default (≤ 60 CPU minutes).")] = "default",
-    steps: Annotated[int | None, typer.Option(help="Override the preset's steps.")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help="Override the preset's time budget.")] = None,
+    recipe: Annotated[str, typer.Option(help="Training recipe: tiny (minutes) or default (≤ 60 CPU minutes).")] = "default",
+    steps: Annotated[int | None, typer.Option(help="Override the recipe's steps.")] = None,
+    max_minutes: Annotated[float | None, typer.Option(help="Override the recipe's time budget.")] = None,
     max_frames: Annotated[int | None, typer.Option(help="Only the first N frames of the dataset.")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     fresh: Annotated[bool, typer.Option(help="Ignore an existing checkpoint instead of resuming it.")] = False,
@@ -44,7 +44,7 @@ def train(
     """Train (or resume) the MotionDeformer on multi-view silhouettes and ground-truth surfaces."""
     overrides = {k: v for k, v in (("steps", steps), ("max_minutes", max_minutes), ("max_frames", max_frames))
                  if v is not None}
-    cfg = T.preset(preset, seed=seed, **overrides)
+    cfg = T.recipe(recipe, seed=seed, **overrides)
     bundle = AvatarBundle.open(avatar)
     ck = T.train(cfg, dataset, out, bundle.character(), resume=not fresh, log=lambda m: console.print(m, highlight=False))
     console.print(f"checkpoint {ck}; loss curves {ck.parent / 'loss.png'}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -11,18 +10,18 @@ from typing import Annotated
 import typer
 
 from egoavatar.bundle import resolve_bundle_dir
+from egoavatar.cli import evaluate
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.errors import InvalidInputError
-from egoavatar.evaluation.pose import eval_pose
 from egoavatar.training import pose_detector as T
 
 app = typer.Typer(help="The EgoPoseDetector: generic pretraining, personalisation, ONNX export, evaluation.",
                   no_args_is_help=True)
 
-PresetOpt = Annotated[str, typer.Option(help="Training preset: tiny (minutes, proves the pipeline) or default.")]
+RecipeOpt = Annotated[str, typer.Option(help="Training recipe: tiny (minutes, proves the pipeline) or default.")]
 ResumeOpt = Annotated[bool, typer.Option(help="Continue from RUN/last.pt when it exists.")]
-EpochsOpt = Annotated[int | None, typer.Option(help="Override the preset's epochs.")]
-MinutesOpt = Annotated[float | None, typer.Option(help="Override the preset's training-time budget (minutes).")]
+EpochsOpt = Annotated[int | None, typer.Option(help="Override the recipe's epochs.")]
+MinutesOpt = Annotated[float | None, typer.Option(help="Override the recipe's training-time budget (minutes).")]
 ThreadsOpt = Annotated[int, typer.Option(help="torch threads (2 on an idle 2-core machine; 1 when it is shared).")]
 SizeOpt = Annotated[int | None, typer.Option(help="Network input side (multiple of 16; default 256).")]
 
@@ -42,21 +41,21 @@ def pretrain(
     run: Annotated[Path, typer.Option(help="Run directory: checkpoints, log.jsonl, curves.png.")] = Path("runs/pose/generic"),
     out: Annotated[Path | None, typer.Option(help="ONNX to write (default assets/models/pose_detector_generic.onnx); "
                                                   "the .safetensors weights go beside it.")] = None,
-    preset: PresetOpt = "default",
+    recipe: RecipeOpt = "default",
     epochs: EpochsOpt = None,
     minutes: MinutesOpt = None,
     size: SizeOpt = None,
     init: Annotated[Path | None, typer.Option(help="Continue from these weights (.safetensors or .pt): a second "
                                                    "pretraining stage on new data.")] = None,
-    lr: Annotated[float | None, typer.Option(help="Override the preset's peak learning rate.")] = None,
-    warmup_steps: Annotated[int | None, typer.Option(help="Override the preset's warm-up steps.")] = None,
+    lr: Annotated[float | None, typer.Option(help="Override the recipe's peak learning rate.")] = None,
+    warmup_steps: Annotated[int | None, typer.Option(help="Override the recipe's warm-up steps.")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
 ) -> None:
     """Pretrain the generic detector on many random people; export it to ONNX."""
 
-    cfg = T.preset(preset, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads,
+    cfg = T.recipe(recipe, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads,
                    lr=lr, warmup_steps=warmup_steps)
     best = T.train(cfg, T.find_datasets(data), run, init=init, resume=resume, log=console.print, stage="pretrain")
     onnx_path = out or T.generic_model_path()
@@ -77,10 +76,10 @@ def personalize(
     val: Annotated[list[Path] | None, typer.Option(help="Validation datasets: motions outside the training data "
                                                         "(repeatable). The new detector replaces the committed one "
                                                         "only when its MPJPE on them is lower.")] = None,
-    preset: PresetOpt = "default",
+    recipe: RecipeOpt = "default",
     epochs: EpochsOpt = None,
     minutes: MinutesOpt = None,
-    lr: Annotated[float | None, typer.Option(help="Override the preset's peak learning rate.")] = None,
+    lr: Annotated[float | None, typer.Option(help="Override the recipe's peak learning rate.")] = None,
     rehearsal: Annotated[Path | None, typer.Option(help="Generic data (`studio generic` output) to mix into the "
                                                         "subject's frames: keeps the pretraining's pose variety.")] = None,
     rehearsal_frames: Annotated[int | None, typer.Option(help="How many generic frames to mix in (default: as many "
@@ -98,7 +97,7 @@ def personalize(
         rehearsal_frames = sum(T.dataset_frames(d) for d in datasets)
     if rehearsal is None and rehearsal_frames:
         raise InvalidInputError("--rehearsal-frames needs --rehearsal DIR (the generic data)")
-    cfg = T.preset(preset, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads,
+    cfg = T.recipe(recipe, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads,
                    rehearsal_frames=rehearsal_frames, lr=lr)
     summary = T.personalize(cfg, datasets, bundle_dir, run or Path("runs/pose") / subject, subject, _command(),
                             init=init, val=list(val or []), rehearsal=rehearsal, log=console.print, resume=resume)
@@ -126,9 +125,9 @@ def export(
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 
-@app.command("eval")
+@app.command("eval", hidden=True)
 @handle_errors
-def evaluate(
+def eval_cmd(
     data: Annotated[Path, typer.Option("--dataset", "--data", help="A test_hmd studio dataset.")],
     avatar: Annotated[str, typer.Option(help="Avatar bundle name or directory.")] = "s1",
     json_out: Annotated[Path | None, typer.Option("--json", "--json-out", help="Write the metrics here.")] = None,
@@ -137,9 +136,8 @@ def evaluate(
     every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
     flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
 ) -> None:
-    """Generic vs personalised MPJPE (cm), PA-MPJPE, silhouette IoU and ms/frame on a test dataset."""
-
-    console.print_json(json.dumps(eval_pose(avatar, data, json_out, generic, threads, every, flip_test)))
+    """The old spelling of `egoavatar eval pose`."""
+    evaluate.pose(data, avatar, json_out, generic, flip_test, threads, every)
 
 
 if __name__ == "__main__":  # pragma: no cover

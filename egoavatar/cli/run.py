@@ -37,7 +37,7 @@ def run(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output MP4.")],
     head_pose: Annotated[Path | None, typer.Option(help="head_pose.csv (frame,tx,ty,tz,qw,qx,qy,qz); default: static.")] = None,
     avatar: Annotated[str, typer.Option(help="Avatar bundle name or directory.")] = "s1",
-    views: Annotated[str, typer.Option(help="Comma-separated presets: front, orbit, side, back, ego.")] = "front,orbit",
+    views: Annotated[str, typer.Option(help="Comma-separated named views: front, orbit, side, back, ego.")] = "front,orbit",
     preset: Annotated[str, typer.Option(help="realtime | quality")] = "realtime",
     side_by_side: Annotated[bool, typer.Option(help="Put the egocentric input left of the renders.")] = True,
     bvh: Annotated[Path | None, typer.Option(help="Also write the solved motion as BVH.")] = None,

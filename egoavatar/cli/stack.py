@@ -26,6 +26,7 @@ import typer
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.errors import InvalidInputError
 from egoavatar.pipeline.local_redis import RedisServer, redis_server
+from egoavatar.pipeline.topology import LocalStack, load_compose
 
 REDIS_RESTART_S = 1.0  # before restarting a crashed Redis (the first time)
 app = typer.Typer(help="Run the service topology as local processes.", no_args_is_help=True)
@@ -100,8 +101,6 @@ def up(
     timeout: Annotated[float, typer.Option(help="Seconds to wait for every service to be ready.")] = 180.0,
 ) -> None:
     """Start redis, the stage services and the gateway; print the gateway URL; stop on SIGINT/SIGTERM."""
-    from egoavatar.pipeline.topology import LocalStack, load_compose
-
     compose = load_compose()
     names = [n for n in compose["services"] if n not in ("redis", "prometheus", "grafana")]
     reps = parse_replicas(replicas, names)

@@ -18,7 +18,7 @@ from egoavatar.pipeline.messages import ego_frame
 from egoavatar.pipeline.registry import STAGE_ORDER
 from egoavatar.pipeline.stages import make_stage
 from egoavatar.v1 import egoavatar_pb2 as pb
-from egoavatar.views import REST_ROOT, camera_to_proto, preset_camera
+from egoavatar.views import REST_ROOT, camera_to_proto, named_view
 
 MAX_FRAMES = 100_000
 
@@ -59,10 +59,10 @@ class EmbeddedPipeline:
         hd = msg.header
         for name in self.views:
             if name == "ego":
-                cam = headset_camera(w, h, msg.camera_to_world)
+                cam = headset_camera(w, h, hd.camera_to_world)
                 cam.name = "ego"
             else:
-                cam = preset_camera(name, root_hint, seq)
+                cam = named_view(name, root_hint, seq)
             camera_to_proto(cam, hd.views.add())
         return msg
 

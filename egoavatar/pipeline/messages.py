@@ -33,12 +33,14 @@ def ego_frame(image: bytes, encoding: str, width: int, height: int, camera_to_wo
               seq: int = 0, avatar: str = "", preset: str = "realtime", flow: int = pb.LOSSLESS,
               capture_time: float | None = None, tenant: str = "", outputs: Sequence[str] = (),
               views: Iterable[pb.VirtualCamera] = ()) -> pb.EgoFrame:
-    """The pose stage's input: one encoded headset frame (``encoding``: jpeg, png or raw_rgb8), the headset's
-    camera_to_world [4, 4] (None: none tracked) and the frame's header (capture time: now unless given)."""
-    f = pb.EgoFrame(image=image, encoding=encoding, width=width, height=height)
-    if camera_to_world is not None:
-        f.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
+    """The pose stage's input: one encoded headset frame (``encoding``: jpeg, png or raw_rgb8) and the frame's
+    header, which carries the ego camera for every stage: the image size and the headset's camera_to_world [4, 4]
+    (None: none tracked); capture time: now unless given."""
+    f = pb.EgoFrame(image=image, encoding=encoding)
     h = f.header
+    h.image_width, h.image_height = width, height
+    if camera_to_world is not None:
+        h.camera_to_world[:] = np.asarray(camera_to_world, dtype=np.float64).ravel().tolist()
     h.session_id, h.seq, h.avatar, h.preset, h.flow, h.tenant = session_id, seq, avatar, preset, flow, tenant
     h.capture_time = time.time() if capture_time is None else capture_time
     h.outputs[:] = list(outputs)

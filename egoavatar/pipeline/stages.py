@@ -110,15 +110,15 @@ class PoseStage(Stage, stage="pose"):
     def process(self, msg: pb.EgoFrame, state=None):
         det_model = self.models.get(msg.header.avatar)
         check_views(msg.header)
-        img = decode_image(msg.image, msg.encoding, msg.width, msg.height)
-        cam = headset_camera(msg.width, msg.height, msg.camera_to_world)
+        h = msg.header
+        img = decode_image(msg.image, msg.encoding, h.image_width, h.image_height)
+        cam = headset_camera(h.image_width, h.image_height, h.camera_to_world)
         det = det_model.detect(img, cam, cam.camera_to_world)
-        out = pb.PoseDetections(width=msg.width, height=msg.height)
+        out = pb.PoseDetections()
         out.header.CopyFrom(next_header(msg))
         out.joints_camera[:] = pack_floats(det.joints_cam)
         out.joints_world[:] = pack_floats(det.joints_world)
         out.confidence[:] = pack_floats(det.confidence)
-        out.camera_to_world[:] = list(msg.camera_to_world)
         _, png = cv2.imencode(".png", (np.clip(det.silhouette, 0, 1) * 255).astype(np.uint8))
         out.silhouette = png.tobytes()
         return out, None
@@ -160,14 +160,13 @@ class IKStage(Stage, stage="ik"):
         st = state or IKState()
         prior_state = st.prior
         if self.prior is not None:
-            joints, prior_state = self.prior.step(st.prior or PriorState(), joints, conf, matrix(msg.camera_to_world))
+            joints, prior_state = self.prior.step(st.prior or PriorState(), joints, conf, matrix(msg.header.camera_to_world))
             conf = refined_confidence(conf, solver.config.min_valid_joints)
         sess = solver.session().restore(st.session)
         res = sess.step(joints, conf)
-        out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette, width=msg.width, height=msg.height)
+        out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = pack_floats(res.theta[0])
-        out.camera_to_world[:] = list(msg.camera_to_world)
         return out, IKState(sess.state(), prior_state)
 
 
@@ -205,7 +204,7 @@ class GeometryStage(Stage, stage="geometry"):
         else:  # the avatar has no MotionDeformer: linear blend skinning of the template (eq. 1, α = I, t = d = 0)
             with torch.no_grad():
                 verts = char.pose(torch.from_numpy(theta)[None])[0].numpy()
-        if msg.silhouette and msg.header.preset != "off":
+        if msg.silhouette:
             verts, st.refine = self._refine(char, verts, msg, st.refine)
         out = pb.DeformedMesh(vertices=np.asarray(verts, dtype="<f4").tobytes(), num_vertices=len(verts))
         out.header.CopyFrom(next_header(msg))
@@ -218,7 +217,7 @@ class GeometryStage(Stage, stage="geometry"):
         mask = cv2.imdecode(np.frombuffer(msg.silhouette, np.uint8), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise InvalidInputError("silhouette is not a decodable PNG")
-        cam = headset_camera(msg.width, msg.height, msg.camera_to_world)
+        cam = headset_camera(msg.header.image_width, msg.header.image_height, msg.header.camera_to_world)
         preset = msg.header.preset or "realtime"
         key = (msg.header.avatar, preset)
         sess = self._sessions.get(key)

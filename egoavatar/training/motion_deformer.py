@@ -62,7 +62,7 @@ class LossWeights:
 
 @dataclass
 class TrainConfig:
-    preset: str = "default"
+    recipe: str = "default"
     steps: int = 20000
     batch: int = 8
     views_per_frame: int = 1  # silhouette views rendered per frame and step
@@ -96,18 +96,18 @@ class TrainConfig:
         return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__}, weights=w, net=n)
 
 
-PRESETS = {
+RECIPES = {
     "tiny": dict(steps=120, batch=4, views_per_frame=2, eval_every=40, checkpoint_every=40, max_minutes=5.0,
                  max_frames=120),
     "default": {},
 }
 
 
-def preset(name: str, **overrides) -> TrainConfig:
-    """A named training configuration ("tiny": minutes, to prove the loop; "default": ≤ 60 CPU minutes)."""
-    if name not in PRESETS:
-        raise InvalidInputError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
-    return TrainConfig(preset=name, **{**PRESETS[name], **overrides})
+def recipe(name: str, **overrides) -> TrainConfig:
+    """A training recipe ("tiny": minutes, to prove the loop; "default": ≤ 60 CPU minutes)."""
+    if name not in RECIPES:
+        raise InvalidInputError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
+    return TrainConfig(recipe=name, **{**RECIPES[name], **overrides})
 
 
 # ----------------------------------------------------------------------------- data
@@ -322,7 +322,7 @@ def _train(cfg: TrainConfig, dataset: Path, out_dir: Path, char: Character, resu
         torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "state": state,
                     "config": asdict(cfg), "subject": char.subject, "net_config": asdict(cfg.net)}, tmp)
         tmp.replace(ck_path)
-        plot_losses(state["history"], out_dir / "loss.png", f"MotionDeformer {char.subject} ({cfg.preset})")
+        plot_losses(state["history"], out_dir / "loss.png", f"MotionDeformer {char.subject} ({cfg.recipe})")
 
     sums: dict[str, float] = {}
     n = 0

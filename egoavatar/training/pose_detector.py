@@ -282,7 +282,7 @@ class TrainConfig:
     weights: LossWeights = field(default_factory=LossWeights)
 
 
-PRESETS: dict[str, dict[str, TrainConfig]] = {
+RECIPES: dict[str, dict[str, TrainConfig]] = {
     # proves code, export and evaluation in a few minutes; numbers are meaningless
     "tiny": {"pretrain": TrainConfig(epochs=3, batch=8, lr=1e-3, warmup_steps=5, limit=24, val_max_frames=16),
              "personalize": TrainConfig(epochs=2, batch=8, lr=3e-4, warmup_steps=0, limit=48, rotate_deg=0.0,
@@ -294,12 +294,12 @@ PRESETS: dict[str, dict[str, TrainConfig]] = {
 }
 
 
-def preset(name: str, stage: str, **overrides) -> TrainConfig:
-    """A preset's config for ``stage`` (pretrain | personalize) with overrides (None = keep)."""
+def recipe(name: str, stage: str, **overrides) -> TrainConfig:
+    """A training recipe's config for ``stage`` (pretrain | personalize) with overrides (None = keep)."""
     try:
-        cfg = PRESETS[name][stage]
+        cfg = RECIPES[name][stage]
     except KeyError:
-        raise InvalidInputError(f"unknown preset/stage {name}/{stage}; presets: {', '.join(PRESETS)}") from None
+        raise InvalidInputError(f"unknown recipe/stage {name}/{stage}; recipes: {', '.join(RECIPES)}") from None
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 

@@ -10,12 +10,20 @@ the GLB from the template posed by θ when no vertices came back, and the PLY fr
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
+import torch
+import trimesh
+from trimesh.visual import TextureVisuals
 
+from egoavatar.bundle import AvatarBundle
+from egoavatar.bvh import write_bvh
+from egoavatar.character.export import uv_split
 from egoavatar.errors import NotFoundError
+from egoavatar.headset import ego_mount
+from egoavatar.lru import LRU
+from egoavatar.splatting import save_ply
 from egoavatar.splatting._constants import SH_C0
 
 GREY = 0.62
@@ -25,28 +33,13 @@ class Characters:
     """A small LRU of loaded avatar characters (loading one takes ~0.2 s and ~20 MB)."""
 
     def __init__(self, size: int = 3):
-        self.size = size
-        self._cache: OrderedDict[str, object] = OrderedDict()
-        self._lock = threading.Lock()
+        self._cache = LRU(size)
 
     def get(self, avatar: str):
-        from egoavatar.bundle import AvatarBundle
-
-        with self._lock:
-            if avatar in self._cache:
-                self._cache.move_to_end(avatar)
-                return self._cache[avatar]
-        char = AvatarBundle.open(avatar).character()
-        with self._lock:
-            self._cache[avatar] = char
-            while len(self._cache) > self.size:
-                self._cache.popitem(last=False)
-        return char
+        return self._cache.get_or_load(avatar, lambda name: AvatarBundle.open(name).character())
 
     def static_head_pose(self, avatar: str) -> np.ndarray:
         """Without a head-pose track: the headset where it sits on the standing avatar (camera_to_world [4, 4])."""
-        from egoavatar.headset import ego_mount
-
         return ego_mount(self.get(avatar))
 
 
@@ -82,19 +75,10 @@ def _vertices(job_dir: Path, char, seq: int) -> tuple[np.ndarray, str]:
 
 
 def motion_bvh(job_dir: Path, char, fps: float) -> Path:
-    import torch
-
-    from egoavatar.bvh import write_bvh
-
     return _cached(job_dir / "motion.bvh", lambda p: write_bvh(p, char, torch.from_numpy(_theta(job_dir)), fps))
 
 
 def mesh_glb(job_dir: Path, char, seq: int) -> tuple[Path, str]:
-    import trimesh
-    from trimesh.visual import TextureVisuals
-
-    from egoavatar.character.export import uv_split
-
     v, source = _vertices(job_dir, char, seq)
     m = char.template
 
@@ -106,8 +90,6 @@ def mesh_glb(job_dir: Path, char, seq: int) -> tuple[Path, str]:
 
 
 def gaussians_ply(job_dir: Path, char, seq: int) -> tuple[Path, str]:
-    from egoavatar.splatting import save_ply
-
     predicted = job_dir / "gaussians" / f"{seq:06d}.ply"
     if predicted.is_file():
         _theta(job_dir, seq)  # range check

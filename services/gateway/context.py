@@ -51,15 +51,10 @@ class Gateway:
         self.runner.start()
 
     def _warm_up(self) -> None:
-        """Import the heavy modules (torch, the exporters) and load the warm-up avatars' characters before the first
-        request. A failure keeps the gateway not ready (/readyz 503, gRPC health NOT_SERVING) with the reason."""
+        """Load the warm-up avatars' characters before the first request. A failure keeps the gateway not ready
+        (/readyz 503, gRPC health NOT_SERVING) with the reason."""
         t = time.monotonic()
         try:
-            import egoavatar.bvh
-            import egoavatar.character.export
-            import egoavatar.head_pose
-            import egoavatar.headset  # noqa: F401
-
             for avatar in self.settings.warmup_avatars:
                 self.characters.get(avatar)
         except Exception as exc:

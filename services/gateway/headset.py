@@ -30,7 +30,7 @@ from grpc_reflection.v1alpha import reflection
 
 from egoavatar.errors import EgoAvatarError, InvalidInputError
 from egoavatar.pipeline.client import result_header, submit
-from egoavatar.pipeline.messages import add_span
+from egoavatar.pipeline.messages import add_span, ego_frame
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
 from services.gateway.core.auth import bearer, peer_host, retry_after
@@ -85,8 +85,8 @@ class LiveSession:
         self.gw, self.tenant, self.s = gw, tenant, s
         self.avatar = config.avatar or "s1"
         gw.check_avatar(self.avatar)
-        presets = list(config.view_presets) or ([] if config.views else ["front"])
-        self.spec = views_from_config(list(config.views), presets, s.max_views, s.max_view_pixels)
+        named = list(config.named_views) or ([] if config.views else ["front"])
+        self.spec = views_from_config(list(config.views), named, s.max_views, s.max_view_pixels)
         self.preset = config.preset or "realtime"
         if self.preset not in ("realtime", "quality"):
             raise InvalidInputError(f"preset must be realtime or quality, got {self.preset!r}")
@@ -141,13 +141,15 @@ class LiveSession:
             raise PayloadTooLargeError(f"frame of {len(f.image) / 2**20:.1f} MiB is over {self.s.live_max_frame_mb:g} MiB")
         if (f.encoding or "jpeg") not in ENCODINGS:
             raise InvalidInputError(f"encoding must be one of {', '.join(ENCODINGS)}, got {f.encoding!r}")
-        if not (0 < f.width <= self.s.max_width and 0 < f.height <= self.s.max_height):
-            raise InvalidInputError(f"frame size {f.width}x{f.height} is outside 1..{self.s.max_width}x{self.s.max_height}")
-        if f.encoding == "raw_rgb8" and len(f.image) != f.width * f.height * 3:
+        w, h = f.header.image_width, f.header.image_height
+        if not (0 < w <= self.s.max_width and 0 < h <= self.s.max_height):
+            raise InvalidInputError(f"frame size {w}x{h} (header.image_width x image_height) is outside "
+                                    f"1..{self.s.max_width}x{self.s.max_height}")
+        if f.encoding == "raw_rgb8" and len(f.image) != w * h * 3:
             raise InvalidInputError("raw_rgb8 image size does not match width x height x 3")
-        if not f.camera_to_world:
+        if not f.header.camera_to_world:
             return None
-        c2w = np.asarray(f.camera_to_world, np.float64)
+        c2w = np.asarray(f.header.camera_to_world, np.float64)
         if c2w.size != 16 or not np.isfinite(c2w).all():
             raise InvalidInputError("camera_to_world must be 16 finite numbers (4x4 row-major)")
         c2w = c2w.reshape(4, 4)
@@ -164,7 +166,8 @@ class LiveSession:
             tracked = self._check(f)
             c2w = self.static_pose if tracked is None else tracked
             root = self.root if tracked is None else root_hint_from_head(tracked)
-            views = self.spec.cameras_for(self.submitted, root, c2w, (f.width, f.height), self._viewer_orbit())
+            size = (f.header.image_width, f.header.image_height)
+            views = self.spec.cameras_for(self.submitted, root, c2w, size, self._viewer_orbit())
         except EgoAvatarError as exc:
             LIVE_FRAMES.labels("invalid").inc()
             self.outbox.put(frame_error(self.id, cseq, cct, "invalid_input", str(exc)))
@@ -181,13 +184,10 @@ class LiveSession:
             pseq = self.submitted
             self.pending[pseq] = (cseq, cct, time.monotonic())
             self.submitted += 1
-        out = pb.EgoFrame(image=f.image, encoding=f.encoding or "jpeg", width=f.width, height=f.height,
-                          camera_to_world=c2w.ravel().tolist())
-        h = out.header
-        h.session_id, h.seq, h.avatar, h.preset, h.tenant, h.flow = self.id, pseq, self.avatar, self.preset, self.tenant, self.flow
-        h.capture_time = cct if abs(cct - arrival) < self.s.clock_skew_s else arrival
-        h.views.extend(views)
-        add_span(h, "gateway", arrival)
+        out = ego_frame(f.image, f.encoding or "jpeg", *size, c2w, session_id=self.id, seq=pseq, avatar=self.avatar,
+                        preset=self.preset, flow=self.flow, tenant=self.tenant, views=views,
+                        capture_time=cct if abs(cct - arrival) < self.s.clock_skew_s else arrival)
+        add_span(out.header, "gateway", arrival)
         try:
             submit(self.gw.bus, out)
         except redis.RedisError as exc:  # Redis away (restarting): the frame is dropped, its number given back

@@ -27,7 +27,7 @@ import redis
 
 from egoavatar.errors import NotFoundError
 from egoavatar.pipeline.client import ResultReader
-from egoavatar.pipeline.messages import STAGE_ORDER, add_span
+from egoavatar.pipeline.messages import STAGE_ORDER, add_span, ego_frame
 from egoavatar.pipeline.transport import LEASE_RELEASE, LEASE_RENEW, RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.video import Mp4Writer
@@ -490,15 +490,11 @@ class JobRunner:
             if not ok:
                 raise JobFailedError(f"frame {seq} could not be encoded")
             c2w = poses[seq]
-            f = pb.EgoFrame(image=jpg.tobytes(), encoding="jpeg", width=bgr.shape[1], height=bgr.shape[0],
-                            camera_to_world=c2w.ravel().tolist())
-            h = f.header
-            h.session_id, h.seq, h.capture_time, h.avatar = job.id, seq, t0, job.avatar
-            h.flow, h.preset, h.tenant = pb.LOSSLESS, job.preset, job.tenant
-            h.outputs[:] = outputs
             root = root_hint_from_head(c2w) if job.head_pose == "track" else state["root"]
-            h.views.extend(spec.cameras_for(seq, root, c2w, (bgr.shape[1], bgr.shape[0])))
-            add_span(h, "gateway", t0)
+            f = ego_frame(jpg.tobytes(), "jpeg", bgr.shape[1], bgr.shape[0], c2w, session_id=job.id, seq=seq,
+                          avatar=job.avatar, preset=job.preset, flow=pb.LOSSLESS, capture_time=t0, tenant=job.tenant,
+                          outputs=outputs, views=spec.cameras_for(seq, root, c2w, (bgr.shape[1], bgr.shape[0])))
+            add_span(f.header, "gateway", t0)
             published = self.bus.publish_fenced(STAGE_ORDER[0], "EgoFrame", job.id, seq, f.SerializeToString(),
                                                 self.store.lease_key(job.id), self.owner, self.store.key(job.id),
                                                 "submitted", str(seq + 1))

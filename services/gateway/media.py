@@ -17,7 +17,7 @@ import numpy as np
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from egoavatar.errors import InvalidInputError
-from egoavatar.video import Mp4Writer as Mp4Writer  # kept importable here (the writer moved to egoavatar.video)
+from egoavatar.head_pose import read_head_pose_csv
 from egoavatar.video import read_video
 from services.gateway.core.errors import PayloadTooLargeError, RequestTimeoutError, UnsupportedMediaError
 
@@ -253,8 +253,6 @@ def read_head_pose(path: Path, frames: int) -> np.ndarray:
     if text.startswith(("[", "{")):
         poses = _head_pose_json(text)
     else:
-        from egoavatar.head_pose import read_head_pose_csv
-
         try:
             poses = read_head_pose_csv(path)
         except InvalidInputError as exc:

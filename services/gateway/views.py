@@ -1,4 +1,4 @@
-"""Requested output views: the presets of egoavatar.views (front, orbit, ego, side, back) and/or explicit
+"""Requested output views: the named views of egoavatar.views (front, orbit, ego, side, back) and/or explicit
 virtual cameras, made per frame; plus the live viewer's mouse-orbit camera.
 
 Preset cameras follow the avatar (``root_hint``: the skeleton root's world position); the gateway takes
@@ -17,9 +17,11 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from egoavatar.cameras import Camera, look_at
 from egoavatar.errors import InvalidInputError
+from egoavatar.headset import headset_camera
 from egoavatar.v1 import egoavatar_pb2 as pb
-from egoavatar.views import DEFAULT_SIZE, PRESETS
+from egoavatar.views import DEFAULT_SIZE, NAMED_VIEWS, camera_to_proto, named_view
 
 ROOT_HEIGHT_M = 0.9  # the hint's height above the floor, as in the embedded pipeline
 FOV_DEG = 40.0
@@ -60,8 +62,6 @@ def root_hint_from_theta(theta) -> np.ndarray:
 
 
 def viewer_camera(root_hint: np.ndarray, orbit: Orbit, size: int = DEFAULT_SIZE):
-    from egoavatar.cameras import Camera, look_at
-
     target = np.array([root_hint[0], max(root_hint[1], 0.5), root_hint[2]])
     eye = target + orbit.distance * np.array([math.sin(orbit.azimuth) * math.cos(orbit.elevation),
                                               math.sin(orbit.elevation), math.cos(orbit.azimuth) * math.cos(orbit.elevation)])
@@ -70,37 +70,33 @@ def viewer_camera(root_hint: np.ndarray, orbit: Orbit, size: int = DEFAULT_SIZE)
 
 @dataclass(frozen=True)
 class ViewSpec:
-    """Presets by name and/or explicit cameras (dicts in egoavatar.cameras.Camera JSON form)."""
+    """Named views and/or explicit cameras (dicts in egoavatar.cameras.Camera JSON form)."""
 
-    presets: tuple[str, ...] = ("front",)
+    named: tuple[str, ...] = ("front",)
     cameras: tuple[dict[str, Any], ...] = field(default_factory=tuple)
 
     def names(self) -> list[str]:
-        return list(self.presets) + [c["name"] for c in self.cameras]
+        return list(self.named) + [c["name"] for c in self.cameras]
 
     def to_json(self) -> str:
-        return json.dumps({"presets": list(self.presets), "cameras": list(self.cameras)})
+        return json.dumps({"named": list(self.named), "cameras": list(self.cameras)})
 
     @classmethod
     def from_json(cls, text: str) -> ViewSpec:
         d = json.loads(text)
-        return cls(tuple(d["presets"]), tuple(d["cameras"]))
+        return cls(tuple(d["named"]), tuple(d["cameras"]))
 
     def cameras_for(self, seq: int, root_hint: np.ndarray, camera_to_world: np.ndarray, ego_size: tuple[int, int],
                     viewer: Orbit | None = None) -> list[pb.VirtualCamera]:
         """Frame ``seq``'s views given the avatar root hint [3] and the headset pose [4, 4];
         ``viewer`` adds the live viewer's camera."""
-        from egoavatar.cameras import Camera
-        from egoavatar.pipeline.stages import headset_camera
-        from egoavatar.views import camera_to_proto, preset_camera
-
         cams = []
-        for p in self.presets:
+        for p in self.named:
             if p == "ego":
                 cam = headset_camera(ego_size[0], ego_size[1], np.asarray(camera_to_world, float).ravel().tolist())
                 cam.name = "ego"
             else:
-                cam = preset_camera(p, root_hint, seq)
+                cam = named_view(p, root_hint, seq)
             cams.append(cam)
         cams += [Camera.from_json(c) for c in self.cameras]
         if viewer is not None:
@@ -114,7 +110,7 @@ class ViewSpec:
 
 
 def parse_views(value: str | list | None, max_views: int, max_pixels: int) -> ViewSpec:
-    """A form value: preset names ("front", "front,ego") or a JSON list of cameras and/or preset names."""
+    """A form value: view names ("front", "front,ego") or a JSON list of cameras and/or view names."""
     value = "front" if value is None or (isinstance(value, str) and not value.strip()) else value
     if isinstance(value, str):
         text = value.strip()
@@ -126,24 +122,24 @@ def parse_views(value: str | list | None, max_views: int, max_pixels: int) -> Vi
         else:
             value = [v.strip() for v in text.split(",") if v.strip()]
     if not isinstance(value, list) or not value:
-        raise InvalidInputError(f"views must be preset names ({', '.join(PRESETS)}) or a JSON list of virtual cameras")
-    presets, cameras = [], []
+        raise InvalidInputError(f"views must be view names ({', '.join(NAMED_VIEWS)}) or a JSON list of virtual cameras")
+    named, cameras = [], []
     for item in value:
         if isinstance(item, str):
-            if item not in PRESETS:
-                raise InvalidInputError(f"unknown view preset {item!r}; use {', '.join(PRESETS)} or a JSON camera")
-            if item not in presets:
-                presets.append(item)
+            if item not in NAMED_VIEWS:
+                raise InvalidInputError(f"unknown named view {item!r}; use {', '.join(NAMED_VIEWS)} or a JSON camera")
+            if item not in named:
+                named.append(item)
         elif isinstance(item, dict):
             cameras.append(_check_camera(item, max_pixels))
         else:
-            raise InvalidInputError(f"a view must be a preset name or a camera object, got {type(item).__name__}")
-    names = presets + [c["name"] for c in cameras]
+            raise InvalidInputError(f"a view must be a view name or a camera object, got {type(item).__name__}")
+    names = named + [c["name"] for c in cameras]
     if len(names) > max_views:
         raise InvalidInputError(f"{len(names)} views requested; the limit is {max_views}")
     if len(set(names)) != len(names) or "viewer" in names:
         raise InvalidInputError("view names must be unique (and 'viewer' is reserved for the live viewer)")
-    return ViewSpec(tuple(presets), tuple(cameras))
+    return ViewSpec(tuple(named), tuple(cameras))
 
 
 def _finite(values: list[float], what: str) -> list[float]:
@@ -203,8 +199,6 @@ class CameraSpec(BaseModel):
 
 def _check_camera(d: dict[str, Any], max_pixels: int) -> dict[str, Any]:
     """A JSON camera, validated by ``CameraSpec`` and bounded -> Camera JSON."""
-    from egoavatar.cameras import Camera
-
     if not isinstance(d.get("name"), str) or not NAME.match(d["name"]):
         raise InvalidInputError(f"camera name {d.get('name')!r} must be 1-32 characters [A-Za-z0-9_-]")
     try:
@@ -222,9 +216,9 @@ def _check_camera(d: dict[str, Any], max_pixels: int) -> dict[str, Any]:
     return cam.to_json()
 
 
-def views_from_config(views: list[pb.VirtualCamera], presets: list[str], max_views: int, max_pixels: int) -> ViewSpec:
+def views_from_config(views: list[pb.VirtualCamera], named: list[str], max_views: int, max_pixels: int) -> ViewSpec:
     """The views of a Headset SessionConfig."""
-    items: list[Any] = list(presets)
+    items: list[Any] = list(named)
     for v in views:
         d: dict[str, Any] = {"name": v.name, "model": v.model or "pinhole", "width": v.width, "height": v.height}
         if v.K:

@@ -19,7 +19,7 @@ from services.gateway.context import Gateway
 from services.gateway.core.metrics import UPLOAD_BYTES
 from services.gateway.jobs import Job, JobStore, require_done
 from services.gateway.media import Form, probe_video, read_form, read_head_pose, remove_tree
-from services.gateway.views import PRESETS, parse_views
+from services.gateway.views import NAMED_VIEWS, parse_views
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 FILE_FIELDS = {"video", "head_pose"}
@@ -37,7 +37,7 @@ UPLOAD_BODY = {"requestBody": {"required": True, "content": {"multipart/form-dat
                                      "Without it a static head pose is assumed."},
         "avatar": {"type": "string", "default": "s1", "description": "Avatar name (GET /v1/avatars)."},
         "views": {"type": "string", "default": "front",
-                  "description": f"Presets ({', '.join(PRESETS)}; comma-separated) or a JSON list of virtual cameras "
+                  "description": f"Named views ({', '.join(NAMED_VIEWS)}; comma-separated) or a JSON list of virtual cameras "
                                  "{name, model, width, height, K, D, world_to_camera}."},
         "preset": {"type": "string", "enum": ["realtime", "quality"], "default": "realtime"},
         "outputs": {"type": "string", "default": "",
@@ -93,7 +93,7 @@ def _validate(gw: Gateway, tenant: str, job_id: str, form: Form, d: Path) -> Job
         poses, head = read_head_pose(form.files["head_pose"].path, info.frames), "track"
     else:
         poses, head = np.broadcast_to(gw.characters.static_head_pose(avatar), (info.frames, 4, 4)), "static"
-    if "ego" in spec.presets:  # the headset camera model needs the video's aspect ratio (fails early, as 422)
+    if "ego" in spec.named:  # the headset camera model needs the video's aspect ratio (fails early, as 422)
         spec.cameras_for(0, np.zeros(3), poses[0], (info.width, info.height))
     np.save(d / "head_pose.npy", np.ascontiguousarray(poses))
     return Job(id=job_id, tenant=tenant, frames_total=info.frames, avatar=avatar, views=spec.to_json(), preset=preset,
