@@ -176,7 +176,7 @@ data/generic_mix/generic.json: | $(VENV)/.installed
 	$(BIN)/egoavatar studio generic $(GENERIC_MIX) --shard 1/2 && wait $$pid
 
 pose-detector: pose-data
-	$(BIN)/egoavatar pose pretrain --data data/generic --minutes 65 --run runs/pose/generic --out runs/pose/generic/stage1.onnx
+	$(BIN)/egoavatar pose pretrain --data data/generic --minutes 65 --run runs/pose/generic --out runs/pose/generic/stage1.onnx --fresh
 	$(BIN)/egoavatar pose pretrain --data data/generic_pv --init runs/pose/generic/stage1.safetensors --minutes 23 \
 		--lr 3e-4 --warmup-steps 50 --run runs/pose/generic_pv
 	$(BIN)/egoavatar pose personalize --data data/s1_train_hmd --subject s1 --minutes 20 --rehearsal data/generic_mix

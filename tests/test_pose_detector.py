@@ -455,3 +455,31 @@ def test_personalize_adopts_only_a_better_validation_and_extends_the_chain(tmp_p
     third = T.personalize(replace(cfg, lr=1.0), parts, bundle, tmp_path / "r3", "s1", "diverging", val=[val],
                           log=lambda s: None, curves=tmp_path / "c.png")
     assert not third["adopted"] and (bundle / "pose_detector.onnx").read_bytes() == (tmp_path / "keep.onnx").read_bytes()
+
+
+@pytest.mark.slow
+def test_pretrain_accumulates_from_the_committed_generic_and_adopts_only_a_better_validation(tmp_path):
+    """Issue #22: the generic detector's chain: a fresh first run is adopted (fp16 weights with the chain, the runs
+    in the manifest beside it); the next starts from those committed weights; a diverging run is never adopted."""
+    data = [_fake_dataset(tmp_path / "generic" / f"person_{i}", 6, seed=30 + i) for i in range(2)]
+    val = _fake_dataset(tmp_path / "val", 4, seed=39)
+    cfg = T.TrainConfig(epochs=1, batch=4, lr=2e-3, warmup_steps=0, size=64, net=SMALL, threads=1, augment=False)
+    target = tmp_path / "models" / "generic.onnx"
+    with pytest.raises(InvalidInputError, match="fresh"):
+        T.pretrain_chain(cfg, data, target, tmp_path / "r0", "x", init=tmp_path / "w.safetensors", fresh=True)
+    first = T.pretrain_chain(cfg, data, target, tmp_path / "r1", "first", val=[val], log=lambda s: None,
+                             curves=tmp_path / "c.png")
+    entry = json.loads((target.parent / "manifest.json").read_text())["components"]["generic"]
+    assert first["adopted"] and first["init"] is None and [r["run"] for r in entry["runs"]] == [1]
+    assert entry["weights"] == "generic.safetensors" and entry["runs"][0]["command"] == "first"
+    weights = target.with_suffix(".safetensors")
+    assert len(T.read_chain(weights)["runs"]) == 1
+    second = T.pretrain_chain(cfg, data, target, tmp_path / "r2", "second", val=[val], log=lambda s: None,
+                              curves=tmp_path / "c.png")
+    assert second["init"] == str(weights)  # the chain continues from the committed weights
+    runs = json.loads((target.parent / "manifest.json").read_text())["components"]["generic"]["runs"]
+    assert len(runs) == (2 if second["adopted"] else 1)
+    before = target.read_bytes()
+    third = T.pretrain_chain(replace(cfg, lr=1.0), data, target, tmp_path / "r3", "diverging", val=[val],
+                             log=lambda s: None, curves=tmp_path / "c.png")
+    assert not third["adopted"] and target.read_bytes() == before

@@ -40,27 +40,46 @@ def pretrain(
     data: Annotated[Path, typer.Option(help="`egoavatar studio generic` output (or any studio dataset).")],
     run: Annotated[Path, typer.Option(help="Run directory: checkpoints, log.jsonl, curves.png.")] = Path("runs/pose/generic"),
     out: Annotated[Path | None, typer.Option(help="ONNX to write (default assets/models/pose_detector_generic.onnx); "
-                                                  "the .safetensors weights go beside it.")] = None,
+                                                  "the fp16 .safetensors weights, carrying the chain of runs, go "
+                                                  "beside it.")] = None,
     recipe: RecipeOpt = "default",
     epochs: EpochsOpt = None,
     minutes: MinutesOpt = None,
     size: SizeOpt = None,
-    init: Annotated[Path | None, typer.Option(help="Continue from these weights (.safetensors or .pt): a second "
-                                                   "pretraining stage on new data.")] = None,
+    init: Annotated[Path | None, typer.Option(help="Start from these weights (.safetensors or .pt; their chain "
+                                                   "continues). Default: --out's committed weights, so pretraining "
+                                                   "accumulates over runs.")] = None,
+    fresh: Annotated[bool, typer.Option(help="Start a new network and a new chain (not from --out's weights).")] = False,
+    val: Annotated[list[Path] | None, typer.Option(help="Validation datasets: motions outside the training data "
+                                                        "(repeatable). The new detector replaces --out only when its "
+                                                        "MPJPE on them is lower.")] = None,
     lr: Annotated[float | None, typer.Option(help="Override the recipe's peak learning rate.")] = None,
     warmup_steps: Annotated[int | None, typer.Option(help="Override the recipe's warm-up steps.")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
 ) -> None:
-    """Pretrain the generic detector on many random people; export it to ONNX."""
+    """Pretrain the generic detector on many random people, one run of its training chain; adopt it as --out
+    (ONNX, fp16 weights, the runs in the manifest beside it, curves over every run) when it validates better."""
 
     cfg = T.recipe(recipe, "pretrain", epochs=epochs, max_minutes=minutes, size=size, seed=seed, threads=threads,
                    lr=lr, warmup_steps=warmup_steps)
-    best = T.train(cfg, T.find_datasets(data), run, init=init, resume=resume, log=console.print, stage="pretrain")
-    onnx_path = out or T.generic_model_path()
-    T.export_onnx(best, onnx_path, onnx_path.with_suffix(".safetensors"))
-    console.print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB) and its .safetensors weights")
+    target = out or T.generic_model_path()
+    summary = T.pretrain_chain(cfg, T.find_datasets(data), target, run, _command(), init=init, fresh=fresh,
+                               val=list(val or []), log=console.print, resume=resume)
+    _report(summary, target)
+
+
+def _report(summary: dict, target: Path) -> None:
+    if not summary["adopted"]:
+        console.print(f"not adopted: validation MPJPE {summary['val_mpjpe_cm']:.2f} cm ≥ the committed detector's "
+                      f"{summary['committed_val_mpjpe_cm']:.2f} cm; the candidate stays in {summary['candidate']}")
+        return
+    old = summary["committed_val_mpjpe_cm"]
+    console.print(f"adopted: wrote {target} (+ fp16 weights), run {summary['run']} of its chain in "
+                  f"{target.parent / 'manifest.json'}"
+                  + (f"; validation MPJPE {summary['val_mpjpe_cm']:.2f} cm (committed {old:.2f})" if old is not None else "")
+                  + f"; curves {summary['curves']}")
 
 
 @app.command()
@@ -101,15 +120,7 @@ def personalize(
                    rehearsal_frames=rehearsal_frames, lr=lr)
     summary = T.personalize(cfg, datasets, bundle_dir, run or Path("runs/pose") / subject, subject, _command(),
                             init=init, val=list(val or []), rehearsal=rehearsal, log=console.print, resume=resume)
-    if not summary["adopted"]:
-        console.print(f"not adopted: validation MPJPE {summary['val_mpjpe_cm']:.2f} cm ≥ the committed detector's "
-                      f"{summary['committed_val_mpjpe_cm']:.2f} cm; the candidate stays in {summary['candidate']}")
-        return
-    old = summary["committed_val_mpjpe_cm"]
-    console.print(f"adopted: wrote {bundle_dir / 'pose_detector.onnx'} (+ fp16 weights), run {summary['run']} of its "
-                  f"chain in {bundle_dir / 'manifest.json'}"
-                  + (f"; validation MPJPE {summary['val_mpjpe_cm']:.2f} cm (committed {old:.2f})" if old is not None else "")
-                  + f"; curves {summary['curves']}")
+    _report(summary, bundle_dir / "pose_detector.onnx")
 
 
 @app.command()

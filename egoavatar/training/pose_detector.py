@@ -583,30 +583,30 @@ def plot_chain(chain: dict, path: Path, title: str = "") -> None:
         plot_curves(chain["history"], path, title + f" ({len(chain['runs'])} runs, {len(chain['history'])} epochs)")
 
 
-def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_dir: Path, subject: str, command: str,
-                init: Path | None = None, val: list[Path] | None = None, rehearsal: Path | None = None,
-                log: Log = print, curves: Path | None = None, resume: bool = True) -> dict:
-    """One run of a bundle's detector chain: train from ``init`` (default: the bundle's committed fp16 weights,
-    else the generic detector), then adopt the result into the bundle only when its MPJPE on ``val`` (studio
-    datasets of motions outside the training data) is lower than the committed detector's (no ``val``: always).
-    Adopting writes the ONNX, the fp16 weights carrying the chain, the manifest's ``runs`` and the chain's curves.
-    Returns the run's summary (``adopted``, validation figures, ``candidate`` ONNX)."""
-    committed = bundle_dir / "pose_detector.safetensors"
-    init_path = init or (committed if committed.is_file() else generic_model_path(".safetensors"))
-    chain = read_chain(committed) if init_path == committed else {"runs": [], "history": []}
-    log(f"personalize: from {init_path}" + (f" (a chain of {len(chain['runs'])} runs)" if chain["runs"] else ""))
+def chain_run(cfg: TrainConfig, datasets: list[Path], target: Path, run_dir: Path, command: str, stage: str,
+              init: Path | None, chain: dict, register: Callable[[str, list[dict]], None], curves: Path, title: str,
+              val: list[Path] | None = None, rehearsal: Path | None = None, log: Log = print,
+              resume: bool = True) -> dict:
+    """One run of a detector's training chain: train from ``init`` (None: a fresh network), then adopt the result
+    as ``target`` (the ONNX; its fp16 ``.safetensors`` beside it carry ``chain`` extended by this run) only when
+    its MPJPE on ``val`` (studio datasets of motions outside the training data) is lower than the committed
+    ``target``'s (no ``val``, or nothing committed: always). Adopting also calls ``register(command, runs)``
+    (the artifact's manifest entry) and redraws ``curves`` over every run. Returns the run's summary (``adopted``,
+    validation figures, ``candidate`` ONNX)."""
+    weights = target.with_suffix(".safetensors")
     val_sets = [d for v in (val or []) for d in find_datasets(v)]
-    best = train(cfg, datasets, run_dir, init=init_path, resume=resume, log=log, stage="personalize",
-                 rehearsal=rehearsal, val_datasets=val_sets or None)
+    best = train(cfg, datasets, run_dir, init=init, resume=resume, log=log, stage=stage, rehearsal=rehearsal,
+                 val_datasets=val_sets or None)
     candidate = export_onnx(best, run_dir / "candidate.onnx")
     history = run_history(run_dir)
     score = lambda model: sum(evaluate_model(model, v, cfg.threads)["mpjpe_cm"] for v in val) / len(val)  # noqa: E731
     new = score(candidate) if val else None
-    old = score(bundle_dir / "pose_detector.onnx") if val and (bundle_dir / "pose_detector.onnx").is_file() else None
+    old = score(target) if val and target.is_file() else None
     summary = {"command": command, "date": datetime.date.today().isoformat(),
                "data": sorted({str(d.parent if d.name.startswith("part_") else d) for d in datasets}),
                "frames": sum(dataset_frames(d) for d in datasets), "val": [str(v) for v in (val or [])],
-               "init": repo_relative(init_path), "run_dir": str(run_dir), "steps": history[-1]["step"] if history else 0,
+               "init": None if init is None else repo_relative(init), "run_dir": str(run_dir),
+               "steps": history[-1]["step"] if history else 0,
                "minutes": round(history[-1]["minutes"], 1) if history else 0.0,
                "val_mpjpe_cm": None if new is None else round(new, 3),
                "committed_val_mpjpe_cm": None if old is None else round(old, 3), "adopted": old is None or new < old}
@@ -616,9 +616,52 @@ def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_di
         n = len(chain["runs"])
         chain = {"runs": chain["runs"][:-1], "history": [h for h in chain["history"] if h.get("run") != n]}
     chain = extend_chain(chain, summary, history)
-    export_onnx(best, bundle_dir / "pose_detector.onnx", committed, half=True, chain=chain)
-    register_component(bundle_dir, "pose_detector", "pose_detector.onnx", command, subject,
-                       extra={"weights": committed.name, "runs": chain["runs"]})
-    curves = curves or REPO_ROOT / "docs" / "media" / f"pose_detector_{subject}_curves.png"
-    plot_chain(chain, curves, f"{subject} pose detector")
+    export_onnx(best, target, weights, half=True, chain=chain)
+    register(command, chain["runs"])
+    plot_chain(chain, curves, title)
     return {**summary, "run": len(chain["runs"]), "candidate": str(candidate), "curves": str(curves)}
+
+
+def personalize(cfg: TrainConfig, datasets: list[Path], bundle_dir: Path, run_dir: Path, subject: str, command: str,
+                init: Path | None = None, val: list[Path] | None = None, rehearsal: Path | None = None,
+                log: Log = print, curves: Path | None = None, resume: bool = True) -> dict:
+    """One run of a bundle's detector chain (``chain_run``): from ``init`` (default: the bundle's committed fp16
+    weights, else the generic detector), adopted as the bundle's ``pose_detector`` (ONNX, fp16 weights carrying
+    the chain, the manifest's ``runs``) when it validates better than the committed one."""
+    target = bundle_dir / "pose_detector.onnx"
+    committed = target.with_suffix(".safetensors")
+    init_path = init or (committed if committed.is_file() else generic_model_path(".safetensors"))
+    chain = read_chain(committed) if init_path == committed else {"runs": [], "history": []}
+    log(f"personalize: from {init_path}" + (f" (a chain of {len(chain['runs'])} runs)" if chain["runs"] else ""))
+
+    def register(cmd: str, runs: list[dict]) -> None:
+        register_component(bundle_dir, "pose_detector", target.name, cmd, subject,
+                           extra={"weights": committed.name, "runs": runs})
+
+    curves = curves or REPO_ROOT / "docs" / "media" / f"pose_detector_{subject}_curves.png"
+    return chain_run(cfg, datasets, target, run_dir, command, "personalize", init_path, chain, register, curves,
+                     f"{subject} pose detector", val, rehearsal, log, resume)
+
+
+def pretrain_chain(cfg: TrainConfig, datasets: list[Path], target: Path, run_dir: Path, command: str,
+                   init: Path | None = None, fresh: bool = False, val: list[Path] | None = None, log: Log = print,
+                   curves: Path | None = None, resume: bool = True) -> dict:
+    """One run of the generic detector's chain (``chain_run``): from ``init`` (default: ``target``'s committed
+    weights, so the pretraining accumulates over runs; ``fresh``: a new network and a new chain), continuing the
+    chain ``init``'s weights carry; adopted as ``target`` when it validates better. The runs are registered in
+    the manifest beside ``target`` (``assets/models/manifest.json`` for the shared generic detector)."""
+    committed = target.with_suffix(".safetensors")
+    if fresh and init is not None:
+        raise InvalidInputError("--fresh starts a new network: give no --init with it")
+    init_path = None if fresh else (init or (committed if committed.is_file() else None))
+    chain = read_chain(init_path) if init_path is not None else {"runs": [], "history": []}
+    log(f"pretrain: from {init_path or 'a fresh network'}"
+        + (f" (a chain of {len(chain['runs'])} runs)" if chain["runs"] else ""))
+
+    def register(cmd: str, runs: list[dict]) -> None:
+        register_component(target.parent, target.stem, target.name, cmd, "shared",
+                           extra={"weights": committed.name, "runs": runs})
+
+    curves = curves or REPO_ROOT / "docs" / "media" / f"{target.stem}_curves.png"
+    return chain_run(cfg, datasets, target, run_dir, command, "pretrain", init_path, chain, register, curves,
+                     "generic pose detector", val, None, log, resume)
