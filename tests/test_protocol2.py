@@ -8,6 +8,7 @@ import pytest
 
 from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.studio.capture import CaptureConfig
+from egoavatar.studio.generic import plan_people
 from egoavatar.studio.mocap import (
     CLIPS,
     PRIOR_SPLIT,
@@ -39,6 +40,17 @@ def test_protocol_2_trains_on_no_test_clip_and_covers_every_training_category():
         protocol_sequences(3)
     with pytest.raises(NotFoundError):
         sequence_clips("nope", 2)
+
+
+def test_the_protocol_2_generic_pool_draws_people_from_the_whole_training_library():
+    """`studio generic --protocol 2`: the people's clips (and the arms' donor clips) come from protocol 2's pool,
+    never a test or prior clip; protocol 1's people are unchanged."""
+    p2 = plan_people(200, seed=0, protocol=2)
+    used = {c for p in p2 for c in (*p.clips, *p.donor_clips)}
+    assert used <= set(protocol_sequences(2)["generic"]) and not used & set(PROTOCOL2_TEST)
+    assert len(used) > len(SEQUENCES["generic"])  # more motions than protocol 1's 24-clip pool
+    assert [p.clips for p in plan_people(5, 0)] == [p.clips for p in plan_people(5, 0, protocol=1)]
+    assert {c for p in plan_people(50, 0) for c in p.clips} <= set(SEQUENCES["generic"])
 
 
 def test_parts_cover_every_frame_once_with_the_first_phase_first():

@@ -128,6 +128,8 @@ def generic(
     clip_seconds: Annotated[float, typer.Option(min=0.0, help=(
         "Cut each person's motion to one random window of this many seconds (cheaper people: the cloth is "
         "simulated through every frame of the motion; 0 = the whole motion)."))] = 0.0,
+    protocol: Annotated[int, typer.Option(help="Data protocol of the clip pool: 1 (24 clips) or 2 (the library "
+                                               "but protocol 2's test and the motion prior's clips).")] = 1,
 ) -> None:
     """Ego-only datasets of random people for detector pretraining (resumable; needs the 'studio' extra)."""
 
@@ -140,7 +142,7 @@ def generic(
         task = bar.add_task("random people", total=people, rate="")
         capture_generic(out, people, frames, seed, ego_scale, workers,
                         lambda d, t: bar.update(task, completed=d, total=t), command, pose_variety, (k, n), leg_swap,
-                        clip_seconds)
+                        clip_seconds, protocol)
     console.print(f"wrote {people} people to {out}")
 
 

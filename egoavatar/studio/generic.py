@@ -140,10 +140,11 @@ class PersonPlan:
         return f"person_{self.index:03d}"
 
 
-def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
-    """The ``people`` random people of a generic capture with ``seed``, in order (pure: no files, no meshes)."""
+def plan_people(people: int, seed: int = 0, protocol: int = 1) -> list[PersonPlan]:
+    """The ``people`` random people of a generic capture with ``seed``, in order (pure: no files, no meshes), doing
+    clips of ``protocol``'s generic pool (2: the whole library but its test and the motion prior's clips)."""
     rng = np.random.default_rng(seed)
-    pool = sequence_clips("generic")
+    pool = sequence_clips("generic", protocol)
     plans = []
     for i in range(people):
         subject, style = random_subject(rng, f"generic{i:03d}")
@@ -163,7 +164,7 @@ def plan_people(people: int, seed: int = 0) -> list[PersonPlan]:
 def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scale: float = 0.25, workers: int = 2,
                     progress: Callable[[int, int], None] | None = None, command: str = "",
                     pose_variety: float = 0.0, shard: tuple[int, int] = (0, 1), leg_swap: float = 0.0,
-                    clip_seconds: float = 0.0) -> dict:
+                    clip_seconds: float = 0.0, protocol: int = 1) -> dict:
     """Capture people 0..people-1 (those with ``i % shard[1] == shard[0]``: run n shards side by side, each with
     ``workers=1``, to keep both cores busy through the single-threaded cloth simulation). Resumable: finished
     people are kept; every person is drawn up front (``plan_people``), so a resumed or sharded run makes
@@ -172,7 +173,7 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
     if not (n >= 1 and 0 <= k < n):
         raise InvalidInputError(f"shard must be k/n with 0 ≤ k < n, got {k}/{n}")
     out.mkdir(parents=True, exist_ok=True)
-    mine = [p for p in plan_people(people, seed) if p.index % n == k]
+    mine = [p for p in plan_people(people, seed, protocol) if p.index % n == k]
     for done, plan in enumerate(mine, 1):
         target = out / plan.name
         if not (target / "dataset.json").is_file():  # resume: finished people are kept
@@ -205,7 +206,8 @@ def capture_generic(out: Path, people: int, frames: int, seed: int = 0, ego_scal
     finished = sorted(p.name for p in out.glob("person_*") if (p / "dataset.json").is_file())  # every shard's
     index = {"people": finished, "frames_per_person": frames, "seed": seed, "pose_variety": pose_variety,
              **({"leg_swap": leg_swap} if leg_swap > 0 else {}),
-             **({"clip_seconds": clip_seconds} if clip_seconds > 0 else {}), "command": command}
+             **({"clip_seconds": clip_seconds} if clip_seconds > 0 else {}),
+             **({"protocol": protocol} if protocol != 1 else {}), "command": command}
     if len(finished) >= people:  # the index marks a complete set: the last shard to finish writes it
         (out / "generic.json").write_text(json.dumps(index, indent=1))
     return index
