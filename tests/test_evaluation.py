@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from egoavatar.errors import InvalidInputError
 from egoavatar.evaluation import ROWS, markdown, orderings, paper_tables
+from egoavatar.evaluation.pose import frame_clips
 
 
 def result(p2sd_full: float = 1.7, psnr_gt: float = 27.0) -> dict:
@@ -100,3 +102,12 @@ def test_appearance_scores_lpips_and_fid_with_user_networks(tmp_path):
     assert 0 < good["lpips"] < bad["lpips"] and np.isfinite(good["fid"]) and good["fid"] >= 0
     with pytest.raises(InvalidInputError):
         appearance("s1", ds, rows, frames=3, data=data, lpips_model=tmp_path / "missing.pt")
+
+
+def test_frame_clips_follow_the_clip_spans_of_strided_and_offset_captures():
+    """`eval pose`'s per-clip figures: recorded frame i shows motion frame offset + i·stride; blends are no clip's."""
+    spans = [{"clip": "a", "start": 0, "frames": 10}, {"clip": "b", "start": 15, "frames": 10}]
+    assert frame_clips({"clips": spans}, np.arange(0, 25, 5)) == ["a", "a", "", "b", "b"]
+    strided = {"clips": spans, "stride": 4, "config": {"offset": 2}}  # motion frames 2, 6, 10, 14, 18, 22
+    assert frame_clips(strided, np.arange(6)) == ["a", "a", "", "", "b", "b"]
+    assert frame_clips({}, np.arange(2)) == ["", ""]

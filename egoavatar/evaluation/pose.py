@@ -24,6 +24,18 @@ def detect_dataset(det: EgoPoseDetector, dataset: Path) -> list[Detections]:
     return [det.detect(np.ascontiguousarray(ds.image("ego", i)), cam, c2w[i]) for i in range(len(c2w))]
 
 
+def frame_clips(meta: dict, frames: np.ndarray) -> list[str]:
+    """The clip each recorded frame of a studio dataset shows (``meta``: its dataset.json; the clip spans count 25
+    fps motion frames, recorded frame i is motion frame offset + i·stride); "" for the blends between clips."""
+    stride, offset = int(meta.get("stride", 1)), int(meta.get("config", {}).get("offset", 0))
+    spans = meta.get("clips") or []
+    motion = offset + np.asarray(frames) * stride
+    out = np.full(len(motion), "", dtype=object)
+    for sp in spans:
+        out[(motion >= sp["start"]) & (motion < sp["start"] + sp["frames"])] = sp["clip"]
+    return [str(c) for c in out]
+
+
 def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
                    limit: int | None = None, flip_test: bool = True) -> dict:
     """Run an exported detector over a studio dataset or a parted capture (every finished part): MPJPE / PA-MPJPE
@@ -34,7 +46,6 @@ def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
         ds = StudioDataset(part)
         cam = ds.ego_camera
         joints_cam, _, c2w = ds.ego_joints()
-        clips = ds.meta.get("clips") or [{"clip": part.name}]
         frames = np.arange(0, len(joints_cam), max(1, every))[:limit]
         for i in frames:
             d = det.detect(np.ascontiguousarray(ds.image("ego", i)), cam, c2w[i])
@@ -46,7 +57,7 @@ def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
             inter += int((sil & gt).sum())
             union += int((sil | gt).sum())
         gts.append(joints_cam[frames].astype(np.float64))
-        clip_of += [clips[0]["clip"]] * len(frames)
+        clip_of += frame_clips(ds.meta, frames)
     pred, gt = np.stack(preds).astype(np.float64).reshape(-1, NUM_JOINTS, 3), np.concatenate(gts)
     err = np.linalg.norm(pred - gt, axis=-1) * 100  # [F, J] cm
     clip_of = np.array(clip_of)
@@ -54,7 +65,7 @@ def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
     return {"mpjpe_cm": float(np.mean(mpjpe(pred, gt)) * 100), "pa_mpjpe_cm": float(np.mean(pa_mpjpe(pred, gt)) * 100),
             "mpjpe_world_cm": float(np.mean(world_err) * 100), "silhouette_iou": inter / max(union, 1),
             "groups_cm": {g: float(err[:, list(idx)].mean()) for g, idx in KEYPOINT_GROUPS.items()},
-            "clips_cm": {c: float(err[clip_of == c].mean()) for c in dict.fromkeys(clip_of)},
+            "clips_cm": {c: float(err[clip_of == c].mean()) for c in dict.fromkeys(clip_of) if c},
             "frames": len(pred), "ms_per_frame_onnx": float(np.mean(timed)), "threads": threads,
             "flip_test": det.flip_test}
 
