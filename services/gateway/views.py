@@ -84,7 +84,8 @@ class ViewSpec:
     @classmethod
     def from_json(cls, text: str) -> ViewSpec:
         d = json.loads(text)
-        return cls(tuple(d["named"]), tuple(d["cameras"]))
+        # "presets": the key of job records written before the rename, still in a durable Redis after an upgrade
+        return cls(tuple(d["named"] if "named" in d else d["presets"]), tuple(d["cameras"]))
 
     def cameras_for(self, seq: int, root_hint: np.ndarray, camera_to_world: np.ndarray, ego_size: tuple[int, int],
                     viewer: Orbit | None = None) -> list[pb.VirtualCamera]:
