@@ -1,7 +1,8 @@
 """`egoavatar run` in-process (issue #10): frames/s and per-stage ms at a preset on the sample clip.
 
-Run: .venv/bin/python benchmarks/bench_run.py [--frames 100] [--preset realtime] [--views front] [--json OUT]
-The first 5 frames (model loading, compilation) are not counted; names the stage that bounds throughput."""
+Run: .venv/bin/python benchmarks/bench_run.py [--frames 100] [--preset realtime] [--views front] [--mode both] [--json OUT]
+The first 5 frames (model loading, compilation) are not counted; both modes (one frame at a time, and the
+stages overlapped in threads as `egoavatar run` does) in one run; names the stage that bounds throughput."""
 
 from __future__ import annotations
 
@@ -26,29 +27,40 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--preset", default="realtime")
     ap.add_argument("--views", default="front")
+    ap.add_argument("--mode", choices=("both", "overlapped", "sequential"), default="both",
+                    help="overlapped: the stages in threads, as `egoavatar run` does; sequential: one frame at a time")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     poses = read_head_pose_csv(SAMPLE / "head_pose.csv")
-    pipe = EmbeddedPipeline("s1", a.views.split(","), a.preset)
-    root, warm, t0 = REST_ROOT, 5, None
-    for seq, (rgb, _fps) in enumerate(read_video(SAMPLE / "ego.mp4")):
-        if seq == warm:
-            t0 = time.perf_counter()
-            pipe.times.ms = {k: [] for k in pipe.times.ms}
-        if seq >= a.frames + warm:
-            break
-        res = pipe.frame(seq, rgb, poses[seq], root)
-        if res.WhichOneof("result") != "frame":
-            raise SystemExit(f"frame {seq}: {res.error.message}")
-        root = np.asarray(res.frame.theta[:3]) + REST_ROOT
-    n = seq - warm
-    fps = n / (time.perf_counter() - t0)
-    stages = pipe.times.summary()
-    bound = max(stages, key=stages.get)
-    res = {"frames": n, "frames_per_s": fps, "ms_per_stage": stages, "bounding_stage": bound, "preset": a.preset,
-           "views": a.views, "load_avg": os.getloadavg()}
-    print(f"egoavatar run ({a.preset}, views {a.views}): {fps:.2f} frames/s over {n} frames; ms per stage "
-          + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()) + f"; bounded by {bound}; load {res['load_avg'][0]:.1f}")
+    views, warm = a.views.split(","), 5
+    frames = [rgb for _, (rgb, _fps) in zip(range(a.frames + warm), read_video(SAMPLE / "ego.mp4"), strict=False)]
+    pipe = EmbeddedPipeline("s1", views, a.preset)
+    root = REST_ROOT
+    for seq in range(warm):  # model loading and compilation, not counted
+        root = np.asarray(pipe.frame(seq, frames[seq], poses[seq], root).frame.theta[:3]) + REST_ROOT
+    res = {"frames": a.frames, "preset": a.preset, "views": a.views}
+    for mode in ("sequential", "overlapped") if a.mode == "both" else (a.mode,):
+        run = EmbeddedPipeline("s1", views, a.preset, stages=pipe.stages)  # a new session on the loaded models
+        t0 = time.perf_counter()
+        if mode == "sequential":
+            root, results = REST_ROOT, []
+            for seq in range(warm, warm + a.frames):
+                results.append(r := run.frame(seq, frames[seq], poses[seq], root))
+                if r.WhichOneof("result") == "frame":
+                    root = np.asarray(r.frame.theta[:3]) + REST_ROOT
+        else:
+            results = list(run.stream(zip(frames[warm:], poses[warm:warm + a.frames], strict=True)))
+        fps = a.frames / (time.perf_counter() - t0)
+        bad = [r.error.message for r in results if r.WhichOneof("result") != "frame"]
+        if bad:
+            raise SystemExit(f"{mode}: {len(bad)} frames failed: {bad[0]}")
+        stages = run.times.summary()
+        bound = max(stages, key=stages.get)
+        res[mode] = {"frames_per_s": fps, "ms_per_stage": stages, "bounding_stage": bound,
+                     "load_avg": os.getloadavg()}
+        print(f"egoavatar run ({a.preset}, views {a.views}, {mode}): {fps:.2f} frames/s over {a.frames} frames; "
+              "ms per stage " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+              + f"; bounded by {bound}; load {res[mode]['load_avg'][0]:.1f}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=1))

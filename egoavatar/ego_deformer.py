@@ -274,6 +274,9 @@ class EgoDeformerSession:
         self.opt = torch.optim.Adam(self.mlp.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
     def reset(self) -> None:
+        """A new session: its MLP's initialisation depends only on the config's seed, not on which sessions this
+        object served before (so any replica starts a session as any other would)."""
+        self.gen = torch.Generator().manual_seed(self.config.seed)
         self.mlp, self.opt = None, None
         self.filter.reset()
         self.frames = 0

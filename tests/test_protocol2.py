@@ -72,6 +72,9 @@ def test_parts_cover_every_frame_once_with_the_first_phase_first():
 def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
     cfg = CaptureConfig(subject="s1", sequence="train_hmd", motion=["09_01"], views="0", workers=1)
     out = tmp_path / "p2"
+    later = capture_parts(cfg, out, chunk=30, phases=2, shard=(0, 2), phase=1)  # a later phase before the first
+    assert later["this_shard"]["recorded_frames"] > 0
+    assert {p.name.rsplit("_", 1)[1] for p in finished_parts(out)} == {"p1"}
     first = capture_parts(cfg, out, chunk=30, phases=2, shard=(0, 2))
     assert first["this_shard"]["recorded_frames"] > 0 and not (out / INDEX).exists()  # shard 1 still missing
     done = {p.name for p in finished_parts(out)}
@@ -83,3 +86,5 @@ def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
     assert sum(m["frames"] for m in metas) == index["frames"]  # every 25 fps frame recorded exactly once
     with pytest.raises(InvalidInputError, match="shard"):
         capture_parts(cfg, out, shard=(2, 2))
+    with pytest.raises(InvalidInputError, match="phase"):
+        capture_parts(cfg, out, chunk=30, phases=2, phase=2)

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import av
 import cv2
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from egoavatar.cli.main import app
+from egoavatar.head_pose import read_head_pose_csv
+from egoavatar.pipeline.embedded import EmbeddedPipeline
+from egoavatar.views import REST_ROOT
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "assets" / "samples" / "s1_test_hmd"
@@ -53,3 +58,51 @@ def test_run_refuses_a_non_video(tmp_path):
     bad.write_bytes(b"this is not an mp4")
     r = CliRunner().invoke(app, ["run", str(bad), "--out", str(tmp_path / "o.mp4")])
     assert r.exit_code == 2 and "Traceback" not in r.output
+
+
+def _frames_and_poses(n: int):
+    with av.open(str(SAMPLE / "ego.mp4")) as src:
+        frames = [f.to_ndarray(format="rgb24") for _, f in zip(range(n), src.decode(video=0), strict=False)]
+    return frames, read_head_pose_csv(SAMPLE / "head_pose.csv")[:n]
+
+
+def _wire(res) -> bytes:
+    """A FrameResult's bytes without its wall-clock capture time."""
+    res = type(res).FromString(res.SerializeToString())
+    res.frame.header.capture_time = res.error.header.capture_time = 0
+    return res.SerializeToString()
+
+
+@pytest.mark.slow
+def test_the_overlapped_stream_gives_the_frame_by_frame_results_bad_frames_included():
+    frames, poses = _frames_and_poses(N)
+    poses = poses.copy()
+    poses[2] = np.nan  # a frame without a valid headset pose: an error result, the rest go on
+    pipe = EmbeddedPipeline("s1", ["front", "orbit"], "realtime")
+    root, expected = REST_ROOT, []
+    for seq, (rgb, c2w) in enumerate(zip(frames, poses, strict=True)):
+        res = pipe.frame(seq, rgb, c2w, root)
+        if res.WhichOneof("result") == "frame":
+            root = np.asarray(res.frame.theta[:3]) + REST_ROOT
+        expected.append(res)
+    assert [r.WhichOneof("result") for r in expected] == ["frame", "frame", "error", "frame", "frame", "frame"]
+    fresh = EmbeddedPipeline("s1", ["front", "orbit"], "realtime", stages=pipe.stages)  # a new session, same models
+    got = list(fresh.stream(zip(frames, poses, strict=True)))
+    assert [_wire(r) for r in got] == [_wire(r) for r in expected]
+    assert expected[2].error.stage == "pose" and got[2].error.message == expected[2].error.message
+
+
+def test_the_stream_reraises_its_input_s_failure_and_stops_when_left_early():
+    frames, poses = _frames_and_poses(3)
+    pipe = EmbeddedPipeline("s1", ["front"], "realtime")
+
+    def broken():
+        yield frames[0], poses[0]
+        raise OSError("the camera went away")
+
+    with pytest.raises(OSError, match="went away"):
+        list(pipe.stream(broken()))
+    stream = pipe.stream(zip(frames, poses, strict=True))
+    assert next(stream).WhichOneof("result") == "frame"
+    stream.close()  # leaving early: the stage threads stop, nothing hangs
+    assert not [t for t in threading.enumerate() if t.name.startswith("embedded-")]

@@ -56,11 +56,13 @@ def capture(
     phases: Annotated[int, typer.Option(help="Parted capture: record each chunk as this many interleaved parts "
                                              "(every k-th frame), the first of every chunk first.")] = 1,
     chunk: Annotated[int, typer.Option(help="Parted capture: 25 fps frames per part (before --phases).")] = 500,
+    phase: Annotated[int | None, typer.Option(help="Parted capture: only this phase's parts (0 .. --phases - 1), "
+                                                   "e.g. to add a later phase first.")] = None,
 ) -> None:
     """Render a studio dataset (ego fisheye video + dome views + ground truth). Protocol 2, --shard or --phases
     write a parted capture (resumable: rerun the same command to continue; docs/STUDIO.md)."""
 
-    parted = protocol != 1 or shard is not None or phases > 1
+    parted = protocol != 1 or shard is not None or phases > 1 or phase is not None
     if out.exists() and any(out.iterdir()):
         if force:
             shutil.rmtree(out)
@@ -86,7 +88,7 @@ def capture(
                 bar.update(task, completed=done, total=total, rate=f"{rate:.1f} frames/s")
 
             index = capture_parts(cfg, out, protocol=protocol, chunk=chunk, phases=phases, shard=(k, n),
-                                  progress=part_progress)
+                                  progress=part_progress, phase=phase)
         mine = index["this_shard"]
         console.print(f"shard {k}/{n}: recorded {mine['recorded_frames']} frames in {mine['seconds']:.0f} s "
                       f"({mine['recorded_frames'] / max(mine['seconds'], 1e-9):.2f} frames/s); {out} holds "

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,7 +34,8 @@ class StageTimes:
 
 
 class EmbeddedPipeline:
-    """pose → ik → geometry → render for one session, in order, in this process."""
+    """pose → ik → geometry → render for one session, in this process: one frame at a time (``frame``) or
+    overlapped over a stream of frames (``stream``)."""
 
     def __init__(self, avatar: str, views: list[str], preset: str = "realtime", outputs: tuple[str, ...] = (),
                  stages: dict | None = None):
@@ -56,31 +59,126 @@ class EmbeddedPipeline:
         h, w = rgb.shape[:2]
         msg = ego_frame(np.ascontiguousarray(rgb).tobytes(), "raw_rgb8", w, h, camera_to_world, session_id="embedded",
                         seq=seq, avatar=self.avatar, preset=self.preset, outputs=self.outputs)
-        hd = msg.header
+        self._set_views(msg.header, root_hint)
+        return msg
+
+    def _set_views(self, hd: pb.FrameHeader, root_hint: np.ndarray) -> None:
+        """The header's requested views: the named views around ``root_hint``, the ego view at the headset."""
+        del hd.views[:]
         for name in self.views:
             if name == "ego":
-                cam = headset_camera(w, h, hd.camera_to_world)
+                cam = headset_camera(hd.image_width, hd.image_height, hd.camera_to_world)
                 cam.name = "ego"
             else:
-                cam = named_view(name, root_hint, seq)
+                cam = named_view(name, root_hint, hd.seq)
             camera_to_proto(cam, hd.views.add())
-        return msg
+
+    def _step(self, name: str, cur):
+        """One stage on one message -> (its output, None) or (its input, FrameResult with the error)."""
+        t = time.perf_counter()
+        try:
+            out, self.states[name] = self.stages[name].process(cur, self.states.get(name))
+        except InvalidInputError as exc:
+            res = pb.FrameResult()
+            res.error.header.CopyFrom(cur.header)
+            res.error.stage, res.error.code, res.error.message = name, "invalid_input", str(exc)
+            return cur, res
+        self.times.ms[name].append(1e3 * (time.perf_counter() - t))
+        return out, None
 
     def run(self, msg: pb.EgoFrame):
         """Run the stages in order -> (last stage's output, None), or (last input, FrameResult with the error)."""
         cur = msg
         for name in (n for n in STAGE_ORDER if n in self.stages):
-            stage = self.stages[name]
-            t = time.perf_counter()
-            try:
-                cur, self.states[name] = stage.process(cur, self.states.get(name))
-            except InvalidInputError as exc:
-                res = pb.FrameResult()
-                res.error.header.CopyFrom(cur.header)
-                res.error.stage, res.error.code, res.error.message = name, "invalid_input", str(exc)
+            cur, res = self._step(name, cur)
+            if res is not None:
                 return cur, res
-            self.times.ms[name].append(1e3 * (time.perf_counter() - t))
         return cur, None
+
+    def stream(self, frames: Iterable[tuple[np.ndarray, np.ndarray]], root: np.ndarray = REST_ROOT,
+               depth: int = 2) -> Iterator[pb.FrameResult]:
+        """(rgb, camera_to_world) per frame -> one FrameResult per frame, in order: the same results as calling
+        ``frame`` on each with the previous frame's root as the hint, but with the stages overlapped (one thread
+        per stage, ``depth`` frames queued between two stages), so frame t is detected while frame t − 1 is
+        deformed and t − 2 rendered. The named views follow the root of the last rendered frame: they are set
+        just before the render stage, where that frame is known."""
+        names = [n for n in STAGE_ORDER if n in self.stages]
+        if not names or names[-1] != "render":
+            raise InvalidInputError("stream() needs the whole pipeline up to the render stage")
+        done = object()
+        queues = [queue.Queue(maxsize=depth) for _ in range(len(names) + 1)]
+        hint = [np.asarray(root, dtype=np.float64)]
+        stop = threading.Event()
+
+        def put(q: queue.Queue, item) -> bool:
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def feed() -> None:
+            try:
+                for seq, (rgb, c2w) in enumerate(frames):
+                    if not put(queues[0], (self.ego_frame(seq, rgb, c2w, hint[0]), None)):
+                        return
+            except BaseException as exc:  # handed to the consumer, which re-raises it
+                put(queues[0], exc)
+                return
+            put(queues[0], done)
+
+        def get(q: queue.Queue):
+            while not stop.is_set():
+                try:
+                    return q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+            return done
+
+        def work(i: int, name: str) -> None:
+            src, dst = queues[i], queues[i + 1]
+            while True:
+                item = get(src)
+                if item is done or isinstance(item, BaseException):
+                    put(dst, item)
+                    return
+                cur, res = item
+                if res is None:
+                    try:
+                        if name == "render":
+                            self._set_views(cur.header, hint[0])
+                        cur, res = self._step(name, cur)
+                        if name == "render" and res is None and len(cur.theta) == S.NUM_DOF:
+                            hint[0] = np.asarray(cur.theta[:3]) + REST_ROOT
+                    except BaseException as exc:  # a bug: stop the stream, re-raise it there
+                        put(dst, exc)
+                        return
+                if not put(dst, (cur, res)):
+                    return
+
+        threads = [threading.Thread(target=feed, name="embedded-feed", daemon=True)]
+        threads += [threading.Thread(target=work, args=(i, n), name=f"embedded-{n}", daemon=True)
+                    for i, n in enumerate(names)]
+        for t in threads:
+            t.start()
+        try:
+            while True:
+                item = queues[-1].get()
+                if item is done:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                cur, res = item
+                if res is None:
+                    res = pb.FrameResult()
+                    res.frame.CopyFrom(cur)
+                yield res
+        finally:  # left early or failed: the threads finish the stage call they are in (they share the stages)
+            stop.set()
+            for t in threads:
+                t.join()
 
 
 def run_video(frames: Iterable[np.ndarray], avatar: str, char: Character, views: list[str], preset: str,
@@ -91,17 +189,17 @@ def run_video(frames: Iterable[np.ndarray], avatar: str, char: Character, views:
     poses = read_head_pose_csv(head_pose) if head_pose else None
     static = ego_mount(char) if poses is None else None
     pipe = EmbeddedPipeline(avatar, views, preset, outputs)
+
+    def inputs() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for seq, rgb in enumerate(frames):
+            if seq >= MAX_FRAMES:
+                raise InvalidInputError(f"videos are limited to {MAX_FRAMES} frames")
+            if poses is not None and seq >= len(poses):
+                raise InvalidInputError(f"{head_pose} has {len(poses)} poses but the video has more frames")
+            yield rgb, poses[seq] if poses is not None else static
+
     results = []
-    root = REST_ROOT
-    for seq, rgb in enumerate(frames):
-        if seq >= MAX_FRAMES:
-            raise InvalidInputError(f"videos are limited to {MAX_FRAMES} frames")
-        if poses is not None and seq >= len(poses):
-            raise InvalidInputError(f"{head_pose} has {len(poses)} poses but the video has more frames")
-        c2w = poses[seq] if poses is not None else static
-        res = pipe.frame(seq, rgb, c2w, root)
-        if res.WhichOneof("result") == "frame" and len(res.frame.theta) == S.NUM_DOF:
-            root = np.asarray(res.frame.theta[:3]) + REST_ROOT
+    for seq, res in enumerate(pipe.stream(inputs())):
         results.append(res)
         if on_frame:
             on_frame(seq, res)
