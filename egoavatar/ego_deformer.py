@@ -58,6 +58,9 @@ class EgoDeformerConfig:
     output_scale: float = 0.1  # metres per unit of the MLP's output
     init_std: float = 1e-3  # last-layer weights: |F(v)| starts at ~ init_std × √hidden × output_scale (< 1 mm)
     warm_start: bool = False  # keep the MLP (and Adam's state) from the previous frame
+    # warm starts only: optimise on every k-th frame; the frames between apply the kept MLP unchanged (its field
+    # over the rest shape moves with the body), behind the low-pass filter
+    refine_every: int = 1
     render_scale: float = 1.0  # silhouette resolution relative to the ego image
     coarse_fraction: float = 0.3  # the first part of the iterations renders at half of render_scale
     sigma_px: float = 1.0  # soft edge of the rasteriser (pixels at the render resolution)
@@ -346,6 +349,9 @@ class EgoDeformerSession:
         if mask.shape != (ego_camera.height, ego_camera.width):
             raise InvalidInputError(f"ego mask {mask.shape} does not match the camera "
                                     f"({ego_camera.height}, {ego_camera.width})")
+        if cfg.refine_every < 1 or (cfg.refine_every > 1 and not cfg.warm_start):
+            raise InvalidInputError(f"refine_every must be ≥ 1, and > 1 only with warm starts, got {cfg.refine_every}")
+        skip = self.mlp is not None and cfg.warm_start and self.frames % cfg.refine_every != 0
         if self.mlp is None or not cfg.warm_start:
             self._fresh()
         mlp, opt = self.mlp, self.opt
@@ -359,6 +365,11 @@ class EgoDeformerSession:
         else:
             raise InvalidInputError(f"mlp_input must be 'posed' or 'canonical', got {cfg.mlp_input!r}")
         R_cw = w2c[:3, :3].T  # camera -> world rotation of the displacement
+        if skip:  # a frame between two optimised ones: the kept MLP as it is
+            mlp.train()
+            with torch.no_grad():
+                refined = v + mlp(x) @ R_cw.T
+            return refined.double().numpy(), {}, 0
         fine = full.scaled(cfg.render_scale) if cfg.render_scale != 1.0 else full
         coarse = full.scaled(cfg.render_scale * 0.5)
         targets = {id(fine): self._targets(mask, ignore, fine)}

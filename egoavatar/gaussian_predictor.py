@@ -30,6 +30,7 @@ from egoavatar.character.model import Character
 from egoavatar.character.uv import rasterize_uv
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.splatting import rasterization
+from egoavatar.texel_kernels import gaussians_from_maps, texel_frames, vertex_normals
 
 OUT_CHANNELS = 59  # Δx 3 + Δφ 4 + SH 48 + scale 3 + opacity 1
 SH_DEGREE = 3
@@ -232,8 +233,14 @@ class GaussianPredictor:
         meta = self.session.get_modelmeta().custom_metadata_map
         self.cfg = GaussianConfig.from_dict(json.loads(meta.get("config", "{}")))
         self.char = char
-        self.table = TexelTable.build(char, self.cfg.uv_resolution)
+        self.table = t = TexelTable.build(char, self.cfg.uv_resolution)
         self.faces = char.template.faces
+        # the per-frame texel geometry and assembly run as numba kernels (texel_kernels): their fixed inputs, once
+        self._faces = np.ascontiguousarray(self.faces.numpy())
+        self._corners = np.ascontiguousarray(self.faces[t.face].numpy())
+        self._bary = np.ascontiguousarray(t.bary.numpy(), dtype=np.float32)
+        self._flat = np.ascontiguousarray((t.rows * t.resolution + t.cols).numpy())
+        self._base = np.ascontiguousarray(np.sqrt(t.texel_area.numpy()) * 0.6, dtype=np.float32)
 
     @classmethod
     def from_bundle(cls, bundle, threads: int = 1) -> GaussianPredictor:
@@ -244,11 +251,17 @@ class GaussianPredictor:
         v = torch.as_tensor(np.asarray(vertices, dtype=np.float32))[None]
         if v.shape[1:] != self.char.template.vertices.shape or not torch.isfinite(v).all():
             raise InvalidInputError(f"mesh must be [{self.char.num_vertices}, 3] finite vertices")
-        pos, n, q = texel_geometry(v, self.faces, self.table)
-        nm = normal_map(n, self.table).numpy()
+        verts = v[0].numpy()
+        pos, n, q = texel_frames(verts, vertex_normals(verts, self._faces), self._corners, self._bary)
+        nm = normal_map(torch.from_numpy(n)[None], self.table).numpy()
         raw = self.session.run(None, {"normals": nm, "root": np.asarray(root, np.float32).reshape(1, 3)})[0]
-        g = assemble(torch.from_numpy(raw), self.table, pos, q, self.cfg)
-        return {k: val[0] for k, val in g.items()}
+        if self.cfg.texture_only:
+            g = assemble(torch.from_numpy(raw), self.table, torch.from_numpy(pos)[None], torch.from_numpy(q)[None],
+                         self.cfg)
+            return {k: val[0] for k, val in g.items()}
+        maps = np.ascontiguousarray(raw[0].reshape(OUT_CHANNELS, -1))
+        out = gaussians_from_maps(maps, self._flat, self._base, pos, q, float(self.cfg.max_offset_m))
+        return dict(zip(("means", "quats", "scales", "opacities", "sh"), map(torch.from_numpy, out), strict=True))
 
 
 def without_head(g: dict[str, Tensor], table: TexelTable) -> dict[str, Tensor]:

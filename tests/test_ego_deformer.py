@@ -252,3 +252,25 @@ def test_ego_deformer_session_improves_silhouette(s1):
         sess.step(v[:10], mask, cam)
     with pytest.raises(InvalidInputError):
         sess.step(v, mask[:10], cam)
+
+
+def test_refining_every_other_frame_keeps_the_mlp_between_and_counts_through_restores(s1):
+    theta = s1.named_pose("apose")[None].clone()
+    with torch.no_grad():
+        truth = s1.pose(theta)[0]
+    ego = ego_camera(0.25)
+    c2w = head_poses(s1, theta)[0]
+    cam = Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(c2w), ego.D, ego.fov_deg)
+    mask = render_silhouettes(truth, s1.template.faces, RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
+    start = (truth + torch.tensor([0.01, 0.0, 0.01])).numpy()
+    cfg = preset("realtime", refine_every=2)
+    sess = EgoDeformerSession(s1, cfg)
+    r0 = sess.step(start, mask, cam)
+    moved = EgoDeformerSession(s1, cfg).restore(sess.state())  # another replica continues the session
+    r1 = moved.step(start, mask, cam)
+    r2 = moved.step(start, mask, cam)
+    assert (r0.iterations, r1.iterations, r2.iterations) == (3, 0, 3)
+    np.testing.assert_array_equal(r1.raw, r0.raw)  # the kept MLP, unchanged
+    assert np.abs(r2.raw - r1.raw).max() > 0  # optimised again
+    with pytest.raises(InvalidInputError, match="refine_every"):
+        EgoDeformerSession(s1, preset("quality", refine_every=2)).step(start, mask, cam)

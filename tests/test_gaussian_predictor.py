@@ -279,3 +279,25 @@ def test_training_with_user_vgg19_weights_turns_id_mrf_on(tiny_dataset, tmp_path
     assert with_idmrf["final_loss"] > plain["final_loss"]  # same seed and steps: the extra term adds to the loss
     with pytest.raises(NotFoundError):
         train("s1", tiny_dataset, tmp_path / "x", gcfg, TrainConfig(idmrf_weights=str(tmp_path / "none.pth"), **small))
+
+
+def test_the_inference_kernels_match_the_differentiable_definition(s1, tmp_path):
+    """predict() runs the texel geometry and assembly as numba kernels; training's torch definition is the reference."""
+    cfg = GaussianConfig(uv_resolution=64, width=0.125)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        net.base.normal_(std=2.0)  # raw maps well inside every clamp, tanh and sigmoid range and past them
+    gp = GaussianPredictor(s1, export_onnx(net, tmp_path / "gp.onnx"))
+    theta = s1.named_pose("apose")[None].clone()
+    theta[0, 7:] += torch.linspace(-0.3, 0.3, theta.shape[1] - 7)  # a posed, bent body
+    with torch.no_grad():
+        verts = s1.pose(theta)
+    root = np.array([0.1, 0.9, -0.2], np.float32)
+    got = gp.predict(verts[0].numpy(), root)
+    pos, n, q = texel_geometry(verts, s1.template.faces, gp.table)
+    raw = gp.session.run(None, {"normals": normal_map(n, gp.table).numpy(), "root": root[None]})[0]
+    ref = assemble(torch.from_numpy(raw), gp.table, pos, q, cfg)
+    for k in ("means", "scales", "opacities", "sh"):
+        np.testing.assert_allclose(got[k].numpy(), ref[k][0].numpy(), atol=2e-6, rtol=1e-5, err_msg=k)
+    dot = (got["quats"] * ref["quats"][0]).sum(-1).abs()  # q and -q are one rotation
+    assert float((1 - dot).abs().max()) < 1e-5

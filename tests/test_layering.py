@@ -44,6 +44,7 @@ LAYERS = {
     "egoavatar.ego_deformer": MODELS,
     "egoavatar.splatting": MODELS,
     "egoavatar.gaussian_predictor": MODELS,
+    "egoavatar.texel_kernels": MODELS,
     "egoavatar.perceptual": MODELS,
     "egoavatar.pipeline": BESIDE,
     "egoavatar.studio": BESIDE,
