@@ -60,7 +60,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
                      np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, nogil=True)
 def _rot(a0, a1, a2, angle, out):
     """Rodrigues: unit axis (a0, a1, a2), angle -> out [3, 3]."""
     s, c = math.sin(angle), math.cos(angle)
@@ -76,7 +76,7 @@ def _rot(a0, a1, a2, angle, out):
     out[2, 2] = c + t * a2 * a2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fk_jac(theta, parents, centers, axes, slots, kp_rest, kp_joint, dof_affects, need_jac):
     B = theta.shape[0]
     J = parents.shape[0]

@@ -258,7 +258,7 @@ class _NearestFace(torch.autograd.Function):
 NO_FACE = -1e4  # "signed distance" of pixels with no face within reach (coverage exactly 0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _face_table(pix, faces, valid, n, min_area, max_span, tri, box):
     """Image n's 2-D triangles -> tri [F, 6] (x0, y0, x1, y1, x2, y2), box [F, 4] (min x, max x, min y,
     max y); returns which faces count: all vertices visible, not degenerate, not huge."""
@@ -277,7 +277,7 @@ def _face_table(pix, faces, valid, n, min_area, max_span, tri, box):
     return usable  # (area > min_area also rejects NaN)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _raster_forward(pix, faces, valid, H, W, reach, min_area, max_span, covered, best, best_face, best_edge, best_t):
     """Per image: pass 1 marks the pixel centres inside any face (covered); pass 2 visits, per face, the
     uncovered pixel centres of its bounding box grown by ``reach`` for the nearest face (see soft_silhouette_torch)."""
@@ -342,7 +342,7 @@ def _raster_forward(pix, faces, valid, H, W, reach, min_area, max_span, covered,
                         best_t[n, idx] = tmin
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _raster_backward(pix, faces, g, covered, best_face, best_edge, best_t, W, out):
     """d(nearest signed distance)/d(pixels): by the envelope theorem only the closest point c = a + t (b − a) moves."""
     N, HW = g.shape

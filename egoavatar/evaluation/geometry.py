@@ -194,8 +194,10 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
                                  RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
         return mask_iou(sil & ~ignore, body)
 
+    ego_ms: dict[int, list[float]] = {}  # every run's per-frame times, by id of its config
+
     def run_ego(verts_all: np.ndarray, cfg, idx: np.ndarray) -> tuple[np.ndarray, float]:
-        """Refine the frames ``idx`` in order with one session -> refined [len(idx), V, 3], ms/frame."""
+        """Refine the frames ``idx`` in order with one session -> refined [len(idx), V, 3], median ms/frame."""
         sess = EgoDeformerSession(char, cfg)
         out, ms = [], []
         for t in idx:
@@ -203,6 +205,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
             r = sess.step(verts_all[t], body, cam, ignore)
             out.append(r.vertices)
             ms.append(r.ms)
+        ego_ms[id(cfg)] = ms
         return np.stack(out), float(np.median(ms))
 
     t0 = time.perf_counter()
@@ -233,6 +236,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
             idx = frames[np.unique(np.linspace(0, len(frames) - 1, max(1, quality_frames)).round().astype(int))]
             refined, ms_ego = run_ego(md_v, cfg, idx)
         entry = {"frames": len(idx), "iterations": cfg.iterations, "ms_per_frame": ms_ego,
+                 "ms_per_frame_mean": float(np.mean(ego_ms[id(cfg)])),
                  "p2sd_cm": {"motion_deformer": p2sd_cm(md_v[idx], idx),
                              "motion_deformer+ego_deformer": p2sd_cm(refined, idx)},
                  "silhouette_iou_before": float(np.mean([ego_iou(md_v[t], int(t)) for t in idx])),

@@ -1,0 +1,49 @@
+"""Issue #25: the realtime EgoDeformer optimising every k-th frame — P2SD, ego IoU and ms per frame for each k.
+
+Run: .venv/bin/python benchmarks/refine_every.py --dataset data/s1_test_hmd [--k 1 2 3] [--theta gt] [--json OUT]
+Each k streams the whole test sequence through one realtime session (``evaluate_geometry``, realtime preset with
+``refine_every`` = k), against the detector's silhouettes; the figures are ``eval geometry``'s."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from egoavatar import ego_deformer
+from egoavatar.evaluation.geometry import evaluate_geometry
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--avatar", default="s1")
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--k", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--theta", default="gt", help="gt or detector (detector + IK, the pipeline's)")
+    ap.add_argument("--every", type=int, default=4, help="evaluate every N-th frame (all frames are refined)")
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    base = ego_deformer.PRESETS["realtime"]
+    out = {}
+    try:
+        for k in a.k:
+            ego_deformer.PRESETS["realtime"] = replace(base, refine_every=k)
+            r = evaluate_geometry(a.avatar, a.dataset, preset_name="realtime", theta=a.theta, every=a.every)
+            e = r["presets"]["realtime"]
+            out[k] = {"p2sd_cm": e["p2sd_cm"]["motion_deformer+ego_deformer"],
+                      "p2sd_cm_motion_deformer": e["p2sd_cm"]["motion_deformer"],
+                      "silhouette_iou_before": e["silhouette_iou_before"], "silhouette_iou_after": e["silhouette_iou_after"],
+                      "ms_per_frame_mean": e["ms_per_frame_mean"], "frames": e["frames"]}
+            print(f"refine_every {k}: P2SD {out[k]['p2sd_cm']:.4f} cm (MotionDeformer {out[k]['p2sd_cm_motion_deformer']:.4f}), "
+                  f"IoU {out[k]['silhouette_iou_before']:.4f} -> {out[k]['silhouette_iou_after']:.4f}, "
+                  f"mean {out[k]['ms_per_frame_mean']:.1f} ms/frame", flush=True)
+    finally:
+        ego_deformer.PRESETS["realtime"] = base
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps({"avatar": a.avatar, "dataset": str(a.dataset), "theta": a.theta, "k": out}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
