@@ -77,6 +77,10 @@ def live(grpc: str, sessions: int, frames: int) -> dict:
     return {"sessions": sessions, "frames_per_session": frames, "fps_in_per_session": 25, **pct, "sent": sent,
             "delivered": delivered, "dropped": int(sum(r.dropped for r in results)),
             "fps_out_per_session": round(float(np.mean([r.summary()["fps_out"] for r in results])), 2),
+            # fairness: every session's rendered frames/s, and the lowest over the highest
+            "fps_out_sessions": [round(float(r.summary()["fps_out"]), 2) for r in results],
+            "fps_out_min_over_max": round(min(r.summary()["fps_out"] for r in results)
+                                          / max(max(r.summary()["fps_out"] for r in results), 1e-9), 3),
             "other_errors": int(sum(sum(v for k, v in r.errors.items() if k != "dropped") for r in results))}
 
 
@@ -117,8 +121,10 @@ def table(results: list[dict]) -> str:
         for r in res["live"]:
             rows.append(f"| {kind} | live, {r['sessions']} session(s) × {r['frames_per_session']} frames at 25 fps | "
                         f"glass-to-glass p50 {r['p50_ms']} ms, p95 {r['p95_ms']} ms, p99 {r['p99_ms']} ms; rendered "
-                        f"{r['delivered']}/{r['sent']} ({r['fps_out_per_session']} frames/s per session), dropped "
-                        f"{r['dropped']} | {r['load_after'][0]} |")
+                        f"{r['delivered']}/{r['sent']} ({r['fps_out_per_session']} frames/s per session"
+                        + (f": {', '.join(map(str, r['fps_out_sessions']))}, lowest/highest "
+                           f"{r['fps_out_min_over_max']}" if r["sessions"] > 1 else "")
+                        + f"), dropped {r['dropped']} | {r['load_after'][0]} |")
     return "\n".join(rows)
 
 
