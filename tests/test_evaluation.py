@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from egoavatar.errors import InvalidInputError
 from egoavatar.evaluation import ROWS, markdown, orderings, paper_tables
+from egoavatar.evaluation.metrics import gradient_sums
 from egoavatar.evaluation.pose import frame_clips
 
 
@@ -94,7 +96,8 @@ def test_appearance_scores_lpips_and_fid_with_user_networks(tmp_path):
     data = ViewDataset(ds)
     rows = {"gt_geometry": (data.theta, data.vertices), "shifted": (data.theta, data.vertices + np.float32(0.05))}
     plain = appearance("s1", ds, rows, frames=3, data=data)
-    assert set(plain["gt_geometry"]) == {"psnr", "ssim"}
+    assert set(plain["gt_geometry"]) == {"psnr", "ssim", "sharpness"}
+    assert plain["gt_geometry"]["sharpness"] > plain["shifted"]["sharpness"] > 0  # 5 cm off: texture misplaced
     scored = appearance("s1", ds, rows, frames=3, data=data, lpips_model=tmp_path / "lpips.pt",
                         fid_model=tmp_path / "fid.pt")
     good, bad = scored["gt_geometry"], scored["shifted"]
@@ -111,3 +114,21 @@ def test_frame_clips_follow_the_clip_spans_of_strided_and_offset_captures():
     strided = {"clips": spans, "stride": 4, "config": {"offset": 2}}  # motion frames 2, 6, 10, 14, 18, 22
     assert frame_clips(strided, np.arange(6)) == ["a", "a", "", "", "b", "b"]
     assert frame_clips({}, np.arange(2)) == ["", ""]
+
+
+def test_the_sharpness_figure_is_one_for_the_truth_lower_for_a_blur_and_ignores_the_outline():
+    yy, xx = np.mgrid[:64, :64]
+    checker = np.repeat((((yy // 4) + (xx // 4)) % 2).astype(np.float32)[..., None], 3, -1)
+    region = np.zeros((64, 64), bool)
+    region[8:56, 8:56] = True
+    inside = checker * region[..., None]  # a textured patch on black: its outline is a strong edge too
+    p, g = gradient_sums(inside, inside, region)
+    assert p == g > 0
+    blurred = cv2.GaussianBlur(checker, (0, 0), 1.5) * region[..., None]
+    p, g = gradient_sums(blurred, inside, region)
+    assert 0.1 < p / g < 0.8
+    flat = np.full_like(checker, 0.5) * region[..., None]  # no texture, only the outline
+    p, _ = gradient_sums(flat, inside, region)
+    assert p == 0.0
+    with pytest.raises(InvalidInputError):
+        gradient_sums(inside, inside, region[:10])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -113,3 +114,24 @@ def masked_psnr_ssim(pred: np.ndarray, gt: np.ndarray, body: np.ndarray, head: n
         return psnr, float("nan")
     s = ssim(torch.from_numpy(p).permute(2, 0, 1)[None].float(), torch.from_numpy(g).permute(2, 0, 1)[None].float(), 11)
     return psnr, float(s.mean())
+
+
+def gradient_sums(
+    pred: np.ndarray,  # [H, W, 3] float in [0, 1], the render
+    gt: np.ndarray,  # [H, W, 3] float in [0, 1], the ground truth
+    region: np.ndarray,  # [H, W] bool, where texture sharpness counts (e.g. the garment)
+    erode_px: int = 2,
+) -> tuple[float, float]:  # Σ|∇ pred|, Σ|∇ gt| over the eroded region
+    """The image-gradient magnitude (Sobel, of the grey image) summed over ``region`` shrunk by ``erode_px``, so
+    that the region's own outline (body against background) does not count: the sharpness figure of issue #24 is
+    the ratio of the two sums over a set of views (1: as sharp as the ground truth, below 1: blurred)."""
+    if pred.shape != gt.shape or pred.shape[:2] != region.shape:
+        raise InvalidInputError(f"pred {pred.shape}, gt {gt.shape} and region {region.shape} must match")
+    inner = cv2.erode(region.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=erode_px) > 0
+
+    def grad(img: np.ndarray) -> float:
+        grey = np.ascontiguousarray(img, dtype=np.float32).mean(-1)
+        gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+        return float(np.sqrt(gx * gx + gy * gy)[inner].sum())
+
+    return grad(pred), grad(gt)

@@ -36,7 +36,7 @@ from egoavatar.ego_deformer import EgoDeformerSession, body_target
 from egoavatar.errors import NotFoundError
 from egoavatar.evaluation.detections import detector_joints
 from egoavatar.evaluation.geometry import SurfaceDistance
-from egoavatar.evaluation.metrics import masked_psnr_ssim
+from egoavatar.evaluation.metrics import gradient_sums, masked_psnr_ssim
 from egoavatar.evaluation.pose import eval_pose
 from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position
 from egoavatar.headset import ego_camera_at
@@ -148,6 +148,8 @@ def _head_zeroed(img: np.ndarray, head: np.ndarray) -> np.ndarray:
     return img * (~head)[..., None]
 
 
+GARMENT_PARTS = ("torso", "left_arm", "right_arm")
+
 PERCEPTUAL_SKIPPED = ("LPIPS and FID skipped: no --lpips-model / --fid-model given (their pretrained weights "
                       "cannot be downloaded here; see egoavatar.perceptual for the accepted files)")
 
@@ -156,7 +158,8 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
                component: str = "gaussian_predictor", timing: bool = False, data=None,
                lpips_model: Path | torch.nn.Module | None = None, fid_model: Path | torch.nn.Module | None = None
                ) -> dict[str, dict[str, float]]:
-    """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]); with ``timing``, also
+    """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]), and the sharpness of the
+    garment's texture (Σ|∇ render| / Σ|∇ ground truth| inside the torso and arms, ``gradient_sums``); with ``timing``, also
     the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``). ``data``: the
     dataset's ViewDataset when the caller has it open already. With user-supplied networks, also ``lpips``
     (mean over the views) and ``fid`` (rendered vs. real hold-out images), head zeroed in both."""
@@ -172,9 +175,12 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
     real_feats = None
     if fm is not None:
         real_feats = inception_features(fm, [_head_zeroed(t.numpy(), h.numpy()) for t, _, h in targets.values()])
+    # the textured garment (torso and arms: the pullover of every subject's clothing) for the sharpness figure
+    garment_labels = [1 + S.PARTS.index(p) for p in GARMENT_PARTS]
+    garment = {(int(f), c.name): np.isin(data.studio.labels(c.name, int(f)), garment_labels) for f in idx for c in cams}
     out = {}
     for row, (theta, verts) in rows.items():
-        ps, ss, tp, tr, lps, fakes = [], [], [], [], [], []
+        ps, ss, tp, tr, lps, fakes, sharp = [], [], [], [], [], [], np.zeros(2)
         for f in idx:
             t = time.perf_counter()
             g = gp.predict(verts[f], root_position(theta[f], gp.char))
@@ -187,12 +193,14 @@ def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.
                 p, s = masked_psnr_ssim(rgb.numpy(), target.numpy(), body.numpy(), head.numpy())
                 ps.append(p)
                 ss.append(s)
+                sharp += gradient_sums(rgb.numpy(), target.numpy(), garment[(int(f), cam.name)])
                 if lp is not None:
                     lps.append(lpips_distance(lp, _head_zeroed(rgb.numpy(), head.numpy()),
                                               _head_zeroed(target.numpy(), head.numpy())))
                 if fm is not None:
                     fakes.append(_head_zeroed(rgb.numpy(), head.numpy()))
-        out[row] = {"psnr": float(np.nanmean(ps)), "ssim": float(np.nanmean(ss))}
+        out[row] = {"psnr": float(np.nanmean(ps)), "ssim": float(np.nanmean(ss)),
+                    "sharpness": float(sharp[0] / sharp[1]) if sharp[1] > 0 else float("nan")}
         if lp is not None:
             out[row]["lpips"] = float(np.mean(lps))
         if fm is not None:
@@ -223,7 +231,7 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     cams, idx = holdout_selection(data, frames)
     out = {"avatar": str(avatar), "dataset": str(dataset), "frames": len(idx), "views": [c.name for c in cams]}
     for row, suffix in (("pipeline", ""), ("gt_motion", "_gt_motion"), ("gt_geometry", "_gt_geometry")):
-        for metric in ("psnr", "ssim", "lpips", "fid"):
+        for metric in ("psnr", "ssim", "sharpness", "lpips", "fid"):
             if metric in app[row]:
                 out[f"{metric}{suffix}"] = app[row][metric]
     if lpips_model is None or fid_model is None:
