@@ -215,7 +215,8 @@ def appearance_report(avatar: str, dataset: Path, frames: int = 40, every: int =
     """``egoavatar eval appearance``: PSNR / SSIM (hold-out views, head excluded) of the full pipeline (detector,
     IK, MotionDeformer, realtime EgoDeformer, GaussianPredictor: ``psnr``, ``ssim``), of ground-truth θ through
     the same avatar (``*_gt_motion``) and of the studio's ground-truth surface (``*_gt_geometry``: the
-    appearance model alone), with the per-frame ms of prediction and rendering; LPIPS / FID with the user's
+    appearance model alone), each with the garment's sharpness (``sharpness*``, 1 = as sharp as the ground
+    truth), with the per-frame ms of prediction and rendering; LPIPS / FID with the user's
     networks (``lpips*``, ``fid*``), otherwise a ``perceptual`` note saying why they are absent."""
     dataset = _require_dataset(dataset, AvatarBundle.open(avatar).subject)
     # loaded (and a bad file reported) before the minutes of geometry, then handed on as loaded networks
