@@ -194,10 +194,8 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
                                  RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
         return mask_iou(sil & ~ignore, body)
 
-    ego_ms: dict[int, list[float]] = {}  # every run's per-frame times, by id of its config
-
-    def run_ego(verts_all: np.ndarray, cfg, idx: np.ndarray) -> tuple[np.ndarray, float]:
-        """Refine the frames ``idx`` in order with one session -> refined [len(idx), V, 3], median ms/frame."""
+    def run_ego(verts_all: np.ndarray, cfg, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Refine the frames ``idx`` in order with one session -> refined [len(idx), V, 3], ms of each frame."""
         sess = EgoDeformerSession(char, cfg)
         out, ms = [], []
         for t in idx:
@@ -205,8 +203,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
             r = sess.step(verts_all[t], body, cam, ignore)
             out.append(r.vertices)
             ms.append(r.ms)
-        ego_ms[id(cfg)] = ms
-        return np.stack(out), float(np.median(ms))
+        return np.stack(out), np.asarray(ms)
 
     t0 = time.perf_counter()
     th = theta_source(theta, char, motion, seed, avatar, dataset)
@@ -235,14 +232,14 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
             cfg = ego_preset("quality", filter_cutoff_hz=0.0)
             idx = frames[np.unique(np.linspace(0, len(frames) - 1, max(1, quality_frames)).round().astype(int))]
             refined, ms_ego = run_ego(md_v, cfg, idx)
-        entry = {"frames": len(idx), "iterations": cfg.iterations, "ms_per_frame": ms_ego,
-                 "ms_per_frame_mean": float(np.mean(ego_ms[id(cfg)])),
+        entry = {"frames": len(idx), "iterations": cfg.iterations, "ms_per_frame": float(np.median(ms_ego)),
+                 "ms_per_frame_mean": float(np.mean(ms_ego)),
                  "p2sd_cm": {"motion_deformer": p2sd_cm(md_v[idx], idx),
                              "motion_deformer+ego_deformer": p2sd_cm(refined, idx)},
                  "silhouette_iou_before": float(np.mean([ego_iou(md_v[t], int(t)) for t in idx])),
                  "silhouette_iou_after": float(np.mean([ego_iou(refined[k], int(t)) for k, t in enumerate(idx)]))}
         result["presets"][name] = entry
-        ms[f"ego_deformer_{name}"] = ms_ego
+        ms[f"ego_deformer_{name}"] = entry["ms_per_frame"]
         log(f"{name}: {entry}")
     p2sd["motion_deformer+ego_deformer"] = result["presets"][main_preset]["p2sd_cm"]["motion_deformer+ego_deformer"]
     iou_after = result["presets"][main_preset]["silhouette_iou_after"] if main_preset == "realtime" else None
