@@ -30,7 +30,16 @@ from egoavatar.character.model import Character
 from egoavatar.character.uv import rasterize_uv
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.splatting import rasterization
-from egoavatar.texel_kernels import gaussians_from_maps, texel_frames, vertex_normals
+from egoavatar.texel_kernels import (
+    LOG_SCALE_MAX,
+    LOG_SCALE_MIN,
+    OPACITY_BIAS,
+    OPACITY_MIN,
+    SCALE_UNIT,
+    gaussians_from_maps,
+    texel_frames,
+    vertex_normals,
+)
 
 OUT_CHANNELS = 59  # Δx 3 + Δφ 4 + SH 48 + scale 3 + opacity 1
 SH_DEGREE = 3
@@ -194,7 +203,7 @@ def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: Gau
     """Raw UNet maps [B, 59, R, R] + texel geometry -> Gaussians (means, quats, scales, opacities, sh) [B, N, ...]."""
     R = table.resolution
     g = raw.reshape(raw.shape[0], OUT_CHANNELS, R * R)[:, :, table.rows * R + table.cols].transpose(1, 2)  # [B,N,59]
-    base = torch.sqrt(table.texel_area).to(g)[None, :, None] * 0.6
+    base = torch.sqrt(table.texel_area).to(g)[None, :, None] * SCALE_UNIT
     if cfg.texture_only:  # a dynamic texture: colour only, view-independent, on the surface
         sh = torch.cat([g[..., 7:10, None].transpose(-1, -2), torch.zeros(*g.shape[:2], 15, 3, dtype=g.dtype)], 2)
         scales = base * torch.tensor([1.0, 1.0, 0.2], dtype=g.dtype)
@@ -207,11 +216,11 @@ def assemble(raw: Tensor, table: TexelTable, pos: Tensor, quat: Tensor, cfg: Gau
     # tile the surface at any image resolution instead of relying on the 0.3 px² screen-space low-pass, which
     # fills the gaps at the training resolution only (at higher resolutions the body turned partly transparent);
     # the normal axis may be thin (a surfel)
-    lo = torch.tensor([-0.2, -0.2, -3.0], dtype=g.dtype)
-    scales = base * torch.exp(torch.minimum(torch.maximum(g[..., 55:58], lo), torch.tensor(1.5, dtype=g.dtype)))
+    lo = torch.tensor(LOG_SCALE_MIN, dtype=g.dtype)
+    scales = base * torch.exp(torch.minimum(torch.maximum(g[..., 55:58], lo), torch.tensor(LOG_SCALE_MAX, dtype=g.dtype)))
     # opacity ≥ 0.7: skin and cloth are opaque; free opacities drifted to ~0.25 at the training resolution
     # (many splats per pixel blend), which leaves the body see-through in finer views
-    opac = 0.7 + 0.3 * torch.sigmoid(g[..., 58] + 3.0)
+    opac = OPACITY_MIN + (1 - OPACITY_MIN) * torch.sigmoid(g[..., 58] + OPACITY_BIAS)
     return {"means": pos + dx, "quats": quat_mul(quat, dq), "scales": scales, "opacities": opac, "sh": sh}
 
 
@@ -240,7 +249,7 @@ class GaussianPredictor:
         self._corners = np.ascontiguousarray(self.faces[t.face].numpy())
         self._bary = np.ascontiguousarray(t.bary.numpy(), dtype=np.float32)
         self._flat = np.ascontiguousarray((t.rows * t.resolution + t.cols).numpy())
-        self._base = np.ascontiguousarray(np.sqrt(t.texel_area.numpy()) * 0.6, dtype=np.float32)
+        self._base = np.ascontiguousarray(np.sqrt(t.texel_area.numpy()) * SCALE_UNIT, dtype=np.float32)
 
     @classmethod
     def from_bundle(cls, bundle, threads: int = 1) -> GaussianPredictor:

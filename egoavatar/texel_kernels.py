@@ -13,6 +13,13 @@ import math
 import numpy as np
 from numba import njit
 
+# the Gaussians' parametrisation, shared with ``gaussian_predictor.assemble`` (its comments say why these values)
+SCALE_UNIT = 0.6  # × √(texel area): a texel's scale unit
+LOG_SCALE_MIN = (-0.2, -0.2, -3.0)  # tangential, tangential, normal
+LOG_SCALE_MAX = 1.5
+OPACITY_MIN = 0.7  # opacity = OPACITY_MIN + (1 − OPACITY_MIN)·σ(raw + OPACITY_BIAS)
+OPACITY_BIAS = 3.0
+
 
 @njit(cache=True, nogil=True)
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -88,19 +95,19 @@ def gaussians_from_maps(raw: np.ndarray, flat: np.ndarray, base: np.ndarray, pos
                         max_offset_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The UNet's raw maps [59, R·R] at the covered texels ``flat`` [N] -> (means [N, 3], quats wxyz [N, 4],
     scales [N, 3], opacities [N], sh [N, 16, 3]): ``gaussian_predictor.assemble``'s Gaussians, without the
-    texture-only case. ``base`` [N] is each texel's scale unit (0.6·√area), pos / quat its surface frame."""
+    texture-only case. ``base`` [N] is each texel's scale unit (SCALE_UNIT·√area), pos / quat its surface frame."""
     N = flat.shape[0]
     means = np.empty((N, 3), np.float32)
     quats = np.empty((N, 4), np.float32)
     scales = np.empty((N, 3), np.float32)
     opac = np.empty(N, np.float32)
     sh = np.empty((N, 16, 3), np.float32)
-    lo = (-0.2, -0.2, -3.0)
+    lo = LOG_SCALE_MIN
     for i in range(N):
         t = flat[i]
         for d in range(3):
             means[i, d] = pos[i, d] + math.tanh(raw[d, t]) * max_offset_m
-            scales[i, d] = base[i] * math.exp(min(max(raw[55 + d, t], lo[d]), 1.5))
+            scales[i, d] = base[i] * math.exp(min(max(raw[55 + d, t], lo[d]), LOG_SCALE_MAX))
         bw, bx, by, bz = raw[3, t] + 1.0, raw[4, t], raw[5, t], raw[6, t]
         s = max(math.sqrt(bw * bw + bx * bx + by * by + bz * bz), 1e-12)
         bw, bx, by, bz = bw / s, bx / s, by / s, bz / s
@@ -109,7 +116,7 @@ def gaussians_from_maps(raw: np.ndarray, flat: np.ndarray, base: np.ndarray, pos
         quats[i, 1] = aw * bx + ax * bw + ay * bz - az * by
         quats[i, 2] = aw * by - ax * bz + ay * bw + az * bx
         quats[i, 3] = aw * bz + ax * by - ay * bx + az * bw
-        opac[i] = 0.7 + 0.3 / (1.0 + math.exp(-(raw[58, t] + 3.0)))
+        opac[i] = OPACITY_MIN + (1.0 - OPACITY_MIN) / (1.0 + math.exp(-(raw[58, t] + OPACITY_BIAS)))
         for k in range(16):
             for c in range(3):
                 sh[i, k, c] = raw[7 + 3 * k + c, t]
