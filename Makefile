@@ -212,16 +212,23 @@ compose-test: setup
 compose-images: setup
 	bash deploy/compose/compose-test.sh images
 
-# The MotionPrior (issue #23): S1 with the headset doing the prior's own clips (PRIOR_SPLIT: its real detector
-# errors, and its validation; ~15 min to capture), then the causal and the windowed prior. Training resumes from
-# the run directory and adds up over runs; export replaces the committed prior only when its validation is better.
+# The MotionPrior (issue #23): the three subjects with the headset doing the prior's own clips (PRIOR_SPLIT: the
+# current detectors' real errors; ~6 min a subject to capture) and S1's validation clips, then the causal and the
+# windowed prior. A new run directory starts from the committed ONNX prior (its weights, steps, runs, curves) and
+# scores it on the run's validation first; export replaces it only when the run's validation is better.
+PRIOR_PAIRS := --pairs data/s1_prior_pairs --pairs data/s2_prior_pairs --pairs data/s3_prior_pairs --val data/s1_prior_val
 prior-data: setup
-	test -f data/s1_prior_pairs/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence prior_pairs --views 0 --out data/s1_prior_pairs --force
+	for s in s1 s2 s3; do test -f data/$${s}_prior_pairs/dataset.json || $(BIN)/egoavatar studio capture --subject $$s \
+		--sequence prior_pairs --views 0 --out data/$${s}_prior_pairs --force || exit 1; done
 	test -f data/s1_prior_val/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence prior_val --views 0 --out data/s1_prior_val --force
 
 PRIOR_MINUTES ?= 20
+PRIOR_BLEND_CAUSAL ?= 0.5  # chosen on validation: benchmarks/prior_ablation.py (docs/BENCHMARKS.md, MotionPrior)
+PRIOR_BLEND_WINDOWED ?= 0.75
 motion-prior: prior-data
-	$(BIN)/egoavatar prior train --mode causal --minutes $(PRIOR_MINUTES) --run runs/prior/causal_tcn
-	$(BIN)/egoavatar prior export --checkpoint runs/prior/causal_tcn/best.pt
-	$(BIN)/egoavatar prior train --mode windowed --window 41 --minutes $(PRIOR_MINUTES) --run runs/prior/windowed_tcn
-	$(BIN)/egoavatar prior export --checkpoint runs/prior/windowed_tcn/best.pt
+	$(BIN)/egoavatar prior train --mode causal --causal-conv --dense 0.5 --minutes $(PRIOR_MINUTES) --run runs/prior/causal_tcn_cc $(PRIOR_PAIRS)
+	-$(BIN)/egoavatar prior export --checkpoint runs/prior/causal_tcn_cc/best.pt --blend $(PRIOR_BLEND_CAUSAL)
+	$(BIN)/egoavatar prior train --mode windowed --window 41 --dense 0.5 --minutes $(PRIOR_MINUTES) --run runs/prior/windowed_tcn $(PRIOR_PAIRS)
+	-$(BIN)/egoavatar prior export --checkpoint runs/prior/windowed_tcn/best.pt --blend $(PRIOR_BLEND_WINDOWED)
+	cp runs/prior/causal_tcn_cc/curves.png docs/media/motion_prior_causal_curves.png
+	cp runs/prior/windowed_tcn/curves.png docs/media/motion_prior_windowed_curves.png

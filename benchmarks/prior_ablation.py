@@ -1,8 +1,11 @@
 """MotionPrior ablation per joint group (issue #23): detector, IK without the prior, the prior alone and
-prior + IK (causal and windowed), and blends of prior and detector before the IK.
+prior + IK (causal and windowed), blends of prior and detector before the IK, on the detector's joints and on noisy ground-truth joints (2 cm per axis, 10 % dropped, as `eval ik`).
 
 Run: .venv/bin/python benchmarks/prior_ablation.py --avatar s1 --dataset data/s1_prior_val [--json OUT]
-(choose on a validation capture such as data/s1_prior_val; a test capture only reports)."""
+(choose on a validation capture such as data/s1_prior_val; a test capture only reports).
+
+The blend rule (docs/BENCHMARKS.md, MotionPrior): per mode, the lowest MPJPE on the detector's joints among
+the blends whose noisy-ground-truth MPJPE stays within 5 % of the IK alone's; printed at the end."""
 
 from __future__ import annotations
 
@@ -20,12 +23,51 @@ from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
 from egoavatar.training.motion_prior import detections
 
+NOISY_TOLERANCE = 1.05  # a blend may cost clean-ish input at most 5 % against the IK alone
+
+
+def noisy_ground_truth(gt: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """`eval ik`'s noisy ground truth: 2 cm Gaussian noise per axis, 10 % of the joints dropped."""
+    rng = np.random.default_rng(seed)
+    noisy = gt + rng.normal(scale=0.02, size=gt.shape)
+    return noisy, (rng.random(gt.shape[:2]) > 0.10).astype(np.float64)
+
+
+def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
+                  priors: dict[str, MotionPrior], blends: list[float]) -> dict[str, np.ndarray]:
+    """Every variant's world joints [T, 25, 3] on one input ([T, 25, 3], [T, 25], headset poses [T, 4, 4])."""
+    rows = {"input": joints, "IK without the prior": solver.keypoints(stream_ik(solver, joints, conf))}
+    ik_conf = refined_confidence(conf, solver.config.min_valid_joints)
+    for mode, prior in priors.items():
+        rows[f"{mode} prior alone"] = prior.refine(joints, conf, head, blend=1.0)
+        for w in sorted({1.0, prior.blend, *blends}, reverse=True):
+            refined = prior.refine(joints, conf, head, blend=w)
+            tag = " (the model's)" if w == prior.blend else ""
+            rows[f"{mode} prior {w:g} + input {1 - w:g}, + IK{tag}"] = solver.keypoints(stream_ik(solver, refined, ik_conf))
+    return rows
+
+
+def scores(rows: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, dict[str, float]]:
+    table = {}
+    for name, kp in rows.items():
+        e = np.linalg.norm(np.nan_to_num(kp) - gt, axis=-1) * 100
+        table[name] = {"all": float(e.mean()), **{g: float(e[:, idx].mean()) for g, idx in KEYPOINT_GROUPS.items()}}
+    return table
+
+
+def print_table(title: str, table: dict[str, dict[str, float]]) -> None:
+    groups = ["all", *KEYPOINT_GROUPS]
+    print(f"\n{title}\n\n| | " + " | ".join(groups) + " |")
+    print("|---" * (len(groups) + 1) + "|")
+    for name, r in table.items():
+        print(f"| {name} | " + " | ".join(f"{r[g]:.2f}" for g in groups) + " |")
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--avatar", default="s1")
     ap.add_argument("--dataset", type=Path, required=True)
-    ap.add_argument("--blends", default="0.5,0.75", help="weights of the causal prior against the detector")
+    ap.add_argument("--blends", default="0.25,0.5,0.75", help="weights of the prior against the detector")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     m = StudioDataset(a.dataset).motion()
@@ -34,33 +76,24 @@ def main() -> None:
     det = detections(bundle.path("pose_detector"), a.dataset, log=lambda m: None)
     dj, dc = det["joints"].astype(np.float64), det["conf"].astype(np.float64)
     solver = IKSolver.from_bundle(bundle)
-    rows: dict[str, np.ndarray] = {"detector": dj, "IK without the prior": solver.keypoints(stream_ik(solver, dj, dc))}
-    for mode in MODES:
-        if not prior_path(mode).is_file():
-            continue
-        prior = MotionPrior.load(mode)
-        refined = prior.refine(dj, dc, head, blend=1.0)
-        rows[f"{mode} prior alone"] = refined
-        for w in sorted({1.0, prior.blend, *(float(x) for x in a.blends.split(",") if x)}, reverse=True):
-            theta = stream_ik(solver, prior.refine(dj, dc, head, blend=w),
-                              refined_confidence(dc, solver.config.min_valid_joints))
-            rows[f"{mode} prior {w:g} + detector {1 - w:g}, + IK" + (" (the model's)" if w == prior.blend else "")] = \
-                solver.keypoints(theta)
-        theta = stream_ik(solver, prior.refine(dj, dc, head), dc)
-        rows[f"{mode} prior + IK with the detector's confidences"] = solver.keypoints(theta)
-    table: dict[str, dict[str, float]] = {}
-    for name, kp in rows.items():
-        e = np.linalg.norm(np.nan_to_num(kp) - gt, axis=-1) * 100
-        table[name] = {"all": float(e.mean()), **{g: float(e[:, idx].mean()) for g, idx in KEYPOINT_GROUPS.items()}}
-    groups = ["all", *KEYPOINT_GROUPS]
-    print(f"MPJPE (cm), {a.dataset} ({len(gt)} frames), avatar {a.avatar}\n")
-    print("| | " + " | ".join(groups) + " |")
-    print("|---" * (len(groups) + 1) + "|")
-    for name, r in table.items():
-        print(f"| {name} | " + " | ".join(f"{r[g]:.2f}" for g in groups) + " |")
+    priors = {mode: MotionPrior.load(mode) for mode in MODES if prior_path(mode).is_file()}
+    blends = [float(x) for x in a.blends.split(",") if x]
+    det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends), gt)
+    nj, nc = noisy_ground_truth(gt)
+    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends), gt)
+    print_table(f"MPJPE (cm) on the detector's joints, {a.dataset} ({len(gt)} frames), avatar {a.avatar}", det_table)
+    print_table("MPJPE (cm) on noisy ground-truth joints (2 cm per axis, 10 % dropped)", noisy_table)
+    limit = NOISY_TOLERANCE * noisy_table["IK without the prior"]["all"]
+    chosen = {}
+    for mode in priors:
+        ok = [(det_table[k]["all"], k) for k in det_table
+              if k.startswith(f"{mode} prior ") and "+ IK" in k and noisy_table[k]["all"] <= limit]
+        chosen[mode] = min(ok)[1] if ok else None
+        print(f"\n{mode}: {chosen[mode] or 'no blend'} keeps noisy ground truth within {limit:.2f} cm "
+              f"with the lowest detector MPJPE")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(table, indent=1))
+        a.json.write_text(json.dumps({"detector": det_table, "noisy_gt": noisy_table, "chosen": chosen}, indent=1))
 
 
 if __name__ == "__main__":

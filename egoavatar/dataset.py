@@ -34,6 +34,42 @@ def find_datasets(root: str | Path) -> list[Path]:
     return found
 
 
+def full_rate_sequences(root: str | Path) -> list[list[Path]]:
+    """A studio dataset or a parted capture -> its 25 fps sequences, each as the datasets whose frames interleave
+    into it (one dataset; or every phase of one chunk, phase order, when all of the chunk's phases are finished).
+
+    Temporal models (the MotionPrior, the IK's temporal term) need every frame: a chunk with a phase missing is
+    left out, and so is a capture that holds none complete."""
+    parts = find_datasets(root)
+    if len(parts) == 1 and parts[0] == Path(root):
+        stride = int(StudioDataset(root).meta.get("stride", 1))
+        if stride != 1:
+            raise InvalidInputError(f"{root} holds every {stride}th frame; this needs a 25 fps capture")
+        return [parts]
+    chunks: dict[str, list[tuple[int, int, Path]]] = {}  # <clip>_<start> -> (offset, stride, part)
+    for part in parts:
+        cfg = StudioDataset(part).meta.get("config", {})
+        key = part.name.rsplit("_p", 1)[0].split("_", 2)[-1]  # part_NNNN_<clip>_<start>_p<phase> -> <clip>_<start>
+        chunks.setdefault(key, []).append((int(cfg.get("offset", 0)), int(cfg.get("stride", 1)), part))
+    out = []
+    for found in chunks.values():
+        found.sort()
+        if [o for o, _, _ in found] == list(range(found[0][1])):
+            out.append([part for _, _, part in found])
+    if not out:
+        raise InvalidInputError(f"{root}: no chunk of this parted capture has every phase finished (25 fps "
+                                "sequences need them all: rerun the capture without --phase)")
+    return out
+
+
+def interleave(arrays: list[np.ndarray]) -> np.ndarray:
+    """Per-phase arrays [T_p, ...] of one chunk (phase order) -> the full-rate array [Σ T_p, ...]."""
+    out = np.empty((sum(len(a) for a in arrays), *arrays[0].shape[1:]), arrays[0].dtype)
+    for k, a in enumerate(arrays):
+        out[k::len(arrays)] = a
+    return out
+
+
 class StudioDataset:
     """One studio capture directory (``dataset.json`` is written last: a directory without it is unfinished)."""
 

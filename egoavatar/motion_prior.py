@@ -132,36 +132,48 @@ def mirror_camera_frame(points: np.ndarray) -> np.ndarray:
 class MotionPriorNet(nn.Module):
     """A window of per-frame features [B, W, F] -> the reference frame's canonical joints [B, 25, 3].
 
-    ``tcn``: dilated temporal convolutions with residual blocks, read out at the reference frame;
-    ``mlp``: the flattened window through fully connected layers. The output is a correction of the
-    reference frame's input joints (zero where they are missing), so an identity is easy to learn."""
+    ``tcn``: dilated temporal convolutions with residual blocks, read out at the reference frame
+    (``causal_conv``: each frame's features see only itself and earlier frames, so every frame's read-out
+    is a causal estimate and training can supervise all of them); ``mlp``: the flattened window through
+    fully connected layers. The output is a correction of the reference frame's input joints (zero where
+    they are missing), so an identity is easy to learn."""
 
-    def __init__(self, window: int, ref: int, kind: str = "tcn", width: int = 192, depth: int = 4):
+    def __init__(self, window: int, ref: int, kind: str = "tcn", width: int = 192, depth: int = 4,
+                 causal_conv: bool = False):
         super().__init__()
         if kind not in ("tcn", "mlp"):
             raise InvalidInputError(f"motion prior kind must be tcn or mlp, got {kind!r}")
-        self.window, self.ref, self.kind = window, ref, kind
+        self.window, self.ref, self.kind, self.causal_conv = window, ref, kind, causal_conv
         if kind == "tcn":
             self.inp = nn.Conv1d(FEATURES, width, 1)
             self.blocks = nn.ModuleList(
-                nn.Sequential(nn.Conv1d(width, width, 3, padding=2 ** i, dilation=2 ** i), nn.GELU(),
-                              nn.Conv1d(width, width, 1)) for i in range(depth))
+                nn.Sequential(nn.Conv1d(width, width, 3, padding=0 if causal_conv else 2 ** i, dilation=2 ** i),
+                              nn.GELU(), nn.Conv1d(width, width, 1)) for i in range(depth))
             self.out = nn.Sequential(nn.Linear(width + FEATURES, width), nn.GELU(), nn.Linear(width, NUM_KEYPOINTS * 3))
         else:
             self.mlp = nn.Sequential(nn.Linear(window * FEATURES, width * 4), nn.GELU(), nn.Linear(width * 4, width * 4),
                                      nn.GELU(), nn.Linear(width * 4, NUM_KEYPOINTS * 3))
 
+    def _frames(self, x: Tensor) -> Tensor:  # [B, W, F] -> per-frame features [B, width, W]
+        h = self.inp(x.transpose(1, 2))
+        for i, blk in enumerate(self.blocks):
+            h = h + blk(nn.functional.pad(h, (2 * 2 ** i, 0)) if self.causal_conv else h)
+        return h
+
     def forward(self, x: Tensor) -> Tensor:  # [B, W, F] -> [B, 25, 3]
         B = x.shape[0]
         base = x[:, self.ref, : NUM_KEYPOINTS * 3].reshape(B, NUM_KEYPOINTS, 3)
         if self.kind == "tcn":
-            h = self.inp(x.transpose(1, 2))
-            for blk in self.blocks:
-                h = h + blk(h)
-            y = self.out(torch.cat([h[:, :, self.ref], x[:, self.ref]], -1))
+            y = self.out(torch.cat([self._frames(x)[:, :, self.ref], x[:, self.ref]], -1))
         else:
             y = self.mlp(x.reshape(B, -1))
         return base + y.reshape(B, NUM_KEYPOINTS, 3)
+
+    def forward_all(self, x: Tensor) -> Tensor:  # [B, W, F] -> every frame's read-out [B, W, 25, 3] (tcn only)
+        """The read-out at every frame of the window (training's dense term; ``forward`` is frame ``ref``'s)."""
+        B, W = x.shape[:2]
+        y = self.out(torch.cat([self._frames(x).transpose(1, 2), x], -1))
+        return (x[..., : NUM_KEYPOINTS * 3] + y).reshape(B, W, NUM_KEYPOINTS, 3)
 
 
 # ----------------------------------------------------------------------------- runtime (ONNX)

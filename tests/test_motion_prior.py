@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -180,22 +181,54 @@ def test_the_prior_fills_a_leg_hidden_for_ten_frames_of_a_walk(walk):
                                                            f"{err[False]:.2f} without"
 
 
-def test_training_resumes_exactly(tmp_path, walk):
+def _tiny_training(walk):
+    """The walk as the whole library, a Gaussian error pool, a validation run and a tiny network's config."""
     joints, head = walk
     seqs = mp.Sequences(joints.astype(np.float32), head.astype(np.float32), np.zeros(len(joints), int))
     err = np.random.default_rng(3).normal(scale=0.05, size=(60, 25, 3)).astype(np.float32)
     pool = mp.ErrorPool(err, np.ones((60, 25), np.float32), np.zeros(60, int))
     val = [{"joints": joints + 0.01, "conf": np.ones(joints.shape[:2]), "head": head, "gt": joints}]
-    cfg = dict(mode="causal", window=8, width=16, depth=2, batch=8, val_every=3, minutes=5.0)
+    return seqs, pool, val, dict(mode="causal", window=8, width=16, depth=2, batch=8, val_every=3, minutes=5.0)
+
+
+def test_training_resumes_exactly(tmp_path, walk):
+    seqs, pool, val, cfg = _tiny_training(walk)
     mp.train(mp.PriorConfig(**cfg, steps=6), tmp_path / "straight", seqs, pool, val, log=lambda m: None)
     mp.train(mp.PriorConfig(**cfg, steps=3), tmp_path / "twice", seqs, pool, val, log=lambda m: None)
     rec = mp.train(mp.PriorConfig(**cfg, steps=3), tmp_path / "twice", seqs, pool, val, log=lambda m: None)
     a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "twice" / "checkpoint.pt", weights_only=False)
     assert rec["from_step"] == 3 and len(b["state"]["runs"]) == 2
-    assert [h["train_loss_cm"] for h in a["state"]["history"]] == [h["train_loss_cm"] for h in b["state"]["history"]]
+    steps = [h for h in b["state"]["history"] if not h.get("run_start")]
+    assert [h["train_loss_cm"] for h in a["state"]["history"] if not h.get("run_start")] == \
+        [h["train_loss_cm"] for h in steps]
+    assert [h["step"] for h in b["state"]["history"] if h.get("run_start")] == [0, 3]
     for k in a["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0)
+
+
+def test_a_new_run_starts_from_the_exported_prior(tmp_path, walk):
+    """The committed ONNX file is a resumable checkpoint: its weights exactly, its steps, runs and history;
+    the new run must beat the exported weights on its own validation before it writes a best.pt."""
+    seqs, pool, val, cfg = _tiny_training(walk)
+    mp.train(mp.PriorConfig(**cfg, steps=6), tmp_path / "a", seqs, pool, val, log=lambda m: None, val_sets=["v"])
+    hist = json.loads((tmp_path / "a" / "history.json").read_text())
+    onnx_path = mp.export_onnx(tmp_path / "a" / "best.pt", tmp_path / "p.onnx", hist["runs"], 1.0, hist["history"])
+    best = torch.load(tmp_path / "a" / "best.pt", weights_only=False)
+    weights, meta = mp.committed_start(onnx_path, mp.PriorConfig(**cfg))
+    assert meta["step"] == best["step"] and meta["runs"] == hist["runs"]
+    for k, v in best["model"].items():
+        torch.testing.assert_close(weights[k], v, rtol=0, atol=0)
+    rec = mp.train(mp.PriorConfig(**cfg, steps=3), tmp_path / "b", seqs, pool, val, log=lambda m: None,
+                   init=onnx_path, val_sets=["v"])
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert rec["from_step"] == best["step"] and len(b["state"]["runs"]) == 2
+    assert rec["start_val_mpjpe_cm"] == pytest.approx(best["val"], abs=1e-3)  # ONNX vs torch on the same windows
+    assert b["state"]["history"][: len(hist["history"])] == hist["history"]
+    if (tmp_path / "b" / "best.pt").is_file():
+        assert torch.load(tmp_path / "b" / "best.pt", weights_only=False)["val"] < rec["start_val_mpjpe_cm"]
+    with pytest.raises(InvalidInputError):
+        mp.committed_start(onnx_path, mp.PriorConfig(**{**cfg, "width": 32}))
 
 
 def test_prior_runs_need_an_existing_model(tmp_path):
@@ -214,3 +247,19 @@ def test_blend_mixes_prior_and_detector_only_where_the_detector_saw_the_joint(ti
     np.testing.assert_allclose(half[:, 3], full[:, 3])
     np.testing.assert_allclose(half[:, :3], 0.5 * full[:, :3] + 0.5 * joints[:, :3], atol=1e-12)
     np.testing.assert_array_equal(tiny_prior.refine(joints, conf, head, blend=0.0)[:, :3], joints[:, :3])
+
+
+def test_causal_convolutions_give_every_frame_a_causal_read_out():
+    """With causal convolutions each frame's read-out (the dense training term) is blind to later frames,
+    and the last frame's read-out is the exported network's output."""
+    net = mp.build_net(mp.PriorConfig(mode="causal", window=12, width=16, depth=3, causal_conv=True, dense=0.5)).eval()
+    x = torch.randn(2, 12, mp.FEATURES, generator=torch.Generator().manual_seed(0))
+    later = x.clone()
+    later[:, 7:] += 1.0
+    with torch.no_grad():
+        a, b = net.forward_all(x), net.forward_all(later)
+        torch.testing.assert_close(a[:, :7], b[:, :7], rtol=0, atol=0)
+        assert not torch.allclose(a[:, 7:], b[:, 7:])
+        torch.testing.assert_close(net(x), a[:, -1], rtol=1e-6, atol=1e-6)
+    with pytest.raises(InvalidInputError):
+        mp.build_net(mp.PriorConfig(mode="causal", dense=0.5))  # symmetric convolutions would read ahead

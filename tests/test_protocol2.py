@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
+from egoavatar.bundle import AvatarBundle
+from egoavatar.dataset import StudioDataset, full_rate_sequences, interleave
 from egoavatar.errors import InvalidInputError, NotFoundError
-from egoavatar.studio.capture import CaptureConfig
+from egoavatar.studio.capture import CaptureConfig, sequence_motion
 from egoavatar.studio.generic import plan_people
 from egoavatar.studio.mocap import (
     CLIPS,
@@ -75,6 +78,8 @@ def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
     later = capture_parts(cfg, out, chunk=30, phases=2, shard=(0, 2), phase=1)  # a later phase before the first
     assert later["this_shard"]["recorded_frames"] > 0
     assert {p.name.rsplit("_", 1)[1] for p in finished_parts(out)} == {"p1"}
+    with pytest.raises(InvalidInputError, match="every phase"):
+        full_rate_sequences(out)  # no chunk at 25 fps yet
     first = capture_parts(cfg, out, chunk=30, phases=2, shard=(0, 2))
     assert first["this_shard"]["recorded_frames"] > 0 and not (out / INDEX).exists()  # shard 1 still missing
     done = {p.name for p in finished_parts(out)}
@@ -84,6 +89,14 @@ def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
     assert again["this_shard"]["recorded_frames"] == 0 and done <= {p.name for p in finished_parts(out)}
     metas = [json.loads((p / "dataset.json").read_text()) for p in finished_parts(out)]
     assert sum(m["frames"] for m in metas) == index["frames"]  # every 25 fps frame recorded exactly once
+    # the phases of each chunk interleave back into its 25 fps motion
+    theta = np.asarray(sequence_motion(AvatarBundle.open("s1").character(), ["09_01"])[0])
+    chunks = full_rate_sequences(out)
+    assert sum(len(g) for g in chunks) == len(metas) and all(len(g) == 2 for g in chunks)
+    for group in chunks:
+        start = int(group[0].name.split("_")[-2])
+        full = interleave([StudioDataset(p).motion()["theta"] for p in group])
+        np.testing.assert_allclose(full, theta[start:start + len(full)], atol=1e-5)
     with pytest.raises(InvalidInputError, match="shard"):
         capture_parts(cfg, out, shard=(2, 2))
     with pytest.raises(InvalidInputError, match="phase"):

@@ -10,7 +10,6 @@ import typer
 
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.cli.geometry import eval_geometry
-from egoavatar.evaluation.detections import detector_joints
 from egoavatar.evaluation.ik import eval_ik
 from egoavatar.evaluation.paper import appearance_report, markdown, orderings, paper_tables, robustness
 from egoavatar.evaluation.pose import eval_pose
@@ -49,8 +48,7 @@ def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out:
 def ik(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
        joints: Annotated[str, typer.Option(help="detector (run the bundle's detector), gt-noisy, or an .npz")] = "detector") -> None:
     """IKSolver: MPJPE with/without E_Reg, on noisy GT joints and on the detector's joints; jitter; ms/frame."""
-    src = str(detector_joints(avatar, dataset)) if joints == "detector" else joints
-    _emit(eval_ik(avatar, dataset, src), json_out)
+    _emit(eval_ik(avatar, dataset, joints), json_out)
 
 
 @app.command()

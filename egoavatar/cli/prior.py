@@ -47,12 +47,21 @@ def train(
     motion_cache: Annotated[Path, typer.Option(help="The retargeted library (made on first use).")] = Path("data/prior/motion.npz"),
     seed: Annotated[int, typer.Option()] = 0,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    causal_conv: Annotated[bool, typer.Option(help=(
+        "tcn: convolutions that see no later frame (every frame's read-out is then causal)."))] = False,
+    dense: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
+        "Weight of the loss over every frame's read-out against the reference frame's (tcn; causal needs "
+        "--causal-conv)."))] = 0.0,
+    init: Annotated[bool, typer.Option(help=(
+        "A new run directory starts from the committed prior of this mode (its weights, steps and runs); "
+        "--no-init starts from random weights."))] = True,
 ) -> None:
     """Train (or continue training) the MotionPrior on the motion library."""
     import torch
 
     torch.set_num_threads(max(1, threads))
-    cfg = mp.PriorConfig(mode=mode, kind=kind, window=window, width=width, minutes=minutes, seed=seed, lr=lr)
+    cfg = mp.PriorConfig(mode=mode, kind=kind, window=window, width=width, minutes=minutes, seed=seed, lr=lr,
+                         causal_conv=causal_conv, dense=dense)
     out = run or Path(f"runs/prior/{mode}_{kind}")
     log = console.print
     pair_sets = [p for p in (pairs or PAIRS) if p.exists()]
@@ -65,7 +74,8 @@ def train(
     console.print(f"library: {len(seqs.joints)} frames in {seqs.seq.max() + 1} sequences; error pool "
                   f"{len(pool.err)} frames; validation {sum(len(r['gt']) for r in val_runs)} frames")
     command = "egoavatar prior " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-    rec = mp.train(cfg, out, seqs, pool, val_runs, command, log)
+    rec = mp.train(cfg, out, seqs, pool, val_runs, command, log, init=prior_path(mode) if init else None,
+                   val_sets=[str(v) for v in val_sets])
     console.print(json.dumps(rec))
 
 
@@ -85,11 +95,18 @@ def export(
     mode = saved["config"]["mode"]
     target = prior_path(mode)
     history = checkpoint.parent / "history.json"
-    runs = json.loads(history.read_text())["runs"] if history.is_file() else []
+    hist = json.loads(history.read_text()) if history.is_file() else {"runs": [], "history": []}
     if target.is_file() and not force:
-        old = MotionPrior(target).meta.get("val_mpjpe_cm", float("inf"))
+        committed = MotionPrior(target)
+        val_sets = [Path(v) for v in saved.get("val_sets", [])]
+        if val_sets:  # the committed prior scored on the same validation captures as the checkpoint
+            refine = lambda j, c, h: committed.refine(j, c, h, blend=1.0)  # noqa: E731
+            old = mp.refine_and_score(refine, _runs(val_sets, console.print))["val_cm"]
+        else:
+            old = committed.meta.get("val_mpjpe_cm", float("inf"))
         if saved["val"] >= old:
             raise InvalidInputError(f"validation {saved['val']:.3f} cm is not better than the committed prior's "
                                     f"{old:.3f} cm; not replaced (--force to replace anyway)")
-    out = mp.export_onnx(checkpoint, target, runs, blend)
+        console.print(f"validation {saved['val']:.3f} cm against the committed prior's {old:.3f} cm")
+    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"])
     console.print(f"wrote {out} (validation {saved['val']:.3f} cm at step {saved['step']})")

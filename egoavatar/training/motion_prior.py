@@ -9,8 +9,11 @@ window takes a random snippet of it (mirrored, scaled), Gaussian noise, dropped 
 legs, on top of a random library window. Validation: the detectors' real output on captures of the
 ``prior_val`` clips, which nothing trains on.
 
-Training accumulates: ``train`` resumes from the run directory's checkpoint (or the committed one)
-and appends each run to the history that the manifest and the curves carry.
+Training accumulates: ``train`` resumes from the run directory's checkpoint, or else starts from the
+committed ONNX prior's weights (its fp32 initialisers are the network's parameters, its metadata the runs
+and curves so far), and appends each run to the history that the ONNX metadata and the curves carry.
+Every run first scores its starting weights on its own validation captures, so a run that only changes
+the validation data (a retrained detector) is still adopted only when it improves on the same figure.
 """
 
 from __future__ import annotations
@@ -117,7 +120,8 @@ def detections(model: Path, dataset: Path, log: Log = print) -> dict[str, np.nda
     dataset = Path(dataset)
     out = dataset / f"prior_detections_{model.parent.name}_{model.stem}.npz"
     m = StudioDataset(dataset).motion()
-    truth = {"gt": m["joints_world"].astype(np.float64), "head": m["head_pose"].astype(np.float64)}
+    truth = {"gt": m["joints_world"].astype(np.float64), "head": m["head_pose"].astype(np.float64),
+             "personalised": Path(model).resolve() != generic_model_path().resolve()}
     if out.is_file() and out.stat().st_mtime > model.stat().st_mtime:
         with np.load(out) as d:
             return {"joints": d["joints_world"], "conf": d["confidence"], **truth}
@@ -208,8 +212,9 @@ def mirror_world(joints: np.ndarray, head: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def sample_batch(seqs: Sequences, starts: np.ndarray, pool: ErrorPool, cfg: Corruption, window: int, ref: int,
-                 batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """-> features [B, W, F] float32, target canonical joints [B, 25, 3] float32."""
+                 batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """-> features [B, W, F] float32, every frame's target canonical joints [B, W, 25, 3] float32 (frame
+    ``ref``'s is the prior's output; the others are the dense term's), present [B, W] (padding excluded)."""
     s = starts[rng.integers(len(starts), size=batch)]
     rows = s[:, None] + np.arange(window)[None]
     clean, head = seqs.joints[rows].astype(np.float64), seqs.head[rows].astype(np.float64)
@@ -231,22 +236,28 @@ def sample_batch(seqs: Sequences, starts: np.ndarray, pool: ErrorPool, cfg: Corr
             noisy[b, k:], conf[b, k:], head[b, k:] = noisy[b, k - 1], conf[b, k - 1], head[b, k - 1]
             present[b, k:] = 0.0
     feats, R, origin = window_features(noisy, conf, head, present, ref)
-    target = np.einsum("bji,bkj->bki", R, clean[:, ref] - origin[:, None])
-    return feats, target.astype(np.float32)
+    target = np.einsum("bji,bwkj->bwki", R, clean - origin[:, None, None])
+    return feats, target.astype(np.float32), present
 
 
 # ----------------------------------------------------------------------------- validation
 def refine_and_score(prior, runs: list[dict[str, np.ndarray]]) -> dict[str, float]:
-    """MPJPE (cm) of the detections and of the prior's refinement on real detector runs, overall and per leg group."""
-    errs_in, errs_out = [], []
+    """MPJPE (cm) of the detections and of the prior's refinement on real detector runs, overall, per leg group
+    and on the personalised detectors' runs alone. ``val_cm`` is the figure that selects and adopts a prior:
+    the personalised detectors' (what the pipeline runs), or all runs' when none is personalised."""
+    errs_in, errs_out, personal = [], [], []
     for r in runs:
         out = prior(r["joints"], r["conf"], r["head"])
         errs_in.append(np.linalg.norm(np.nan_to_num(r["joints"]) - r["gt"], axis=-1))
         errs_out.append(np.linalg.norm(out - r["gt"], axis=-1))
-    e_in, e_out = np.concatenate(errs_in) * 100, np.concatenate(errs_out) * 100
+        personal.append(np.full(len(out), bool(r.get("personalised", False))))
+    e_in, e_out, own = np.concatenate(errs_in) * 100, np.concatenate(errs_out) * 100, np.concatenate(personal)
     res = {"mpjpe_cm_detector": float(e_in.mean()), "mpjpe_cm": float(e_out.mean())}
     for g, idx in GROUPS.items():
         res[f"{g}_cm_detector"], res[f"{g}_cm"] = float(e_in[:, idx].mean()), float(e_out[:, idx].mean())
+    if own.any():
+        res["personalised_cm_detector"], res["personalised_cm"] = float(e_in[own].mean()), float(e_out[own].mean())
+    res["val_cm"] = res.get("personalised_cm", res["mpjpe_cm"])
     return res
 
 
@@ -275,6 +286,8 @@ class PriorConfig:
     minutes: float = 20.0
     val_every: int = 250
     seed: int = 0
+    causal_conv: bool = False  # tcn: each frame's features see no later frame (needed for a causal dense term)
+    dense: float = 0.0  # weight of the term over every frame's read-out (tcn), against frame ref's
     steps: int | None = None  # stop after this many steps in this run (else after ``minutes``)
 
     @property
@@ -284,13 +297,40 @@ class PriorConfig:
 
 def build_net(cfg: PriorConfig) -> MotionPriorNet:
     torch.manual_seed(cfg.seed)
-    return MotionPriorNet(cfg.window, cfg.ref, cfg.kind, cfg.width, cfg.depth)
+    if cfg.dense > 0 and (cfg.kind != "tcn" or (cfg.mode == "causal" and not cfg.causal_conv)):
+        raise InvalidInputError("the dense term needs a tcn, with causal convolutions for a causal prior "
+                                "(else the earlier frames' read-outs would see later frames)")
+    return MotionPriorNet(cfg.window, cfg.ref, cfg.kind, cfg.width, cfg.depth, cfg.causal_conv)
+
+
+def committed_start(path: Path, cfg: PriorConfig) -> tuple[dict[str, torch.Tensor], dict]:
+    """An exported prior -> (the network's state dict, its metadata): where a new run directory starts.
+
+    The ONNX initialisers carry the parameters under their state-dict names, in fp32, so this is exact."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    meta = json.loads(next(p.value for p in model.metadata_props if p.key == META_KEY))
+    weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in model.graph.initializer}
+    expect = build_net(cfg).state_dict()
+    shapes_ok = set(weights) >= set(expect) and all(weights[k].shape == v.shape for k, v in expect.items())
+    if (meta.get("mode"), meta.get("kind"), int(meta.get("window", -1)), bool(meta.get("causal_conv", False))) \
+            != (cfg.mode, cfg.kind, cfg.window, cfg.causal_conv) or not shapes_ok:
+        raise InvalidInputError(f"{path} is a {meta.get('mode')} {meta.get('kind')} prior of window {meta.get('window')} "
+                                f"with other shapes; pass its architecture or --no-init to start from scratch")
+    return {k: weights[k] for k in expect}, meta
 
 
 def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val_runs: list[dict[str, np.ndarray]],
-          command: str = "", log: Log = print, resume: bool = True) -> dict:
+          command: str = "", log: Log = print, resume: bool = True, init: Path | None = None,
+          val_sets: list[str] | None = None) -> dict:
     """Train (or continue) the prior in ``out_dir`` for ``cfg.minutes``; keeps the checkpoint whose validation
-    MPJPE is best (``best.pt``) beside the last one (``checkpoint.pt``); returns the run record."""
+    MPJPE is best (``best.pt``) beside the last one (``checkpoint.pt``); returns the run record.
+
+    Without a checkpoint in ``out_dir``, ``init`` (an exported prior) gives the starting weights, step, runs
+    and history. Each run validates its starting weights first: ``best.pt`` is written only for a step that
+    beats them on this run's validation, so the adoption rule compares like with like."""
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "checkpoint.pt"
     net = build_net(cfg)
@@ -298,9 +338,9 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
     state = {"step": 0, "history": [], "runs": [], "best_val": math.inf, "rng": None}
     if resume and ckpt.is_file():
         saved = torch.load(ckpt, weights_only=False)
-        arch = ("mode", "kind", "window", "width", "depth")
-        if any(saved["config"][k] != getattr(cfg, k) for k in arch):
-            have = ", ".join(f"{k}={saved['config'][k]}" for k in arch)
+        arch = ("mode", "kind", "window", "width", "depth", "causal_conv")
+        if any(saved["config"].get(k, False) != getattr(cfg, k) for k in arch):
+            have = ", ".join(f"{k}={saved['config'].get(k, False)}" for k in arch)
             raise InvalidInputError(f"{ckpt} is a {have} prior; pass the same architecture or another --run")
         net.load_state_dict(saved["model"])
         opt.load_state_dict(saved["optim"])
@@ -308,6 +348,16 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
             g["lr"] = cfg.lr
         state = saved["state"]
         log(f"resumed from {ckpt} at step {state['step']} (best validation {state['best_val']:.3f} cm)")
+    elif init is not None and Path(init).is_file():
+        try:
+            weights, meta = committed_start(Path(init), cfg)
+        except InvalidInputError as e:  # another architecture was asked for: it starts from random weights
+            log(f"not starting from the committed prior: {e}")
+        else:
+            net.load_state_dict(weights)
+            state.update(step=int(meta.get("step", 0)), runs=list(meta.get("runs", [])),
+                         history=list(meta.get("history", [])))
+            log(f"starting from {init} at step {state['step']} ({len(state['runs'])} earlier runs)")
     rng = np.random.default_rng(cfg.seed + state["step"])
     if state.get("rng") is not None:
         rng.bit_generator.state = state["rng"]
@@ -317,24 +367,39 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
     losses: list[float] = []
     refine = torch_refiner(net)
 
-    def validate() -> float:
+    def validate(run_start: bool = False) -> float:
         net.eval()
         res = refine_and_score(refine, val_runs)
         net.train()
         state["history"].append({"step": state["step"], "train_loss_cm": float(np.mean(losses) * 100) if losses else None,
-                                 **{k: round(v, 4) for k, v in res.items()}})
-        log(f"step {state['step']}: train {state['history'][-1]['train_loss_cm']} cm, val {res['mpjpe_cm']:.3f} cm "
-            f"(detector {res['mpjpe_cm_detector']:.3f}; knees {res['knees_cm']:.2f}, ankles/toes {res['ankles_toes_cm']:.2f})")
+                                 **{k: round(v, 4) for k, v in res.items()}, **({"run_start": True} if run_start else {})})
+        log(f"step {state['step']}: train {state['history'][-1]['train_loss_cm']} cm, val {res['val_cm']:.3f} cm "
+            f"(all detectors {res['mpjpe_cm']:.3f}, their input {res['mpjpe_cm_detector']:.3f}; knees "
+            f"{res['knees_cm']:.2f}, ankles/toes {res['ankles_toes_cm']:.2f})")
         losses.clear()
-        return res["mpjpe_cm"]
+        return res["val_cm"]
 
+    # The starting weights on this run's validation: what the run must beat. With other validation
+    # captures than the checkpoint's, its best figure (and best.pt) no longer compare: start again from here.
+    val_sets = [str(v) for v in val_sets] if val_sets is not None else state.get("val_sets", [])
+    start_val = validate(run_start=True)
+    if val_sets != state.get("val_sets", val_sets):
+        state["best_val"] = math.inf
+        (out_dir / "best.pt").unlink(missing_ok=True)
+    state["best_val"], state["val_sets"] = min(state["best_val"], start_val), val_sets
     net.train()
     while time.perf_counter() < deadline and (cfg.steps is None or state["step"] - step0 < cfg.steps):
-        feats, target = sample_batch(seqs, starts, pool, Corruption(), cfg.window, cfg.ref, cfg.batch, rng)
-        pred = net(torch.from_numpy(feats))
-        loss = torch.linalg.vector_norm(pred - torch.from_numpy(target), dim=-1).mean()
+        feats, target, present = sample_batch(seqs, starts, pool, Corruption(), cfg.window, cfg.ref, cfg.batch, rng)
+        x, target = torch.from_numpy(feats), torch.from_numpy(target)
+        if cfg.dense > 0:
+            err = torch.linalg.vector_norm(net.forward_all(x) - target, dim=-1).mean(-1)  # [B, W]
+            loss = err[:, cfg.ref].mean()
+            w = torch.from_numpy(present)
+            total = (1 - cfg.dense) * loss + cfg.dense * (err * w).sum() / w.sum()
+        else:
+            loss = total = torch.linalg.vector_norm(net(x) - target[:, cfg.ref], dim=-1).mean()
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        total.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
         opt.step()
         losses.append(float(loss.detach()))
@@ -343,13 +408,14 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
             v = validate()
             if v < state["best_val"]:
                 state["best_val"] = v
-                torch.save({"model": net.state_dict(), "config": asdict(cfg), "step": state["step"], "val": v},
-                           out_dir / "best.pt")
+                torch.save({"model": net.state_dict(), "config": asdict(cfg), "step": state["step"], "val": v,
+                            "val_sets": val_sets}, out_dir / "best.pt")
             state["rng"] = rng.bit_generator.state
             torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "config": asdict(cfg), "state": state},
                        ckpt)
     run = {"command": command, "steps": state["step"] - step0, "from_step": step0, "lr": cfg.lr,
-           "minutes": round((time.perf_counter() - t0) / 60, 1), "best_val_mpjpe_cm": round(state["best_val"], 4)}
+           "minutes": round((time.perf_counter() - t0) / 60, 1), "start_val_mpjpe_cm": round(start_val, 4),
+           "best_val_mpjpe_cm": round(state["best_val"], 4), "val_sets": val_sets}
     state["runs"].append(run)
     state["rng"] = rng.bit_generator.state
     torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "config": asdict(cfg), "state": state}, ckpt)
@@ -359,18 +425,22 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
 
 
 def plot_curves(history: list[dict], path: Path, title: str) -> None:
-    xs = [h["step"] for h in history]
+    xs, nan = [h["step"] for h in history], float("nan")
     plot_panels(path, [
         Panel("MPJPE (cm), prior_val", xs, [("prior", [h["mpjpe_cm"] for h in history]),
-                                           ("detector", [h["mpjpe_cm_detector"] for h in history])]),
+                                           ("detector", [h["mpjpe_cm_detector"] for h in history]),
+                                           ("prior, personalised", [h.get("personalised_cm", nan) for h in history]),
+                                           ("personalised", [h.get("personalised_cm_detector", nan) for h in history])]),
         Panel("legs (cm), prior_val", xs, [("knees", [h["knees_cm"] for h in history]),
                                           ("ankles/toes", [h["ankles_toes_cm"] for h in history])]),
         Panel("train loss (cm)", xs, [("train", [h["train_loss_cm"] or float("nan") for h in history])]),
     ], title)
 
 
-def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | None = None, blend: float = 1.0) -> Path:
-    """A best.pt -> the ONNX prior (input ``window`` [B, W, F], output ``joints`` [B, 25, 3]) with its metadata."""
+def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | None = None, blend: float = 1.0,
+                history: list[dict] | None = None) -> Path:
+    """A best.pt -> the ONNX prior (input ``window`` [B, W, F], output ``joints`` [B, 25, 3]) with its metadata
+    (the runs and the validation history too, so that a later run can start from this file)."""
     import onnx
 
     if not checkpoint.is_file():
@@ -387,7 +457,8 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
                       dynamic_axes={"window": {0: "batch"}, "joints": {0: "batch"}}, opset_version=17, dynamo=False)
     model = onnx.load(str(out))
     meta = {"format_version": FORMAT_VERSION, "mode": cfg.mode, "kind": cfg.kind, "window": cfg.window, "ref": cfg.ref,
-            "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "runs": runs or []}
+            "causal_conv": cfg.causal_conv,
+            "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "runs": runs or [], "history": history or []}
     model.metadata_props.add(key=META_KEY, value=json.dumps(meta))
     onnx.save(model, str(out))
     return out
