@@ -223,8 +223,8 @@ prior-data: setup
 	test -f data/s1_prior_val/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence prior_val --views 0 --out data/s1_prior_val --force
 
 PRIOR_MINUTES ?= 20
-PRIOR_BLEND_CAUSAL ?= 0.5  # chosen on validation: benchmarks/prior_ablation.py (docs/BENCHMARKS.md, MotionPrior)
-PRIOR_BLEND_WINDOWED ?= 0.75
+PRIOR_BLEND_CAUSAL ?= 0.25  # chosen on validation: benchmarks/prior_ablation.py (docs/BENCHMARKS.md, MotionPrior)
+PRIOR_BLEND_WINDOWED ?= 0.5
 motion-prior: prior-data
 	$(BIN)/egoavatar prior train --mode causal --causal-conv --dense 0.5 --minutes $(PRIOR_MINUTES) --run runs/prior/causal_tcn_cc $(PRIOR_PAIRS)
 	-$(BIN)/egoavatar prior export --checkpoint runs/prior/causal_tcn_cc/best.pt --blend $(PRIOR_BLEND_CAUSAL)

@@ -53,6 +53,10 @@ class IKConfig:
     # E_Temporal's target J(θ^{τ−1}) + β (J(θ^{τ−1}) − J(θ^{τ−2})): β = 0 is the paper's (pulls towards the last
     # pose: lag on fast motion), β = 1 a constant-velocity prediction (docs/BENCHMARKS.md, IKSolver, session 7)
     temporal_velocity: float = 1.0
+    # A warm-started fit whose mean joint error exceeds this (m) is re-solved from a cold start (and without the
+    # temporal term), and the better of the fits is kept: the warm start can stay in a wrong local minimum for
+    # many frames while the detections are good (docs/BENCHMARKS.md, MotionPrior, session 14). 0 turns it off.
+    rescue_error_m: float = 0.05
 
     @classmethod
     def from_dict(cls, d: dict) -> IKConfig:
@@ -318,6 +322,11 @@ class IKSession:
         if cfg.temporal_velocity and self.keypoints_before is not None:
             prev = prev + cfg.temporal_velocity * (self.keypoints - self.keypoints_before)
         th = self.solver._solve(theta0, targets, c, prev[None])
+        if cfg.rescue_error_m > 0 and _fit_error(self.solver.keypoints(th)[0], targets[0], c[0]) > cfg.rescue_error_m:
+            candidates = [th, self.solver._solve(theta0, targets, c, None),
+                          self.solver.solve_batch(targets, c, sweeps=0).theta]
+            errors = [_fit_error(self.solver.keypoints(t)[0], targets[0], c[0]) for t in candidates]
+            th = candidates[int(np.argmin(errors))]
         return self._finish(th, flags, targets, c)
 
     def _hold(self, flag: int, targets, c) -> IKResult:
@@ -337,6 +346,12 @@ class IKSession:
         err = np.linalg.norm(kp[0] - np.nan_to_num(targets[0]), axis=-1)
         data_err = np.array([err[c[0] > 0].mean() if (c[0] > 0).any() else np.nan])
         return IKResult(theta, kp, np.array([flag]), data_err)
+
+
+def _fit_error(kp: np.ndarray, targets: np.ndarray, c: np.ndarray) -> float:
+    """Mean distance (m) of fitted keypoints [25, 3] to the targets [25, 3] where the confidence [25] is > 0."""
+    seen = c > 0
+    return float(np.linalg.norm(kp[seen] - targets[seen], axis=-1).mean())
 
 
 def config_dict(cfg: IKConfig) -> dict:

@@ -185,3 +185,30 @@ def test_turning_on_the_spot_through_pi_keeps_tracking(char):
     R1 = roma.rotvec_to_rotmat(torch.tensor(wrap_root_rotation(w)[:, 3:6]))
     np.testing.assert_allclose(R0.numpy(), R1.numpy(), atol=1e-12)
     assert np.linalg.norm(wrap_root_rotation(w)[0, 3:6]) < np.pi
+
+
+def test_a_warm_start_trapped_in_a_wrong_pose_is_rescued(char):
+    """Good detections of a stride after the session's left leg went wrong (folded up: too close for a jump):
+    the warm-started fit alone stays wrong for frames; the rescue re-solves from a cold start and keeps the
+    better fit."""
+    from dataclasses import replace
+
+    dof = S.DOF_NAMES.index
+    theta = np.zeros((12, S.NUM_DOF))
+    theta[:, [dof("left_hip_x"), dof("right_hip_x"), dof("left_knee_x"), dof("right_knee_x")]] = [-0.6, 0.5, 0.3, 0.9]
+    joints = IKSolver(char).keypoints(theta)
+    errors = {}
+    for rescue in (0.0, IKConfig().rescue_error_m):
+        solver = IKSolver(char, config=replace(IKConfig(), rescue_error_m=rescue))
+        s = solver.session()
+        for j in joints[:8]:
+            s.step(j)
+        wrong = s.theta.copy()
+        wrong[[dof("left_hip_x"), dof("left_knee_x")]] = [1.2, 2.0]
+        s.theta, s.keypoints = wrong, solver.keypoints(wrong[None])[0]
+        s.keypoints_before = s.keypoints
+        res = [s.step(j) for j in joints[8:]]
+        assert all(r.flags[0] == FLAG_OK for r in res)  # not a jump: the normal warm-started path
+        errors[rescue] = [float(np.linalg.norm(r.keypoints[0] - j, axis=-1).mean()) for r, j in zip(res, joints[8:], strict=True)]
+    assert min(errors[0.0][:3]) > 0.05, errors  # trapped for frames
+    assert max(errors[IKConfig().rescue_error_m]) < 0.005, errors

@@ -162,8 +162,8 @@ def test_prior_off_is_exactly_the_paper_ik(walk):
 
 @pytest.mark.skipif(not prior_path("causal").is_file(), reason="no committed motion prior (make motion-prior)")
 def test_the_prior_fills_a_leg_hidden_for_ten_frames_of_a_walk(walk):
-    """Issue #23 asks for the paper's 3.72 cm here; the committed prior reaches 7.6 cm (the IK alone 16.3):
-    this test holds it to half the IK's error, and docs/BENCHMARKS.md records the miss."""
+    """Issue #23 asks for the paper's 3.72 cm here; the committed prior reaches 4.1 cm (the IK alone 16.3):
+    this test holds it to 5 cm and a third of the IK's error, and docs/BENCHMARKS.md records the miss."""
     joints, head = walk
     conf = np.ones(joints.shape[:2])
     hidden = [KEYPOINT_NAMES.index(n) for n in ("left_knee", "left_ankle", "left_toe")]
@@ -177,7 +177,7 @@ def test_the_prior_fills_a_leg_hidden_for_ten_frames_of_a_walk(walk):
         theta = _ik_stage_run(IKStage(motion_prior=use), seen, conf, head, 40)
         kp = solver.keypoints(theta.astype(np.float64))
         err[use] = np.linalg.norm(kp[span][:, hidden] - joints[span][:, hidden], axis=-1).mean() * 100
-    assert err[True] < 0.5 * err[False] and err[True] < 8.5, f"hidden leg: {err[True]:.2f} cm with the prior, " \
+    assert err[True] < err[False] / 3 and err[True] < 5.0, f"hidden leg: {err[True]:.2f} cm with the prior, " \
                                                            f"{err[False]:.2f} without"
 
 
