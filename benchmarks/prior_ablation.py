@@ -18,19 +18,13 @@ import numpy as np
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS
 from egoavatar.dataset import StudioDataset
+from egoavatar.evaluation.ik import noisy_joints
 from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
 from egoavatar.training.motion_prior import detections
 
 NOISY_TOLERANCE = 1.05  # a blend may cost clean-ish input at most 5 % against the IK alone
-
-
-def noisy_ground_truth(gt: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """`eval ik`'s noisy ground truth: 2 cm Gaussian noise per axis, 10 % of the joints dropped."""
-    rng = np.random.default_rng(seed)
-    noisy = gt + rng.normal(scale=0.02, size=gt.shape)
-    return noisy, (rng.random(gt.shape[:2]) > 0.10).astype(np.float64)
 
 
 def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
@@ -79,7 +73,7 @@ def main() -> None:
     priors = {mode: MotionPrior.load(mode) for mode in MODES if prior_path(mode).is_file()}
     blends = [float(x) for x in a.blends.split(",") if x]
     det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends), gt)
-    nj, nc = noisy_ground_truth(gt)
+    nj, nc = noisy_joints(gt, np.random.default_rng(0))
     noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends), gt)
     print_table(f"MPJPE (cm) on the detector's joints, {a.dataset} ({len(gt)} frames), avatar {a.avatar}", det_table)
     print_table("MPJPE (cm) on noisy ground-truth joints (2 cm per axis, 10 % dropped)", noisy_table)

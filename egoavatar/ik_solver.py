@@ -322,11 +322,13 @@ class IKSession:
         if cfg.temporal_velocity and self.keypoints_before is not None:
             prev = prev + cfg.temporal_velocity * (self.keypoints - self.keypoints_before)
         th = self.solver._solve(theta0, targets, c, prev[None])
-        if cfg.rescue_error_m > 0 and _fit_error(self.solver.keypoints(th)[0], targets[0], c[0]) > cfg.rescue_error_m:
-            candidates = [th, self.solver._solve(theta0, targets, c, None),
-                          self.solver.solve_batch(targets, c, sweeps=0).theta]
-            errors = [_fit_error(self.solver.keypoints(t)[0], targets[0], c[0]) for t in candidates]
-            th = candidates[int(np.argmin(errors))]
+        if cfg.rescue_error_m > 0:
+            error = _fit_error(self.solver.keypoints(th)[0], targets[0], c[0])
+            if error > cfg.rescue_error_m:
+                for cand in (self.solver._solve(theta0, targets, c, None), self.solver.solve_batch(targets, c, sweeps=0).theta):
+                    e = _fit_error(self.solver.keypoints(cand)[0], targets[0], c[0])
+                    if e < error:
+                        th, error = cand, e
         return self._finish(th, flags, targets, c)
 
     def _hold(self, flag: int, targets, c) -> IKResult:
@@ -343,8 +345,7 @@ class IKSession:
                 self.velocity = theta[0] - self.theta
             self.keypoints_before = self.keypoints
             self.theta, self.keypoints = theta[0].copy(), kp[0].copy()
-        err = np.linalg.norm(kp[0] - np.nan_to_num(targets[0]), axis=-1)
-        data_err = np.array([err[c[0] > 0].mean() if (c[0] > 0).any() else np.nan])
+        data_err = np.array([_fit_error(kp[0], np.nan_to_num(targets[0]), c[0]) if (c[0] > 0).any() else np.nan])
         return IKResult(theta, kp, np.array([flag]), data_err)
 
 

@@ -44,6 +44,13 @@ def _sequences(avatar: str, dataset: Path, joints: str) -> list[dict[str, np.nda
     return out
 
 
+def noisy_joints(gt: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The noisy ground truth of `eval ik`: joints [T, 25, 3] + 2 cm Gaussian noise per axis, and confidences
+    [T, 25] with 10 % of the joints dropped (0; the others 1)."""
+    noisy = gt + rng.normal(scale=0.02, size=gt.shape)
+    return noisy, (rng.random(gt.shape[:2]) > 0.10).astype(np.float64)
+
+
 def _acceleration(kp: np.ndarray) -> np.ndarray:  # [T, 25, 3] -> per-frame, per-joint acceleration norms (cm)
     return np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1) * 100
 
@@ -57,9 +64,7 @@ def eval_ik(avatar: str, dataset: Path, joints: str = "gt-noisy", seed: int = 0,
     priors = {} if prior == "off" else {mode: MotionPrior.load(mode) for mode in MODES if prior_path(mode).is_file()}
     rng = np.random.default_rng(seed)
     for sq in seqs:
-        sq["noisy"] = sq["gt"] + rng.normal(scale=0.02, size=sq["gt"].shape)
-        conf = (rng.random(sq["gt"].shape[:2]) > 0.10).astype(np.float64)  # 10 % of the joints dropped
-        sq["noisy_conf"] = conf * 0.5 + 0.5 * (conf > 0)
+        sq["noisy"], sq["noisy_conf"] = noisy_joints(sq["gt"], rng)
     out: dict = {"frames": sum(len(sq["gt"]) for sq in seqs), "sequences": len(seqs), "motion_prior": sorted(priors),
                  "jitter_cm_per_frame_gt": float(np.concatenate([_acceleration(sq["gt"]) for sq in seqs]).mean())}
 
