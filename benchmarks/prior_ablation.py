@@ -4,8 +4,10 @@ prior + IK (causal and windowed), blends of prior and detector before the IK, on
 Run: .venv/bin/python benchmarks/prior_ablation.py --avatar s1 --dataset data/s1_prior_val [--json OUT]
 (choose on a validation capture such as data/s1_prior_val; a test capture only reports).
 
-The blend rule (docs/BENCHMARKS.md, MotionPrior): per mode, the lowest MPJPE on the detector's joints among
-the blends whose noisy-ground-truth MPJPE stays within 5 % of the IK alone's; printed at the end."""
+The rule (docs/BENCHMARKS.md, MotionPrior): per mode, the lowest MPJPE on the detector's joints among the
+settings (blend; windowed: blend and temporal filter) whose noisy-ground-truth MPJPE stays within 5 % of the IK
+alone's and whose jitter on noisy ground truth is at most the ground truth's + 20 % (the jitter bound is dropped
+where no setting meets it); printed at the end."""
 
 from __future__ import annotations
 
@@ -19,25 +21,33 @@ from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS
 from egoavatar.dataset import StudioDataset
 from egoavatar.evaluation.ik import noisy_joints
+from egoavatar.evaluation.metrics import acceleration
 from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
 from egoavatar.training.motion_prior import detections
 
-NOISY_TOLERANCE = 1.05  # a blend may cost clean-ish input at most 5 % against the IK alone
+NOISY_TOLERANCE = 1.05  # a setting may cost clean-ish input at most 5 % against the IK alone
+JITTER_TOLERANCE = 1.2  # issue #23: jitter on noisy ground truth at most the ground truth's + 20 %
+
+
+def row_name(mode: str, w: float, smooth: float) -> str:
+    return f"{mode} prior {w:g} + input {1 - w:g}" + (f", smooth {smooth:g}" if smooth else "") + ", + IK"
 
 
 def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
-                  priors: dict[str, MotionPrior], blends: list[float]) -> dict[str, np.ndarray]:
+                  priors: dict[str, MotionPrior], blends: list[float],
+                  smooths: list[float]) -> dict[str, np.ndarray]:
     """Every variant's world joints [T, 25, 3] on one input ([T, 25, 3], [T, 25], headset poses [T, 4, 4])."""
     rows = {"input": joints, "IK without the prior": solver.keypoints(stream_ik(solver, joints, conf))}
     ik_conf = refined_confidence(conf, solver.config.min_valid_joints)
     for mode, prior in priors.items():
-        rows[f"{mode} prior alone"] = prior.refine(joints, conf, head, blend=1.0)
+        rows[f"{mode} prior alone"] = prior.refine(joints, conf, head, blend=1.0, smooth=0.0)
         for w in sorted({1.0, prior.blend, *blends}, reverse=True):
-            refined = prior.refine(joints, conf, head, blend=w)
-            tag = " (the model's)" if w == prior.blend else ""
-            rows[f"{mode} prior {w:g} + input {1 - w:g}, + IK{tag}"] = solver.keypoints(stream_ik(solver, refined, ik_conf))
+            for sm in sorted({0.0, prior.smooth, *smooths}) if mode == "windowed" else [0.0]:
+                refined = prior.refine(joints, conf, head, blend=w, smooth=sm)
+                tag = " (the model's)" if (w, sm) == (prior.blend, prior.smooth) else ""
+                rows[row_name(mode, w, sm) + tag] = solver.keypoints(stream_ik(solver, refined, ik_conf))
     return rows
 
 
@@ -45,12 +55,13 @@ def scores(rows: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, dict[str, f
     table = {}
     for name, kp in rows.items():
         e = np.linalg.norm(np.nan_to_num(kp) - gt, axis=-1) * 100
-        table[name] = {"all": float(e.mean()), **{g: float(e[:, idx].mean()) for g, idx in KEYPOINT_GROUPS.items()}}
+        table[name] = {"all": float(e.mean()), **{g: float(e[:, idx].mean()) for g, idx in KEYPOINT_GROUPS.items()},
+                       "jitter": float(acceleration(np.nan_to_num(kp)).mean())}
     return table
 
 
 def print_table(title: str, table: dict[str, dict[str, float]]) -> None:
-    groups = ["all", *KEYPOINT_GROUPS]
+    groups = ["all", *KEYPOINT_GROUPS, "jitter"]
     print(f"\n{title}\n\n| | " + " | ".join(groups) + " |")
     print("|---" * (len(groups) + 1) + "|")
     for name, r in table.items():
@@ -62,6 +73,8 @@ def main() -> None:
     ap.add_argument("--avatar", default="s1")
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--blends", default="0.25,0.5,0.75", help="weights of the prior against the detector")
+    ap.add_argument("--smooths", default="0.6,0.8,1.0,1.2",
+                    help="windowed: widths (σ, frames) of the temporal filter over the blended joints")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     m = StudioDataset(a.dataset).motion()
@@ -72,22 +85,28 @@ def main() -> None:
     solver = IKSolver.from_bundle(bundle)
     priors = {mode: MotionPrior.load(mode) for mode in MODES if prior_path(mode).is_file()}
     blends = [float(x) for x in a.blends.split(",") if x]
-    det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends), gt)
+    smooths = [float(x) for x in a.smooths.split(",") if x]
+    det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends, smooths), gt)
     nj, nc = noisy_joints(gt, np.random.default_rng(0))
-    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends), gt)
+    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends, smooths), gt)
+    gt_jitter = float(acceleration(gt).mean())
     print_table(f"MPJPE (cm) on the detector's joints, {a.dataset} ({len(gt)} frames), avatar {a.avatar}", det_table)
-    print_table("MPJPE (cm) on noisy ground-truth joints (2 cm per axis, 10 % dropped)", noisy_table)
-    limit = NOISY_TOLERANCE * noisy_table["IK without the prior"]["all"]
+    print_table(f"MPJPE (cm) on noisy ground-truth joints (2 cm per axis, 10 % dropped); ground truth's jitter "
+                f"{gt_jitter:.2f} cm/frame", noisy_table)
+    limit, jitter_limit = NOISY_TOLERANCE * noisy_table["IK without the prior"]["all"], JITTER_TOLERANCE * gt_jitter
     chosen = {}
     for mode in priors:
-        ok = [(det_table[k]["all"], k) for k in det_table
-              if k.startswith(f"{mode} prior ") and "+ IK" in k and noisy_table[k]["all"] <= limit]
-        chosen[mode] = min(ok)[1] if ok else None
-        print(f"\n{mode}: {chosen[mode] or 'no blend'} keeps noisy ground truth within {limit:.2f} cm "
+        ok = [k for k in det_table if k.startswith(f"{mode} prior ") and "+ IK" in k and noisy_table[k]["all"] <= limit]
+        smooth_ok = [k for k in ok if noisy_table[k]["jitter"] <= jitter_limit]
+        pool = smooth_ok or ok
+        chosen[mode] = min(pool, key=lambda k: det_table[k]["all"]) if pool else None
+        bound = f" and jitter within {jitter_limit:.2f} cm/frame" if smooth_ok else ""
+        print(f"\n{mode}: {chosen[mode] or 'no setting'} keeps noisy ground truth within {limit:.2f} cm{bound} "
               f"with the lowest detector MPJPE")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps({"detector": det_table, "noisy_gt": noisy_table, "chosen": chosen}, indent=1))
+        a.json.write_text(json.dumps({"detector": det_table, "noisy_gt": noisy_table, "gt_jitter": gt_jitter,
+                                      "chosen": chosen}, indent=1))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ world joints with their confidences and the headset poses, and returns the joint
 the window: the last (``causal``, for live streams: it reads no future frame and adds no latency) or
 the centre (``windowed``, for whole videos: past and future frames). The IKSolver then fits θ to
 the refined joints with its four energies unchanged, so the prior is a stage in front of it, and
-turning it off gives exactly the IK without it.
+turning it off gives exactly the IK without it. The windowed mode may filter its joints over time as
+well (``temporal_smooth``, zero-phase: it reads future frames, which only that mode may).
 
 Coordinates. A window is expressed in the canonical frame of its reference frame r: origin the
 headset position of frame r on the floor (y = 0), y up, z the headset's heading (the horizontal part
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.ndimage import gaussian_filter1d
 from torch import Tensor, nn
 
 from egoavatar.character.skeleton import KEYPOINT_MIRROR, NUM_KEYPOINTS
@@ -121,6 +123,14 @@ def refine_clip(
     return out
 
 
+def temporal_smooth(joints: np.ndarray, sigma: float) -> np.ndarray:  # [T, 25, 3], frames -> [T, 25, 3]
+    """A zero-phase Gaussian filter over time (``sigma`` in frames, the ends extended by their frame): it
+    reads past and future frames alike, so only the windowed mode may use it; 0 returns the input."""
+    if sigma <= 0:
+        return joints
+    return gaussian_filter1d(joints, sigma, axis=0, mode="nearest")
+
+
 def mirror_camera_frame(points: np.ndarray) -> np.ndarray:
     """Points in the headset camera frame [..., 25, 3] of the mirrored person (x negated, left/right swapped)."""
     out = points[..., list(KEYPOINT_MIRROR), :].copy()
@@ -184,8 +194,10 @@ class MotionPrior:
         self.session, self.meta = load_onnx_model(path, "motion prior", META_KEY, FORMAT_VERSION, threads,
                                                   ["CPUExecutionProvider"])
         self.mode, self.window, self.ref = self.meta["mode"], int(self.meta["window"]), int(self.meta["ref"])
-        # how much of the prior's joint the IK gets where the detector saw the joint (chosen on validation)
+        # how much of the prior's joint the IK gets where the detector saw the joint, and (windowed) the
+        # temporal filter's width in frames over the blended joints; both chosen on validation
         self.blend = float(self.meta.get("blend", 1.0))
+        self.smooth = float(self.meta.get("smooth", 0.0))
         self.path = Path(path)
 
     @classmethod
@@ -201,15 +213,19 @@ class MotionPrior:
         return from_canonical(out.astype(np.float64), R, origin)
 
     def refine(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray, batch: int = 256,
-               blend: float | None = None) -> np.ndarray:
+               blend: float | None = None, smooth: float | None = None) -> np.ndarray:
         """A whole clip ([T, 25, 3] world, [T, 25], [T, 4, 4]) -> refined world joints [T, 25, 3].
 
         Each frame is the reference of its own window; frames before the start (and, windowed, after
         the end) are the first (last) frame repeated, flagged as padding. Detected joints are the
-        ``blend`` mix of the prior's and the detector's (default: the model's), missing ones the prior's."""
+        ``blend`` mix of the prior's and the detector's (default: the model's), missing ones the prior's;
+        windowed, the mix is then filtered over time with ``smooth`` (frames; default: the model's)."""
         joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
+        smooth = self.smooth if smooth is None else smooth
+        if smooth > 0 and self.mode != "windowed":
+            raise InvalidInputError("only the windowed motion prior smooths over time (it reads future frames)")
         out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
-        return _blend(out, joints, conf, self.blend if blend is None else blend)
+        return temporal_smooth(_blend(out, joints, conf, self.blend if blend is None else blend), smooth)
 
     def step(self, state: PriorState, joints: np.ndarray, conf: np.ndarray,
              head_c2w: np.ndarray) -> tuple[np.ndarray, PriorState]:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 import torch
 
@@ -263,3 +264,53 @@ def test_causal_convolutions_give_every_frame_a_causal_read_out():
         torch.testing.assert_close(net(x), a[:, -1], rtol=1e-6, atol=1e-6)
     with pytest.raises(InvalidInputError):
         mp.build_net(mp.PriorConfig(mode="causal", dense=0.5))  # symmetric convolutions would read ahead
+
+
+def test_only_the_windowed_prior_smooths_over_time_and_settings_rewrite_only_the_metadata(tmp_path, tiny_prior, walk):
+    """The windowed temporal filter lowers the jitter of noisy joints and is written into the committed file's
+    metadata without touching the weights; a causal prior refuses it (it would read future frames)."""
+    joints, head = walk
+    conf = np.ones(joints.shape[:2])
+    with pytest.raises(InvalidInputError, match="windowed"):
+        tiny_prior.refine(joints, conf, head, smooth=1.0)
+    with pytest.raises(InvalidInputError, match="windowed"):
+        mp.write_settings(tiny_prior.path, "test", smooth=1.0)
+    cfg = mp.PriorConfig(mode="windowed", window=9, width=16, depth=2)
+    torch.save({"model": mp.build_net(cfg).state_dict(), "config": vars(cfg), "step": 0, "val": 1.0},
+               tmp_path / "best.pt")
+    path = mp.export_onnx(tmp_path / "best.pt", tmp_path / "w.onnx")
+    before = [i.raw_data for i in onnx.load(str(path)).graph.initializer]
+    meta = mp.write_settings(path, "egoavatar prior settings --mode windowed --smooth 1", blend=0.0, smooth=1.0)
+    assert meta["settings"][-1]["command"].endswith("--smooth 1")
+    assert [i.raw_data for i in onnx.load(str(path)).graph.initializer] == before
+    prior = MotionPrior(path)
+    assert (prior.blend, prior.smooth) == (0.0, 1.0)
+    noisy = joints + np.random.default_rng(0).normal(scale=0.02, size=joints.shape)
+    smooth = prior.refine(noisy, conf, head)  # blend 0: the detector's joints, filtered over time
+    np.testing.assert_array_equal(prior.refine(noisy, conf, head, smooth=0.0), noisy)
+    jitter = lambda kp: np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1).mean()  # noqa: E731
+    assert jitter(smooth) < 0.5 * jitter(noisy)
+    assert np.linalg.norm(smooth - joints, axis=-1).mean() < np.linalg.norm(noisy - joints, axis=-1).mean()
+
+
+def test_prior_settings_command_rewrites_the_committed_prior(tmp_path, monkeypatch):
+    """`egoavatar prior settings` on a copy of the committed windowed prior: the new settings load, the command is
+    logged; a causal prior refuses a temporal filter with a clear error (exit 2)."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from egoavatar.cli.main import app
+
+    (tmp_path / "models").mkdir()
+    for mode in ("causal", "windowed"):
+        shutil.copy(prior_path(mode), tmp_path / "models" / prior_path(mode).name)
+    monkeypatch.setenv("EGOAVATAR_ASSETS", str(tmp_path))
+    blend = MotionPrior.load("windowed").blend
+    r = CliRunner().invoke(app, ["prior", "settings", "--mode", "windowed", "--smooth", "0.8"])
+    assert r.exit_code == 0, r.output
+    prior = MotionPrior.load("windowed")
+    assert prior.smooth == 0.8 and prior.blend == blend  # the blend not given: kept
+    assert prior.meta["settings"][-1]["command"] == "egoavatar prior settings --mode windowed --smooth 0.8"
+    r = CliRunner().invoke(app, ["prior", "settings", "--mode", "causal", "--smooth", "1"])
+    assert r.exit_code == 2 and "windowed" in r.output

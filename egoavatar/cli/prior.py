@@ -1,4 +1,4 @@
-"""`egoavatar prior ...`: the MotionPrior between the detector and the IKSolver (train, export)."""
+"""`egoavatar prior ...`: the MotionPrior between the detector and the IKSolver (train, export, settings)."""
 
 from __future__ import annotations
 
@@ -79,6 +79,10 @@ def train(
     console.print(json.dumps(rec))
 
 
+SMOOTH_HELP = ("Windowed only: the width (σ, frames) of the zero-phase temporal filter over the blended joints, 0 for "
+               "none (chosen on validation with benchmarks/prior_ablation.py).")
+
+
 @app.command()
 @handle_errors
 def export(
@@ -87,6 +91,7 @@ def export(
     blend: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
         "Weight of the prior's joints against the detector's where the detector saw the joint (chosen on "
         "validation with benchmarks/prior_ablation.py)."))] = 1.0,
+    smooth: Annotated[float, typer.Option(min=0.0, help=SMOOTH_HELP)] = 0.0,
 ) -> None:
     """Export a run's best checkpoint to assets/models/motion_prior_{mode}.onnx when its validation is better."""
     import torch
@@ -108,5 +113,21 @@ def export(
             raise InvalidInputError(f"validation {saved['val']:.3f} cm is not better than the committed prior's "
                                     f"{old:.3f} cm; not replaced (--force to replace anyway)")
         console.print(f"validation {saved['val']:.3f} cm against the committed prior's {old:.3f} cm")
-    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"])
+    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth)
     console.print(f"wrote {out} (validation {saved['val']:.3f} cm at step {saved['step']})")
+
+
+@app.command()
+@handle_errors
+def settings(
+    mode: Annotated[str, typer.Option(help="causal or windowed: which committed prior.")],
+    blend: Annotated[float | None, typer.Option(min=0.0, max=1.0, help="The prior's weight against the detector's "
+                                                                        "joints (unchanged if not given).")] = None,
+    smooth: Annotated[float | None, typer.Option(min=0.0, help=SMOOTH_HELP + " Unchanged if not given.")] = None,
+) -> None:
+    """Set the committed prior's runtime settings (blend, windowed temporal filter) without retraining it."""
+    path = prior_path(mode)
+    command = f"egoavatar prior settings --mode {mode}" + (f" --blend {blend:g}" if blend is not None else "") + \
+        (f" --smooth {smooth:g}" if smooth is not None else "")
+    meta = mp.write_settings(path, command, blend, smooth)
+    console.print(f"{path}: blend {meta['blend']:g}, smooth {meta['smooth']:g} frames")

@@ -18,6 +18,7 @@ from egoavatar.character.skeleton import KEYPOINT_GROUPS
 from egoavatar.dataset import StudioDataset, full_rate_sequences, interleave
 from egoavatar.errors import InvalidInputError
 from egoavatar.evaluation.detections import detector_joints
+from egoavatar.evaluation.metrics import acceleration
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
 
@@ -51,10 +52,6 @@ def noisy_joints(gt: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, 
     return noisy, (rng.random(gt.shape[:2]) > 0.10).astype(np.float64)
 
 
-def _acceleration(kp: np.ndarray) -> np.ndarray:  # [T, 25, 3] -> per-frame, per-joint acceleration norms (cm)
-    return np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1) * 100
-
-
 def eval_ik(avatar: str, dataset: Path, joints: str = "gt-noisy", seed: int = 0, prior: str = "on") -> dict:
     """MPJPE of IK on a studio dataset or parted capture, on noisy GT joints (and the detector's joints unless
     ``joints`` is gt-noisy: ``detector`` runs the bundle's, or an .npz): with the causal MotionPrior (the
@@ -66,7 +63,7 @@ def eval_ik(avatar: str, dataset: Path, joints: str = "gt-noisy", seed: int = 0,
     for sq in seqs:
         sq["noisy"], sq["noisy_conf"] = noisy_joints(sq["gt"], rng)
     out: dict = {"frames": sum(len(sq["gt"]) for sq in seqs), "sequences": len(seqs), "motion_prior": sorted(priors),
-                 "jitter_cm_per_frame_gt": float(np.concatenate([_acceleration(sq["gt"]) for sq in seqs]).mean())}
+                 "jitter_cm_per_frame_gt": float(np.concatenate([acceleration(sq["gt"]) for sq in seqs]).mean())}
 
     def run(s: IKSolver, key: str, mode: str | None) -> tuple[float, float, float, np.ndarray]:
         errs, accs, seconds = [], [], 0.0
@@ -79,7 +76,7 @@ def eval_ik(avatar: str, dataset: Path, joints: str = "gt-noisy", seed: int = 0,
             kp = np.stack([sess.step(j[i], c[i]).keypoints[0] for i in range(len(j))])
             seconds += time.perf_counter() - t
             errs.append(np.linalg.norm(kp - sq["gt"], axis=-1) * 100)
-            accs.append(_acceleration(kp))
+            accs.append(acceleration(kp))
         e = np.concatenate(errs)
         return float(e.mean()), float(np.concatenate(accs).mean()), 1e3 * seconds / len(e), e
 

@@ -97,6 +97,11 @@ def nearest_pa_mpjpe(
     return _like(out.to(_as_points(test_kp, "test_kp").dtype), test_kp)
 
 
+def acceleration(kp: np.ndarray) -> np.ndarray:  # [T, J, 3] metres -> [T − 2, J] cm per frame²
+    """Per-frame, per-joint acceleration norms (the jitter figure is their mean)."""
+    return np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1) * 100
+
+
 def masked_psnr_ssim(pred: np.ndarray, gt: np.ndarray, body: np.ndarray, head: np.ndarray) -> tuple[float, float]:
     """PSNR / SSIM on the body's bounding box (dilated 8 px), head region zeroed in both (paper protocol)."""
     from kornia.metrics import ssim

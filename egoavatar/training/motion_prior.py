@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
 
 from egoavatar.bundle import AvatarBundle
@@ -438,11 +439,9 @@ def plot_curves(history: list[dict], path: Path, title: str) -> None:
 
 
 def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | None = None, blend: float = 1.0,
-                history: list[dict] | None = None) -> Path:
+                history: list[dict] | None = None, smooth: float = 0.0) -> Path:
     """A best.pt -> the ONNX prior (input ``window`` [B, W, F], output ``joints`` [B, 25, 3]) with its metadata
     (the runs and the validation history too, so that a later run can start from this file)."""
-    import onnx
-
     if not checkpoint.is_file():
         raise NotFoundError(f"no motion prior checkpoint {checkpoint}")
     saved = torch.load(checkpoint, weights_only=False)
@@ -458,7 +457,37 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
     model = onnx.load(str(out))
     meta = {"format_version": FORMAT_VERSION, "mode": cfg.mode, "kind": cfg.kind, "window": cfg.window, "ref": cfg.ref,
             "causal_conv": cfg.causal_conv,
-            "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "runs": runs or [], "history": history or []}
+            "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "smooth": smooth,
+            "runs": runs or [], "history": history or []}
+    _check_settings(cfg.mode, blend, smooth)
     model.metadata_props.add(key=META_KEY, value=json.dumps(meta))
     onnx.save(model, str(out))
     return out
+
+
+def _check_settings(mode: str, blend: float, smooth: float) -> None:
+    if not 0.0 <= blend <= 1.0:
+        raise InvalidInputError(f"blend must be in [0, 1], got {blend}")
+    if smooth < 0 or (smooth > 0 and mode != "windowed"):
+        raise InvalidInputError(f"smooth must be ≥ 0 frames, and 0 for a {mode} prior (only the windowed one may read "
+                                f"future frames); got {smooth}")
+
+
+def write_settings(path: Path, command: str, blend: float | None = None, smooth: float | None = None) -> dict:
+    """Change a prior's runtime settings (the blend, the windowed temporal filter) in its ONNX metadata, the
+    weights untouched; the change is appended to the metadata's ``settings`` log. -> the new metadata."""
+    if not path.is_file():
+        raise NotFoundError(f"no motion prior {path}")
+    model = onnx.load(str(path))
+    entry = next((p for p in model.metadata_props if p.key == META_KEY), None)
+    if entry is None:
+        raise InvalidInputError(f"{path} has no {META_KEY} metadata: not a motion prior")
+    meta = json.loads(entry.value)
+    blend = float(meta.get("blend", 1.0)) if blend is None else blend
+    smooth = float(meta.get("smooth", 0.0)) if smooth is None else smooth
+    _check_settings(meta["mode"], blend, smooth)
+    meta["blend"], meta["smooth"] = blend, smooth
+    meta.setdefault("settings", []).append({"command": command, "blend": blend, "smooth": smooth})
+    entry.value = json.dumps(meta)
+    onnx.save(model, str(path))
+    return meta
