@@ -24,7 +24,7 @@ from egoavatar.evaluation.ik import noisy_joints
 from egoavatar.evaluation.metrics import acceleration
 from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
-from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence
+from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence, temporal_smooth
 from egoavatar.training.motion_prior import detections
 
 NOISY_TOLERANCE = 1.05  # a setting may cost clean-ish input at most 5 % against the IK alone
@@ -40,6 +40,8 @@ def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: 
                   smooths: list[float]) -> dict[str, np.ndarray]:
     """Every variant's world joints [T, 25, 3] on one input ([T, 25, 3], [T, 25], headset poses [T, 4, 4])."""
     rows = {"input": joints, "IK without the prior": solver.keypoints(stream_ik(solver, joints, conf))}
+    for sm in smooths:  # the filter alone, to tell what the learned prior adds to it
+        rows[f"IK on the input, smooth {sm:g}"] = solver.keypoints(stream_ik(solver, temporal_smooth(joints, sm), conf))
     ik_conf = refined_confidence(conf, solver.config.min_valid_joints)
     for mode, prior in priors.items():
         rows[f"{mode} prior alone"] = prior.refine(joints, conf, head, blend=1.0, smooth=0.0)
