@@ -1,4 +1,5 @@
-"""Studio throughput: frames/s for ego-only and for all 37 dome views at 512² (both cores).
+"""Studio throughput: frames/s for ego-only and for all 37 dome views at 512² (both cores); the ego camera's pixel
+rays, first call (the fisheye's iterative inverse) and later calls (cached per intrinsics), CPU ms.
 
 Run: make bench  (or .venv/bin/python benchmarks/bench_studio.py)"""
 
@@ -10,6 +11,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from egoavatar.cameras import Camera
+from egoavatar.headset import ego_camera
 from egoavatar.studio.capture import CaptureConfig, capture
 
 
@@ -25,8 +28,20 @@ def run(views: str, size: int, frames: int) -> dict:
             "end_to_end_fps": frames / total, "mb_per_frame": size_mb / frames}
 
 
+def ego_rays(scale: float = 0.25, calls: int = 10) -> dict:
+    e = ego_camera(scale)
+    cams = [Camera("ego", e.model, e.width, e.height, e.K * [[1 + 1e-9 * scale], [1], [1]], e.world_to_camera, e.D,
+                   e.fov_deg) for _ in range(calls)]  # intrinsics no other call has used: the first call is cold
+    ms = []
+    for cam in cams:
+        t = time.process_time()
+        cam.pixel_rays()
+        ms.append(1e3 * (time.process_time() - t))
+    return {"size": [e.width, e.height], "first_ms": ms[0], "later_ms": sum(ms[1:]) / (calls - 1)}
+
+
 def main() -> None:
-    res = {"ego_only": run("0", 512, 40), "dome37_512": run("all", 512, 6)}
+    res = {"ego_rays": ego_rays(), "ego_only": run("0", 512, 40), "dome37_512": run("all", 512, 6)}
     json.dump(res, sys.stdout, indent=1)
     sys.stdout.write("\n")
 

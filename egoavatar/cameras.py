@@ -10,6 +10,7 @@ on column vectors. The fisheye model (cv2.fisheye): θ = atan2(r, z) with r = �
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -128,22 +129,11 @@ class Camera:
 
     def pixel_rays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> (origins [H*W, 3], unit directions [H*W, 3], valid [H*W]) in world, through pixel centres."""
-        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
-        px = np.stack([u.ravel() - 0.5, v.ravel() - 0.5], -1)  # OpenCV: centre of pixel (0,0) is (0,0)
-        if self.model == "pinhole":
-            d = unproject_pinhole_np(px, self.K)
-            valid = np.ones(len(d), dtype=bool)
-        else:
-            d = unproject_fisheye_np(px, self.K, self.D)
-            theta = np.arccos(np.clip(d[:, 2], -1, 1))
-            limit = np.deg2rad((self.fov_deg or 360.0) / 2)
-            valid = theta <= limit
-            # beyond the monotonic range of θd(θ) the inverse is meaningless
-            valid &= np.abs(project_fisheye_np(d, self.K, self.D) - px).max(-1) < 0.05
+        d, valid = _camera_rays(self.model, self.width, self.height, self.K.tobytes(), self.D.tobytes(), self.fov_deg)
         c2w = self.camera_to_world
         dirs = d @ c2w[:3, :3].T
         origins = np.broadcast_to(c2w[:3, 3], dirs.shape).copy()
-        return origins, dirs, valid
+        return origins, dirs, valid.copy()
 
     def scaled(self, factor: float) -> Camera:
         """Same camera at another resolution (K scaled about the OpenCV pixel grid)."""
@@ -191,3 +181,24 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     T[:3, :3] = R
     T[:3, 3] = -R @ np.asarray(eye, float)
     return T
+
+
+@lru_cache(maxsize=8)
+def _camera_rays(model: str, width: int, height: int, K: bytes, D: bytes,
+                 fov_deg: float | None) -> tuple[np.ndarray, np.ndarray]:  # -> [H*W, 3] camera frame, [H*W] valid
+    """The intrinsics' unit rays through the pixel centres (read-only; cached: a moving camera of fixed intrinsics,
+    the headset's, unprojects the same pixels every frame, and the fisheye's inverse is iterative)."""
+    Km, Dm = np.frombuffer(K).reshape(3, 3).copy(), np.frombuffer(D).copy()
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    px = np.stack([u.ravel() - 0.5, v.ravel() - 0.5], -1)  # OpenCV: centre of pixel (0,0) is (0,0)
+    if model == "pinhole":
+        d = unproject_pinhole_np(px, Km)
+        valid = np.ones(len(d), dtype=bool)
+    else:
+        d = unproject_fisheye_np(px, Km, Dm)
+        theta = np.arccos(np.clip(d[:, 2], -1, 1))
+        valid = theta <= np.deg2rad((fov_deg or 360.0) / 2)
+        # beyond the monotonic range of θd(θ) the inverse is meaningless
+        valid &= np.abs(project_fisheye_np(d, Km, Dm) - px).max(-1) < 0.05
+    d.flags.writeable = valid.flags.writeable = False
+    return d, valid

@@ -66,6 +66,15 @@ def test_pixel_rays_hit_their_pixels():
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     np.testing.assert_allclose(px, np.stack([u.ravel(), v.ravel()], -1)[valid], atol=1e-6)
     assert valid.mean() > 0.4
+    # a second camera of the same intrinsics re-uses the cached unprojection: the same rays under its own pose,
+    # and what a caller does to the returned arrays does not reach the cache
+    valid[:] = False
+    moved = Camera("ego", cam.model, cam.width, cam.height, cam.K, np.eye(4), cam.D, cam.fov_deg)
+    o2, d2, valid2 = moved.pixel_rays()
+    assert valid2.any() and (o2 == 0).all()
+    np.testing.assert_allclose(d2, d @ np.linalg.inv(cam.camera_to_world[:3, :3]).T, atol=1e-12)
+    other = Camera("ego", cam.model, cam.width, cam.height, cam.K * [[1.1], [1.1], [1]], np.eye(4), cam.D, cam.fov_deg)
+    assert not np.allclose(other.pixel_rays()[1], d2)
 
 
 def test_dome_layout_and_json_round_trip():
