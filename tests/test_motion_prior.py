@@ -275,6 +275,10 @@ def test_only_the_windowed_prior_smooths_over_time_and_settings_rewrite_only_the
         tiny_prior.refine(joints, conf, head, smooth=1.0)
     with pytest.raises(InvalidInputError, match="windowed"):
         mp.write_settings(tiny_prior.path, "test", smooth=1.0)
+    causal_pt = tiny_prior.path.parent / "best.pt"
+    with pytest.raises(InvalidInputError, match="windowed"):  # refused before anything is written
+        mp.export_onnx(causal_pt, tmp_path / "never.onnx", smooth=1.0)
+    assert not (tmp_path / "never.onnx").exists()
     cfg = mp.PriorConfig(mode="windowed", window=9, width=16, depth=2)
     torch.save({"model": mp.build_net(cfg).state_dict(), "config": vars(cfg), "step": 0, "val": 1.0},
                tmp_path / "best.pt")

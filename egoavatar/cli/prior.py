@@ -105,7 +105,7 @@ def export(
         committed = MotionPrior(target)
         val_sets = [Path(v) for v in saved.get("val_sets", [])]
         if val_sets:  # the committed prior scored on the same validation captures as the checkpoint
-            refine = lambda j, c, h: committed.refine(j, c, h, blend=1.0)  # noqa: E731
+            refine = lambda j, c, h: committed.refine(j, c, h, blend=1.0, smooth=0.0)  # noqa: E731  (the network alone)
             old = mp.refine_and_score(refine, _runs(val_sets, console.print))["val_cm"]
         else:
             old = committed.meta.get("val_mpjpe_cm", float("inf"))

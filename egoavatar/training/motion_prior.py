@@ -446,6 +446,7 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
         raise NotFoundError(f"no motion prior checkpoint {checkpoint}")
     saved = torch.load(checkpoint, weights_only=False)
     cfg = PriorConfig(**saved["config"])
+    _check_settings(cfg.mode, blend, smooth)  # before anything is written
     net = build_net(cfg)
     net.load_state_dict(saved["model"])
     net.eval()
@@ -459,7 +460,6 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
             "causal_conv": cfg.causal_conv,
             "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "smooth": smooth,
             "runs": runs or [], "history": history or []}
-    _check_settings(cfg.mode, blend, smooth)
     model.metadata_props.add(key=META_KEY, value=json.dumps(meta))
     onnx.save(model, str(out))
     return out
