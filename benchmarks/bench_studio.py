@@ -11,7 +11,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from egoavatar.cameras import Camera
+from egoavatar.cameras import Camera, _camera_rays
 from egoavatar.headset import ego_camera
 from egoavatar.studio.capture import CaptureConfig, capture
 
@@ -30,8 +30,8 @@ def run(views: str, size: int, frames: int) -> dict:
 
 def ego_rays(scale: float = 0.25, calls: int = 10) -> dict:
     e = ego_camera(scale)
-    cams = [Camera("ego", e.model, e.width, e.height, e.K * [[1 + 1e-9 * scale], [1], [1]], e.world_to_camera, e.D,
-                   e.fov_deg) for _ in range(calls)]  # intrinsics no other call has used: the first call is cold
+    cams = [Camera("ego", e.model, e.width, e.height, e.K, e.world_to_camera, e.D, e.fov_deg) for _ in range(calls)]
+    _camera_rays.cache_clear()  # the first call is cold
     ms = []
     for cam in cams:
         t = time.process_time()
