@@ -13,6 +13,7 @@ import torch
 from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_NAMES
 from egoavatar.errors import InvalidInputError
+from egoavatar.evaluation.metrics import acceleration
 from egoavatar.headset import head_poses
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import (
@@ -292,8 +293,7 @@ def test_only_the_windowed_prior_smooths_over_time_and_settings_rewrite_only_the
     noisy = joints + np.random.default_rng(0).normal(scale=0.02, size=joints.shape)
     smooth = prior.refine(noisy, conf, head)  # blend 0: the detector's joints, filtered over time
     np.testing.assert_array_equal(prior.refine(noisy, conf, head, smooth=0.0), noisy)
-    jitter = lambda kp: np.linalg.norm(kp[2:] - 2 * kp[1:-1] + kp[:-2], axis=-1).mean()  # noqa: E731
-    assert jitter(smooth) < 0.5 * jitter(noisy)
+    assert acceleration(smooth).mean() < 0.5 * acceleration(noisy).mean()
     assert np.linalg.norm(smooth - joints, axis=-1).mean() < np.linalg.norm(noisy - joints, axis=-1).mean()
 
 
