@@ -1,8 +1,11 @@
-"""Issue #25: the realtime EgoDeformer optimising every k-th frame — P2SD, ego IoU and ms per frame for each k.
+"""Issue #25: the realtime EgoDeformer optimising every k-th frame, and only below a silhouette IoU — P2SD, ego IoU,
+ms per frame and the fraction of frames optimised for each setting.
 
-Run: .venv/bin/python benchmarks/refine_every.py --dataset data/s1_test_hmd [--k 1 2 3] [--theta gt] [--json OUT]
-Each k streams the whole test sequence through one realtime session (``evaluate_geometry``, realtime preset with
-``refine_every`` = k), against the detector's silhouettes; the figures are ``eval geometry``'s."""
+Run: .venv/bin/python benchmarks/refine_every.py --dataset data/s1_prior_val [--k 1 2 3] [--iou 1.0 0.9]
+     [--theta gt] [--json OUT]
+Each (k, IoU) streams the whole sequence through one realtime session (``evaluate_geometry``, realtime preset with
+``refine_every`` = k and ``refine_below_iou`` = IoU), against the detector's silhouettes; the figures are
+``eval geometry``'s. Choose on validation motions (``prior_val``), not on a test sequence."""
 
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ def main() -> None:
     ap.add_argument("--avatar", default="s1")
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--k", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--iou", type=float, nargs="+", default=[1.0],
+                    help="refine_below_iou values (1.0: optimise every due frame)")
     ap.add_argument("--theta", default="gt", help="gt or detector (detector + IK, the pipeline's)")
     ap.add_argument("--every", type=int, default=4, help="evaluate every N-th frame (all frames are refined)")
     ap.add_argument("--json", type=Path)
@@ -28,21 +33,27 @@ def main() -> None:
     out = {}
     try:
         for k in a.k:
-            ego_deformer.PRESETS["realtime"] = replace(base, refine_every=k)
-            r = evaluate_geometry(a.avatar, a.dataset, preset_name="realtime", theta=a.theta, every=a.every)
-            e = r["presets"]["realtime"]
-            out[k] = {"p2sd_cm": e["p2sd_cm"]["motion_deformer+ego_deformer"],
-                      "p2sd_cm_motion_deformer": e["p2sd_cm"]["motion_deformer"],
-                      "silhouette_iou_before": e["silhouette_iou_before"], "silhouette_iou_after": e["silhouette_iou_after"],
-                      "ms_per_frame_mean": e["ms_per_frame_mean"], "frames": e["frames"]}
-            print(f"refine_every {k}: P2SD {out[k]['p2sd_cm']:.4f} cm (MotionDeformer {out[k]['p2sd_cm_motion_deformer']:.4f}), "
-                  f"IoU {out[k]['silhouette_iou_before']:.4f} -> {out[k]['silhouette_iou_after']:.4f}, "
-                  f"mean {out[k]['ms_per_frame_mean']:.1f} ms/frame", flush=True)
+            for g in a.iou:
+                ego_deformer.PRESETS["realtime"] = replace(base, refine_every=k, refine_below_iou=g)
+                r = evaluate_geometry(a.avatar, a.dataset, preset_name="realtime", theta=a.theta, every=a.every)
+                e = r["presets"]["realtime"]
+                key = f"k{k}_iou{g:g}"
+                out[key] = {"refine_every": k, "refine_below_iou": g, "p2sd_cm": e["p2sd_cm"]["motion_deformer+ego_deformer"],
+                            "p2sd_cm_motion_deformer": e["p2sd_cm"]["motion_deformer"],
+                            "silhouette_iou_before": e["silhouette_iou_before"],
+                            "silhouette_iou_after": e["silhouette_iou_after"],
+                            "ms_per_frame_mean": e["ms_per_frame_mean"], "optimised_fraction": e["optimised_fraction"],
+                            "frames": e["frames"]}
+                o = out[key]
+                print(f"refine_every {k}, below IoU {g:g}: P2SD {o['p2sd_cm']:.4f} cm (MotionDeformer "
+                      f"{o['p2sd_cm_motion_deformer']:.4f}), IoU {o['silhouette_iou_before']:.4f} -> "
+                      f"{o['silhouette_iou_after']:.4f}, optimised {o['optimised_fraction']:.2f} of the frames, "
+                      f"mean {o['ms_per_frame_mean']:.1f} ms/frame", flush=True)
     finally:
         ego_deformer.PRESETS["realtime"] = base
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps({"avatar": a.avatar, "dataset": str(a.dataset), "theta": a.theta, "k": out}, indent=1))
+        a.json.write_text(json.dumps({"avatar": a.avatar, "dataset": str(a.dataset), "theta": a.theta, "settings": out}, indent=1))
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from egoavatar.character.model import Character
 from egoavatar.errors import InvalidInputError
 from egoavatar.headset import LABEL_HEADSET
 from egoavatar.motion_deformer import gather_matrix, mesh_edges, neighbour_table
-from egoavatar.silhouette import RenderCameras, SoftRasterSettings, render_silhouettes, silhouette_loss
+from egoavatar.silhouette import RenderCameras, SoftRasterSettings, iou, render_silhouettes, silhouette_loss
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,9 @@ class EgoDeformerConfig:
     # warm starts only: optimise on every k-th frame; the frames between apply the kept MLP unchanged (its field
     # over the rest shape moves with the body), behind the low-pass filter
     refine_every: int = 1
+    # warm starts only: a frame due for optimisation first renders the kept surface (no gradients) and optimises
+    # only if its ego silhouette IoU with the target is below this; 1.0 always optimises
+    refine_below_iou: float = 1.0
     render_scale: float = 1.0  # silhouette resolution relative to the ego image
     coarse_fraction: float = 0.3  # the first part of the iterations renders at half of render_scale
     sigma_px: float = 1.0  # soft edge of the rasteriser (pixels at the render resolution)
@@ -240,6 +243,17 @@ class StepResult:
     ms: float = 0.0
 
 
+def _clone_tree(tree):
+    """A copy of nested dicts/lists/tuples whose tensors are cloned (state dicts share their tensors' storage)."""
+    if isinstance(tree, Tensor):
+        return tree.detach().clone()
+    if isinstance(tree, dict):
+        return type(tree)((k, _clone_tree(v)) for k, v in tree.items())
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(_clone_tree(v) for v in tree)
+    return tree
+
+
 def body_target(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ego part labels [H, W] -> (body silhouette, ignore mask) [H, W] bool: the headset is ignored."""
     lab = np.asarray(labels)
@@ -263,6 +277,10 @@ class EgoDeformerSession:
         self.char = char
         self.faces = char.template.faces
         self.lap = laplacian_operator(self.faces, char.num_vertices)
+        # the silhouette is rendered without the head: the headset camera sits in front of the face, so in its
+        # image the head is behind the headset, never in the body silhouette it is fitted to
+        head = char.template.parts == S.PARTS.index("head")
+        self.silhouette_faces = self.faces[~head[self.faces].any(1)]
         parts = char.template.parts
         self.parts = part_table([torch.nonzero(parts == S.PARTS.index(p)).squeeze(1) for p in S.ARAP_PARTS])
         self.filter = LowPassFilter(lowpass_alpha(cfg.filter_cutoff_hz, cfg.fps))
@@ -270,6 +288,11 @@ class EgoDeformerSession:
         self.mlp: DeformationMLP | None = None
         self.opt: torch.optim.Optimizer | None = None
         self.frames = 0
+        # the last state() handed out, while nothing has changed since: restoring it is a no-op
+        self._issued: dict | None = None
+        # warm starts over the canonical shape: the MLP's field F(T0) [V, 3] as of its last weights (the input
+        # is the same every frame and BatchNorm runs on batch statistics, so it only changes when they do)
+        self._field: Tensor | None = None
 
     def _fresh(self) -> None:
         cfg = self.config
@@ -284,22 +307,34 @@ class EgoDeformerSession:
         self.mlp, self.opt = None, None
         self.filter.reset()
         self.frames = 0
+        self._issued, self._field = None, None
 
     def state(self) -> dict:
         """The session between frames as plain data: the MLP's and Adam's state dicts (None before the first
-        optimised frame), the low-pass filter's value and the frame count."""
-        return {"mlp": None if self.mlp is None else self.mlp.state_dict(),
-                "opt": None if self.opt is None else self.opt.state_dict(),
-                "filter": self.filter.state, "frames": self.frames}
+        optimised frame), the low-pass filter's value and the frame count. A snapshot: later frames do not
+        change it."""
+        def copied(sd):
+            return None if sd is None else _clone_tree(sd)
+
+        self._issued = {"mlp": copied(None if self.mlp is None else self.mlp.state_dict()),
+                        "opt": copied(None if self.opt is None else self.opt.state_dict()),
+                        "filter": None if self.filter.state is None else np.array(self.filter.state),
+                        "frames": self.frames}
+        return self._issued
 
     def restore(self, state: dict | None) -> EgoDeformerSession:
-        """Continue from ``state()`` (None: a fresh session) -> self; the operators built for the character stay."""
+        """Continue from ``state()`` (None: a fresh session) -> self; the operators built for the character stay.
+
+        Restoring the state this object handed out last, with no frame stepped since, keeps the live MLP and
+        optimiser instead of rebuilding them (the same values: the stream of one session on one replica)."""
+        if state is not None and state is self._issued:
+            return self
         self.reset()
         state = state or {}
         if state.get("mlp") is not None:
             self._fresh()
             self.mlp.load_state_dict(state["mlp"])
-            self.opt.load_state_dict(state["opt"])
+            self.opt.load_state_dict(_clone_tree(state["opt"]))  # Adam keeps the tensors it is given and steps them
         self.filter.state = state.get("filter")
         self.frames = state.get("frames", 0)
         return self
@@ -314,6 +349,7 @@ class EgoDeformerSession:
         """Refine one frame; returns M' (filtered) and the optimisation's final energies."""
         t0 = time.perf_counter()
         cfg = self.config
+        self._issued = None  # the live session moves on (or fails part-way): a handed-out state no longer matches it
         threads = torch.get_num_threads()
         torch.set_num_threads(cfg.threads)
         try:
@@ -340,6 +376,16 @@ class EgoDeformerSession:
         wt = torch.from_numpy((_resize(w, cams.width, cams.height) > 0.999).astype(np.float32))[None]
         return tgt, wt
 
+    def _agrees(self, kept: Tensor, mask: np.ndarray, ignore: np.ndarray | None, cams: RenderCameras,
+                raster: SoftRasterSettings) -> bool:
+        """Whether the kept surface's ego silhouette already matches the target: IoU ≥ ``refine_below_iou`` over
+        the counted pixels, both thresholded at 0.5, at the optimisation's resolution."""
+        tgt, wt = self._targets(mask, ignore, cams)
+        with torch.no_grad():
+            sil = render_silhouettes(kept[None], self.silhouette_faces, cams, raster)
+        counted = wt.numpy() > 0
+        return iou((sil.numpy() >= 0.5) & counted, (tgt.numpy() >= 0.5) & counted) >= self.config.refine_below_iou
+
     def _optimise(self, vertices, ego_mask, ego_camera: Camera, ignore) -> tuple[np.ndarray, dict[str, float], int]:
         cfg = self.config
         v = torch.as_tensor(np.asarray(vertices, dtype=np.float32) if not isinstance(vertices, Tensor)
@@ -352,9 +398,11 @@ class EgoDeformerSession:
                                     f"({ego_camera.height}, {ego_camera.width})")
         if cfg.refine_every < 1 or (cfg.refine_every > 1 and not cfg.warm_start):
             raise InvalidInputError(f"refine_every must be ≥ 1, and > 1 only with warm starts, got {cfg.refine_every}")
-        skip = self.mlp is not None and cfg.warm_start and self.frames % cfg.refine_every != 0
+        warm = self.mlp is not None and cfg.warm_start
+        skip = warm and self.frames % cfg.refine_every != 0
         if self.mlp is None or not cfg.warm_start:
             self._fresh()
+            self._field = None
         mlp, opt = self.mlp, self.opt
         assert mlp is not None and opt is not None
         full = RenderCameras.from_cameras([ego_camera])
@@ -366,17 +414,22 @@ class EgoDeformerSession:
         else:
             raise InvalidInputError(f"mlp_input must be 'posed' or 'canonical', got {cfg.mlp_input!r}")
         R_cw = w2c[:3, :3].T  # camera -> world rotation of the displacement
-        if skip:  # a frame between two optimised ones: the kept MLP as it is
-            mlp.train()
-            with torch.no_grad():
-                refined = v + mlp(x) @ R_cw.T
-            return refined.double().numpy(), {}, 0
         fine = full.scaled(cfg.render_scale) if cfg.render_scale != 1.0 else full
+        raster = SoftRasterSettings(sigma_px=cfg.sigma_px, reach_px=cfg.reach_px)
+        if skip or (warm and cfg.refine_below_iou < 1.0):
+            field_ = self._field
+            if field_ is None or cfg.mlp_input != "canonical":
+                mlp.train()
+                with torch.no_grad():
+                    field_ = mlp(x)
+            kept = v + field_ @ R_cw.T
+            # a frame between two optimised ones, or one whose kept surface already agrees with the silhouette
+            if skip or self._agrees(kept, mask, ignore, fine, raster):
+                return kept.double().numpy(), {}, 0
         coarse = full.scaled(cfg.render_scale * 0.5)
         targets = {id(fine): self._targets(mask, ignore, fine)}
         if cfg.coarse_fraction > 0:
             targets[id(coarse)] = self._targets(mask, ignore, coarse)
-        raster = SoftRasterSettings(sigma_px=cfg.sigma_px, reach_px=cfg.reach_px)
         n_coarse = int(cfg.coarse_fraction * cfg.iterations)
         mlp.train()
         energy: dict[str, Tensor] = {}
@@ -385,7 +438,7 @@ class EgoDeformerSession:
             tgt, wt = targets[id(cams)]
             disp = mlp(x) @ R_cw.T
             refined = v + disp
-            sil = render_silhouettes(refined[None], self.faces, cams, raster)
+            sil = render_silhouettes(refined[None], self.silhouette_faces, cams, raster)
             energy = {"sil": silhouette_loss(sil, tgt, wt), "lap": laplacian_energy_cm2(self.lap, disp),
                       "arap": arap_energy_cm(v, refined, self.parts), "anchor": disp.square().sum(-1).mean() * 1e4}
             total = sum(getattr(cfg, "w_" + k) * e for k, e in energy.items())
@@ -393,7 +446,9 @@ class EgoDeformerSession:
             total.backward()
             opt.step()
         with torch.no_grad():
-            refined = v + mlp(x) @ R_cw.T  # batch statistics of this frame's vertices, as in optimisation
+            field_ = mlp(x)
+            refined = v + field_ @ R_cw.T  # batch statistics of this frame's vertices, as in optimisation
+        self._field = field_ if cfg.mlp_input == "canonical" else None
         out = {k: float(e.detach()) for k, e in energy.items()}
         if energy:
             out["total"] = sum(getattr(cfg, "w_" + k) * e for k, e in out.items())

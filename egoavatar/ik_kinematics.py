@@ -77,6 +77,59 @@ def _rot(a0, a1, a2, angle, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def _chain(theta, b, parents, centers, axes, slots, Rw, tw, dax, dcen, Rs, Rl, tmp):
+    """Frame b's forward kinematics: each joint's world rotation Rw [J, 3, 3] and translation tw [J, 3] (the skinning
+    transform: posed = Rw · rest + tw), and each DoF's world axis dax and centre dcen [54, 3] (for the Jacobian)."""
+    J = parents.shape[0]
+    # root: rotation vector about the root centre, then translation
+    r0, r1, r2 = theta[b, 3], theta[b, 4], theta[b, 5]
+    th = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if th < 1e-12:
+        _rot(1.0, 0.0, 0.0, 0.0, Rs)
+    else:
+        _rot(r0 / th, r1 / th, r2 / th, th, Rs)
+    Rw[0] = Rs
+    for i in range(3):
+        tw[0, i] = centers[0, i] + theta[b, i]
+        for k in range(3):
+            tw[0, i] -= Rs[i, k] * centers[0, k]
+    for j in range(1, J):
+        p = parents[j]
+        # posed centre of joint j and the chain of its slot rotations
+        pc = np.zeros(3)
+        for i in range(3):
+            pc[i] = tw[p, i]
+            for k in range(3):
+                pc[i] += Rw[p, i, k] * centers[j, k]
+        for i in range(3):
+            for k in range(3):
+                Rl[i, k] = Rw[p, i, k]
+        for s in range(3):
+            d = slots[j, s]
+            if d < 0:
+                continue
+            a0, a1, a2 = axes[j, s, 0], axes[j, s, 1], axes[j, s, 2]
+            for i in range(3):
+                dax[d, i] = Rl[i, 0] * a0 + Rl[i, 1] * a1 + Rl[i, 2] * a2
+                dcen[d, i] = pc[i]
+            _rot(a0, a1, a2, theta[b, d], Rs)
+            for i in range(3):
+                for k in range(3):
+                    acc = 0.0
+                    for m in range(3):
+                        acc += Rl[i, m] * Rs[m, k]
+                    tmp[i, k] = acc
+            for i in range(3):
+                for k in range(3):
+                    Rl[i, k] = tmp[i, k]
+        Rw[j] = Rl
+        for i in range(3):
+            tw[j, i] = pc[i]
+            for k in range(3):
+                tw[j, i] -= Rl[i, k] * centers[j, k]
+
+
+@numba.njit(cache=True, nogil=True)
 def _fk_jac(theta, parents, centers, axes, slots, kp_rest, kp_joint, dof_affects, need_jac):
     B = theta.shape[0]
     J = parents.shape[0]
@@ -92,52 +145,9 @@ def _fk_jac(theta, parents, centers, axes, slots, kp_rest, kp_joint, dof_affects
     Rl = np.zeros((3, 3))
     tmp = np.zeros((3, 3))
     for b in range(B):
-        # root: rotation vector about the root centre, then translation
+        _chain(theta, b, parents, centers, axes, slots, Rw, tw, dax, dcen, Rs, Rl, tmp)
         r0, r1, r2 = theta[b, 3], theta[b, 4], theta[b, 5]
         th = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-        if th < 1e-12:
-            _rot(1.0, 0.0, 0.0, 0.0, Rs)
-        else:
-            _rot(r0 / th, r1 / th, r2 / th, th, Rs)
-        Rw[0] = Rs
-        for i in range(3):
-            tw[0, i] = centers[0, i] + theta[b, i]
-            for k in range(3):
-                tw[0, i] -= Rs[i, k] * centers[0, k]
-        for j in range(1, J):
-            p = parents[j]
-            # posed centre of joint j and the chain of its slot rotations
-            pc = np.zeros(3)
-            for i in range(3):
-                pc[i] = tw[p, i]
-                for k in range(3):
-                    pc[i] += Rw[p, i, k] * centers[j, k]
-            for i in range(3):
-                for k in range(3):
-                    Rl[i, k] = Rw[p, i, k]
-            for s in range(3):
-                d = slots[j, s]
-                if d < 0:
-                    continue
-                a0, a1, a2 = axes[j, s, 0], axes[j, s, 1], axes[j, s, 2]
-                for i in range(3):
-                    dax[d, i] = Rl[i, 0] * a0 + Rl[i, 1] * a1 + Rl[i, 2] * a2
-                    dcen[d, i] = pc[i]
-                _rot(a0, a1, a2, theta[b, d], Rs)
-                for i in range(3):
-                    for k in range(3):
-                        acc = 0.0
-                        for m in range(3):
-                            acc += Rl[i, m] * Rs[m, k]
-                        tmp[i, k] = acc
-                for i in range(3):
-                    for k in range(3):
-                        Rl[i, k] = tmp[i, k]
-            Rw[j] = Rl
-            for i in range(3):
-                tw[j, i] = pc[i]
-                for k in range(3):
-                    tw[j, i] -= Rl[i, k] * centers[j, k]
         croot = np.zeros(3)
         for i in range(3):
             croot[i] = centers[0, i] + theta[b, i]
@@ -184,3 +194,21 @@ def keypoints_and_jacobian(rig: Rig, theta: np.ndarray, need_jacobian: bool = Tr
     kp, jac = _fk_jac(np.ascontiguousarray(theta, dtype=np.float64), rig.parents, rig.centers, rig.axes, rig.slots,
                       rig.kp_rest, rig.kp_joint, rig.dof_affects, need_jacobian)
     return kp, (jac if need_jacobian else None)
+
+
+@numba.njit(cache=True, nogil=True)
+def _fk_transforms(theta, parents, centers, axes, slots):
+    B, J, D = theta.shape[0], parents.shape[0], theta.shape[1]
+    R = np.zeros((B, J, 3, 3))
+    t = np.zeros((B, J, 3))
+    dax, dcen = np.zeros((D, 3)), np.zeros((D, 3))
+    Rs, Rl, tmp = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))
+    for b in range(B):
+        _chain(theta, b, parents, centers, axes, slots, R[b], t[b], dax, dcen, Rs, Rl, tmp)
+    return R, t
+
+
+def skinning_transforms(rig: Rig, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """θ [B, 54] -> the joints' skinning transforms as rotations [B, J, 3, 3] and translations [B, J, 3] (float64;
+    ``Character.forward_kinematics`` in numba)."""
+    return _fk_transforms(np.ascontiguousarray(theta, dtype=np.float64), rig.parents, rig.centers, rig.axes, rig.slots)

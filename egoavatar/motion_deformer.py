@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 import roma
 import torch
@@ -33,6 +34,7 @@ from torch import Tensor, nn
 from egoavatar.character import skeleton as S
 from egoavatar.character.model import Character
 from egoavatar.errors import ArtifactError, InvalidInputError
+from egoavatar.ik_kinematics import Rig, skinning_transforms
 
 WINDOW = 3  # frames τ−2..τ
 NUM_LOCAL_DOF = S.NUM_DOF - 6
@@ -415,6 +417,145 @@ def _reductions_as_matmuls(model):
     return model
 
 
+@numba.njit(cache=True, nogil=True)
+def _deform_points(template, nodes, vertex_nodes, vertex_node_weights, R, t, out):
+    """``embedded_deformation`` without offsets for one frame: q_i = Σ_k w_ik (R_k (p_i − g_k) + g_k + t_k) -> out [V, 3]."""
+    V, K = vertex_nodes.shape
+    for v in range(V):
+        for i in range(3):
+            acc = 0.0
+            for k in range(K):
+                n = vertex_nodes[v, k]
+                loc = nodes[n, i] + t[n, i]
+                for j in range(3):
+                    loc += R[n, i, j] * (template[v, j] - nodes[n, j])
+                acc += vertex_node_weights[v, k] * loc
+            out[v, i] = acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _skin_points(points, skin_joint, skin_weight, Rj, tj, out):
+    """``linear_blend_skinning`` for one frame with each vertex's nonzero weights: v_i = Σ_k w_ik (R_k q_i + t_k)."""
+    V, K = skin_joint.shape
+    for v in range(V):
+        for i in range(3):
+            acc = 0.0
+            for k in range(K):
+                w = skin_weight[v, k]
+                if w == 0.0:
+                    continue
+                j = skin_joint[v, k]
+                acc += w * (Rj[j, i, 0] * points[v, 0] + Rj[j, i, 1] * points[v, 1] + Rj[j, i, 2] * points[v, 2]
+                            + tj[j, i])
+            out[v, i] = acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_sum(x, index, weight, out):
+    """out[i] = Σ_d weight[i, d] · x[index[i, d]] over the rows of x [M, C]; index entries ≥ M are padding."""
+    n, D = index.shape
+    M, C = x.shape
+    for i in range(n):
+        for c in range(C):
+            out[i, c] = 0.0
+        for d in range(D):
+            j = index[i, d]
+            if j >= M:
+                continue
+            w = weight[i, d]
+            for c in range(C):
+                out[i, c] += w * x[j, c]
+
+
+def _elu(z: np.ndarray) -> np.ndarray:
+    return np.where(z > 0, z, np.expm1(np.minimum(z, 0)))
+
+
+class _SplitGraph:
+    """The exported graph as EGNet in ONNX Runtime and the rest (embedded deformation, DeltaNet, forward kinematics,
+    skinning) in numpy and numba, with DeltaNet's parameters read from the same graph.
+
+    ONNX Runtime runs DeltaNet's neighbour means (gathers of [V, 15, 16]) and the character function's thousands of
+    small nodes several times slower than these loops over the vertices; the values are the same sums (parity with
+    the whole graph checked on load)."""
+
+    def __init__(self, model, char: Character, options):
+        import onnx
+        import onnxruntime as ort
+        from onnx import numpy_helper
+
+        graph = model.graph
+        by_name = {n.name: n for n in graph.node}
+        made = {o: n for n in graph.node for o in n.output}
+        features = by_name["/node_to_vert/MatMul"].input[0]
+        x = by_name["/vert_in/MatMul"].input[0]  # Concat(disp, pos) <- disp = (canonical − rest) / scale
+        for op in ("Concat", "Div", "Sub"):
+            node = made[x]
+            if node.op_type != op:
+                raise KeyError(f"expected {op} before DeltaNet's input, found {node.op_type}")
+            x = node.input[0]
+        extract = onnx.utils.Extractor(onnx.shape_inference.infer_shapes(model))
+        egnet = extract.extract_model(["theta_window"], ["rotations", "translations", features])
+        self.egnet = ort.InferenceSession(egnet.SerializeToString(), options, providers=["CPUExecutionProvider"])
+        # DeltaNet's parameters by module name: a Linear exports as "/<module>/MatMul" (weight, transposed) and
+        # the initialiser "<module>.bias"
+        init = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+
+        def linear(module: str) -> tuple[np.ndarray, np.ndarray | None]:
+            W = init[by_name[f"/{module}/MatMul"].input[1]]
+            return np.ascontiguousarray(W, np.float32), init.get(module.replace("/", ".") + ".bias")
+
+        cfg = json.loads(next(e.value for e in model.metadata_props if e.key == META_KEY))["config"]
+        self.translation_scale, self.offset_scale = float(cfg["translation_scale"]), float(cfg["offset_scale"])
+        self.node_to_vert, self.vert_in, self.vert_head = linear("node_to_vert"), linear("vert_in"), linear("vert_head")
+        self.vert_blocks = [(linear(f"vert_blocks.{i}/self_lin"), linear(f"vert_blocks.{i}/nb_lin"))
+                            for i in range(int(cfg["vertex_layers"]))]
+        self.vert_bias, self.rest_centred = init["vert_bias"], init["rest_centred"]
+        self.vert_nb = init["vert_nb"].astype(np.int64)
+        self.vert_nb_w = np.ascontiguousarray(np.broadcast_to(init["vert_inv_deg"], self.vert_nb.shape), np.float32)
+        self.rig = Rig.from_character(char)
+        self.template = char.template.vertices.double().numpy().copy()
+        self.nodes = char.graph_nodes.double().numpy().copy()
+        self.vertex_nodes = char.vertex_nodes.numpy().astype(np.int64).copy()
+        self.vertex_node_weights = char.vertex_node_weights.double().numpy().copy()
+        self.vertex_node_weights32 = self.vertex_node_weights.astype(np.float32)
+        dense = char.skin_weights_dense().double().numpy()
+        K = int((dense > 0).sum(1).max())
+        self.skin_joint = np.ascontiguousarray(np.argsort(-dense, axis=1)[:, :K])
+        self.skin_weight = np.ascontiguousarray(np.take_along_axis(dense, self.skin_joint, 1))
+
+    def _offsets(self, h: np.ndarray, canonical: np.ndarray) -> np.ndarray:  # [N, H], [V, 3] -> d [V, 3]
+        """DeltaNet (``MotionDeformerNet.vertex_offsets``): node features blended to the vertices, plus the
+        graph-deformed template's displacement and rest position, through the vertex graph blocks."""
+        W, b = self.node_to_vert
+        hn = h @ W + b
+        hv = np.empty((len(canonical), hn.shape[1]), np.float32)
+        _gather_sum(hn, self.vertex_nodes, self.vertex_node_weights32, hv)
+        disp = ((canonical - self.template) / self.translation_scale).astype(np.float32)
+        x = hv + np.concatenate([disp, self.rest_centred], 1) @ self.vert_in[0] + self.vert_bias
+        nb = np.empty_like(x)
+        for (Ws, bs), (Wn, _) in self.vert_blocks:
+            _gather_sum(x, self.vert_nb, self.vert_nb_w, nb)
+            x = x + _elu(x @ Ws + bs + nb @ Wn)
+        W, b = self.vert_head
+        return (x @ W + b) * np.float32(self.offset_scale)
+
+    def __call__(self, w: np.ndarray) -> list[np.ndarray]:  # [B, 3, 54] -> OUTPUT_NAMES' arrays
+        R, t, h = self.egnet.run(None, {"theta_window": w})
+        B, V = len(w), len(self.template)
+        canonical = np.empty((B, V, 3))
+        for b in range(B):
+            _deform_points(self.template, self.nodes, self.vertex_nodes, self.vertex_node_weights,
+                           R[b].astype(np.float64), t[b].astype(np.float64), canonical[b])
+        d = np.stack([self._offsets(h[b], canonical[b]) for b in range(B)])
+        Rj, tj = skinning_transforms(self.rig, w[:, -1])
+        posed = np.empty((B, V, 3))
+        q = canonical + d
+        for b in range(B):
+            _skin_points(q[b], self.skin_joint, self.skin_weight, Rj[b], tj[b], posed[b])
+        return [posed.astype(np.float32), R, t, d]
+
+
 class MotionDeformer:
     """ONNX Runtime inference of an exported MotionDeformer (stateless; see ``session`` for streaming).
 
@@ -422,7 +563,7 @@ class MotionDeformer:
     cost, so bundles exported earlier get it too), and a second session with the batch fixed at 1
     serves single windows (streaming): its shape computations fold into constants."""
 
-    def __init__(self, path: str | Path, threads: int = 1):
+    def __init__(self, path: str | Path, threads: int = 1, character: Character | None = None):
         import onnx
         import onnxruntime as ort
 
@@ -430,14 +571,37 @@ class MotionDeformer:
         if not path.is_file():
             raise ArtifactError(f"MotionDeformer model {path} does not exist")
         try:
-            model = onnx.load(str(path))
-            graph = _reductions_as_matmuls(model).SerializeToString()
+            model = _reductions_as_matmuls(onnx.load(str(path)))
+            graph = model.SerializeToString()
             self._ort = ort.InferenceSession(graph, self._options(threads), providers=["CPUExecutionProvider"])
             self._ort1 = ort.InferenceSession(graph, self._options(threads, batch=1), providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnx and onnxruntime raise their own exception types
             raise ArtifactError(f"cannot load MotionDeformer model {path}: {exc}") from None
         meta = next((e.value for e in model.metadata_props if e.key == META_KEY), None)
         self.meta = json.loads(meta) if meta else {}
+        # with the avatar's character: the networks in ONNX Runtime, the character function in numba (same values)
+        self._split: _SplitGraph | None = None
+        if character is not None:
+            self._split = self._checked_split(model, character, threads)
+
+    def _checked_split(self, model, character: Character, threads: int) -> _SplitGraph | None:
+        """The split graph if this export has its cut points and it reproduces the whole graph, else None."""
+        import logging
+
+        try:
+            split = _SplitGraph(model, character, self._options(threads))
+        except Exception as exc:  # an export without the cut points (or another character): the whole graph
+            logging.getLogger(__name__).warning("MotionDeformer: running the whole graph (%s)", exc)
+            return None
+        rng = np.random.default_rng(0)
+        w = (rng.standard_normal((2, WINDOW, S.NUM_DOF)) * 0.3).astype(np.float32)
+        whole = self._ort.run(list(OUTPUT_NAMES), {"theta_window": w})
+        err = max(float(np.abs(a - b).max()) for a, b in zip(whole, split(w), strict=True))
+        if not err < 1e-4:
+            logging.getLogger(__name__).warning("MotionDeformer: split graph differs by %.2g; running the whole "
+                                                "graph", err)
+            return None
+        return split
 
     @staticmethod
     def _options(threads: int, batch: int | None = None):
@@ -452,8 +616,8 @@ class MotionDeformer:
 
     @classmethod
     def from_bundle(cls, bundle, threads: int = 1) -> MotionDeformer:
-        """The ``motion_deformer`` component of an AvatarBundle."""
-        return cls(bundle.path("motion_deformer"), threads)
+        """The ``motion_deformer`` component of an AvatarBundle (with its character: the split graph)."""
+        return cls(bundle.path("motion_deformer"), threads, bundle.character())
 
     def __call__(self, window: np.ndarray) -> dict[str, np.ndarray]:
         """[B, 3, 54] or [3, 54] -> {"vertices": [B, V, 3], "rotations", "translations", "offsets"}."""
@@ -462,7 +626,10 @@ class MotionDeformer:
             w = w[None]
         if w.ndim != 3 or w.shape[1:] != (WINDOW, S.NUM_DOF) or not np.isfinite(w).all():
             raise InvalidInputError(f"theta window must be finite [B, 3, 54], got {w.shape}")
-        out = (self._ort1 if len(w) == 1 else self._ort).run(list(OUTPUT_NAMES), {"theta_window": w})
+        if self._split is not None:
+            out = self._split(w)
+        else:
+            out = (self._ort1 if len(w) == 1 else self._ort).run(list(OUTPUT_NAMES), {"theta_window": w})
         return dict(zip(OUTPUT_NAMES, out, strict=True))
 
     def clip(self, theta: np.ndarray, batch: int = 64) -> np.ndarray:

@@ -231,17 +231,18 @@ def test_ego_deformer_session_improves_silhouette(s1):
     c2w = head_poses(s1, theta)[0]
     cam = Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(c2w), ego.D, ego.fov_deg)
     rc = RenderCameras.from_cameras([cam])
-    mask = render_silhouettes(truth, s1.template.faces, rc)[0].numpy() >= 0.5
+    sess = EgoDeformerSession(s1, preset("quality", iterations=40, filter_cutoff_hz=0.0))
+    body = sess.silhouette_faces  # what the headset camera can see of the body: not the head
+    mask = render_silhouettes(truth, body, rc)[0].numpy() >= 0.5
     arms = torch.isin(s1.template.parts, torch.tensor([S.PARTS.index("left_arm"), S.PARTS.index("right_arm")]))
     start = truth.clone()
     start[arms] += torch.tensor([0.015, 0.0, 0.015])  # sleeves off by 2 cm
-    sess = EgoDeformerSession(s1, preset("quality", iterations=40, filter_cutoff_hz=0.0))
 
     def err(v):
         return float(np.linalg.norm(np.asarray(v) - truth.numpy(), axis=1)[arms.numpy()].mean())
 
     def score(v):
-        return iou(render_silhouettes(torch.as_tensor(v), s1.template.faces, rc)[0].numpy() >= 0.5, mask)
+        return iou(render_silhouettes(torch.as_tensor(v), body, rc)[0].numpy() >= 0.5, mask)
 
     r = sess.step(start.numpy(), mask, cam)
     v = r.vertices
@@ -254,15 +255,22 @@ def test_ego_deformer_session_improves_silhouette(s1):
         sess.step(v, mask[:10], cam)
 
 
-def test_refining_every_other_frame_keeps_the_mlp_between_and_counts_through_restores(s1):
+def _ego_case(s1, shift=(0.01, 0.0, 0.01)):
+    """A-pose truth, its ego camera and body silhouette, and a start surface shifted off it."""
     theta = s1.named_pose("apose")[None].clone()
     with torch.no_grad():
         truth = s1.pose(theta)[0]
     ego = ego_camera(0.25)
     c2w = head_poses(s1, theta)[0]
     cam = Camera(ego.name, ego.model, ego.width, ego.height, ego.K, np.linalg.inv(c2w), ego.D, ego.fov_deg)
-    mask = render_silhouettes(truth, s1.template.faces, RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
-    start = (truth + torch.tensor([0.01, 0.0, 0.01])).numpy()
+    head = s1.template.parts == S.PARTS.index("head")
+    body_faces = s1.template.faces[~head[s1.template.faces].any(1)]
+    mask = render_silhouettes(truth, body_faces, RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
+    return (truth + torch.tensor(shift)).numpy(), mask, cam
+
+
+def test_refining_every_other_frame_keeps_the_mlp_between_and_counts_through_restores(s1):
+    start, mask, cam = _ego_case(s1)
     cfg = preset("realtime", refine_every=2)
     sess = EgoDeformerSession(s1, cfg)
     r0 = sess.step(start, mask, cam)
@@ -274,3 +282,61 @@ def test_refining_every_other_frame_keeps_the_mlp_between_and_counts_through_res
     assert np.abs(r2.raw - r1.raw).max() > 0  # optimised again
     with pytest.raises(InvalidInputError, match="refine_every"):
         EgoDeformerSession(s1, preset("quality", refine_every=2)).step(start, mask, cam)
+
+
+def test_a_session_continued_in_place_matches_one_restored_elsewhere_every_frame(s1):
+    start, mask, cam = _ego_case(s1)
+    cfg = preset("realtime", refine_every=1)
+    here = EgoDeformerSession(s1, cfg)
+    state, frames = None, []
+    for k in range(4):  # the stage's loop: restore what it handed out, step, hand out the state
+        frames.append(here.restore(state).step(start + 0.002 * k, mask, cam).vertices)
+        state = here.state()
+    state, moved = None, []
+    for k in range(4):  # every frame on a fresh replica: the full restore
+        sess = EgoDeformerSession(s1, cfg)
+        moved.append(sess.restore(state).step(start + 0.002 * k, mask, cam).vertices)
+        state = sess.state()
+    np.testing.assert_array_equal(np.stack(frames), np.stack(moved))
+
+
+def test_a_handed_out_state_is_a_snapshot_and_a_failed_frame_forces_a_full_restore(s1):
+    start, mask, cam = _ego_case(s1)
+    cfg = preset("realtime", refine_every=1)
+    sess = EgoDeformerSession(s1, cfg)
+    sess.step(start, mask, cam)
+    state = sess.state()
+    kept = {k: v.clone() for k, v in state["mlp"].items()}
+    adam = {k: v.clone() for k, v in state["opt"]["state"][0].items()}
+    expected = EgoDeformerSession(s1, cfg).restore(state).step(start, mask, cam).vertices
+    with pytest.raises(InvalidInputError):  # fails after the session has been told to move on
+        sess.restore(state).step(start[:10], mask, cam)
+    assert all(torch.equal(kept[k], v) for k, v in state["mlp"].items())  # nothing wrote into the snapshot
+    sess.restore(state).step(start, mask, cam)  # one frame on, in place: the handed-out state still describes it
+    assert all(torch.equal(kept[k], v) for k, v in state["mlp"].items())
+    assert all(torch.equal(adam[k], v) for k, v in state["opt"]["state"][0].items())  # nor into its optimiser
+    np.testing.assert_array_equal(EgoDeformerSession(s1, cfg).restore(state).step(start, mask, cam).vertices, expected)
+
+
+def test_the_head_is_left_out_of_the_ego_silhouette(s1):
+    sess = EgoDeformerSession(s1, preset("realtime"))
+    head = torch.nonzero(s1.template.parts == S.PARTS.index("head")).squeeze(1)
+    assert len(sess.silhouette_faces) < len(s1.template.faces)
+    assert not torch.isin(sess.silhouette_faces, head).any()
+    start, mask, cam = _ego_case(s1, shift=(0.0, 0.0, 0.0))
+    rc = RenderCameras.from_cameras([cam])
+    with_head = render_silhouettes(torch.from_numpy(start), s1.template.faces, rc)[0].numpy() >= 0.5
+    without = render_silhouettes(torch.from_numpy(start), sess.silhouette_faces, rc)[0].numpy() >= 0.5
+    assert iou(without, mask) > 0.99 > 0.8 > iou(with_head, mask)  # the head fills the top of the fisheye
+
+
+def test_a_frame_whose_silhouette_already_agrees_is_not_optimised(s1):
+    start, mask, cam = _ego_case(s1, shift=(0.0, 0.0, 0.0))
+    runs = {}
+    for gate in (1.0, 0.9, 0.0):
+        sess = EgoDeformerSession(s1, preset("realtime", refine_every=1, refine_below_iou=gate))
+        runs[gate] = [sess.step(start, mask, cam).iterations for _ in range(3)]
+        runs[gate].append(sess.step(start, np.zeros_like(mask), cam).iterations)  # nothing agrees with an empty target
+    assert runs[1.0] == [3, 3, 3, 3]  # no gate
+    assert runs[0.9] == [3, 0, 0, 3]  # the first frame always optimises; then only where the silhouette disagrees
+    assert runs[0.0] == [3, 0, 0, 0]

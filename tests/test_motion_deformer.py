@@ -110,6 +110,30 @@ def test_onnx_parity(s1, tmp_path):
         ort(np.zeros((1, 2, 54), np.float32))
 
 
+def test_the_split_graph_computes_what_the_whole_graph_does(s1, tmp_path):
+    """With the character, EGNet runs in ONNX Runtime and the rest in numba: the same outputs as the whole export
+    (and as the torch network), for a batch and for the streaming session; a wrong character falls back."""
+    pytest.importorskip("onnxruntime")
+    m = MotionDeformerNet(s1)
+    _randomise(m, 0.05, seed=5)
+    path = export_onnx(m, tmp_path / "md.onnx")
+    whole, split = MotionDeformer(path), MotionDeformer(path, character=s1)
+    assert whole._split is None and split._split is not None
+    w = motion_windows(_theta(s1, 6, seed=6))
+    with torch.no_grad():
+        ref = dict(zip(("vertices", "rotations", "translations", "offsets"), m(w), strict=True))
+    a, b = whole(w.numpy()), split(w.numpy())
+    for k, v in ref.items():
+        np.testing.assert_allclose(b[k], a[k], atol=2e-6, rtol=0, err_msg=k)
+        np.testing.assert_allclose(b[k], v.numpy(), atol=1e-4, rtol=0, err_msg=k)
+    th = _theta(s1, 6, seed=6).numpy()
+    np.testing.assert_allclose(np.stack([split.session().step(x) for x in th[:1]]), whole.clip(th[:1]), atol=2e-6)
+    other = s1.__class__.__new__(s1.__class__)  # a character whose skinning disagrees with the export
+    other.__dict__.update(s1.__dict__)
+    other._dense = s1.skin_weights_dense().flip(1)
+    assert MotionDeformer(path, character=other)._split is None
+
+
 @pytest.mark.parametrize("axis, keepdims", [(1, 0), (1, 1), (2, 0), (2, 1), (-1, 0), (-1, 1), (-2, 1)])
 def test_reductions_as_matmuls_keep_the_values(axis, keepdims):
     ort = pytest.importorskip("onnxruntime")

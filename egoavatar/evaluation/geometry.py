@@ -194,16 +194,18 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
                                  RenderCameras.from_cameras([cam]))[0].numpy() >= 0.5
         return mask_iou(sil & ~ignore, body)
 
-    def run_ego(verts_all: np.ndarray, cfg, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Refine the frames ``idx`` in order with one session -> refined [len(idx), V, 3], ms of each frame."""
+    def run_ego(verts_all: np.ndarray, cfg, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Refine the frames ``idx`` in order with one session -> refined [len(idx), V, 3], ms of each frame,
+        the fraction of frames that ran the optimisation."""
         sess = EgoDeformerSession(char, cfg)
-        out, ms = [], []
+        out, ms, optimised = [], [], 0
         for t in idx:
             body, ignore, cam = ego_inputs(int(t))
             r = sess.step(verts_all[t], body, cam, ignore)
             out.append(r.vertices)
             ms.append(r.ms)
-        return np.stack(out), np.asarray(ms)
+            optimised += r.iterations > 0
+        return np.stack(out), np.asarray(ms), optimised / max(1, len(idx))
 
     t0 = time.perf_counter()
     th = theta_source(theta, char, motion, seed, avatar, dataset)
@@ -226,14 +228,14 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
     for name in presets:
         if name == "realtime":  # streaming over every frame (warm start and filter need consecutive frames)
             cfg = ego_preset("realtime")
-            refined_all, ms_ego = run_ego(md_v, cfg, np.arange(T))
+            refined_all, ms_ego, optimised = run_ego(md_v, cfg, np.arange(T))
             refined, idx = refined_all[frames], frames
         else:  # 1000 iterations per frame on a few frames spread over the sequence; no temporal filter
             cfg = ego_preset("quality", filter_cutoff_hz=0.0)
             idx = frames[np.unique(np.linspace(0, len(frames) - 1, max(1, quality_frames)).round().astype(int))]
-            refined, ms_ego = run_ego(md_v, cfg, idx)
+            refined, ms_ego, optimised = run_ego(md_v, cfg, idx)
         entry = {"frames": len(idx), "iterations": cfg.iterations, "ms_per_frame": float(np.median(ms_ego)),
-                 "ms_per_frame_mean": float(np.mean(ms_ego)),
+                 "ms_per_frame_mean": float(np.mean(ms_ego)), "optimised_fraction": optimised,
                  "p2sd_cm": {"motion_deformer": p2sd_cm(md_v[idx], idx),
                              "motion_deformer+ego_deformer": p2sd_cm(refined, idx)},
                  "silhouette_iou_before": float(np.mean([ego_iou(md_v[t], int(t)) for t in idx])),
