@@ -286,17 +286,32 @@ def _providers(ort) -> list[str]:
 
 def render_gaussians(g: dict[str, Tensor], camera, background=(0.0, 0.0, 0.0)) -> tuple[Tensor, Tensor]:
     """One frame's Gaussians into an egoavatar Camera -> (rgb [H, W, 3] in [0, 1], alpha [H, W])."""
-    K = torch.tensor(camera.K, dtype=torch.float32).clone()
-    K[0, 2] += 0.5  # OpenCV pixel centres -> gsplat's
-    K[1, 2] += 0.5
-    model = "fisheye" if camera.model == "opencv_fisheye" else "pinhole"
-    radial = torch.tensor(camera.D, dtype=torch.float32)[None] if model == "fisheye" else None
-    colors, alphas, _ = rasterization(
-        g["means"], g["quats"], g["scales"], g["opacities"], g["sh"],
-        torch.tensor(camera.world_to_camera, dtype=torch.float32)[None], K[None], camera.width, camera.height,
-        sh_degree=SH_DEGREE, camera_model=model, radial_coeffs=radial,
-        backgrounds=torch.tensor(background, dtype=torch.float32)[None])
-    return colors[0].clamp(0, 1), alphas[0, ..., 0]
+    return render_gaussians_views(g, [camera], background)[0]
+
+
+def render_gaussians_views(g: dict[str, Tensor], cameras: list, background=(0.0, 0.0, 0.0)) -> list[tuple[Tensor, Tensor]]:
+    """One frame's Gaussians into several Cameras -> [(rgb [H, W, 3], alpha [H, W])] in their order; cameras of the
+    same model, size and distortion share one rasterisation (its checks, projection set-up and tiling loop run
+    once; the images are those of one camera at a time)."""
+    groups: dict[tuple, list[int]] = {}
+    for i, cam in enumerate(cameras):
+        groups.setdefault((cam.model, cam.width, cam.height, tuple(np.asarray(cam.D).ravel()) if
+                           cam.model == "opencv_fisheye" else ()), []).append(i)
+    out: list = [None] * len(cameras)
+    for (cam_model, width, height, D), idx in groups.items():
+        K = torch.stack([torch.tensor(cameras[i].K, dtype=torch.float32) for i in idx])
+        K[:, 0, 2] += 0.5  # OpenCV pixel centres -> gsplat's
+        K[:, 1, 2] += 0.5
+        model = "fisheye" if cam_model == "opencv_fisheye" else "pinhole"
+        radial = torch.tensor(D, dtype=torch.float32)[None].expand(len(idx), -1) if model == "fisheye" else None
+        colors, alphas, _ = rasterization(
+            g["means"], g["quats"], g["scales"], g["opacities"], g["sh"],
+            torch.stack([torch.tensor(cameras[i].world_to_camera, dtype=torch.float32) for i in idx]), K, width, height,
+            sh_degree=SH_DEGREE, camera_model=model, radial_coeffs=radial,
+            backgrounds=torch.tensor(background, dtype=torch.float32)[None].expand(len(idx), -1))
+        for k, i in enumerate(idx):
+            out[i] = (colors[k].clamp(0, 1), alphas[k, ..., 0])
+    return out
 
 
 def export_onnx(net: GaussianPredictorNet, path: Path) -> Path:

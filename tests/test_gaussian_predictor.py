@@ -301,3 +301,26 @@ def test_the_inference_kernels_match_the_differentiable_definition(s1, tmp_path)
         np.testing.assert_allclose(got[k].numpy(), ref[k][0].numpy(), atol=2e-6, rtol=1e-5, err_msg=k)
     dot = (got["quats"] * ref["quats"][0]).sum(-1).abs()  # q and -q are one rotation
     assert float((1 - dot).abs().max()) < 1e-5
+
+
+def test_views_of_one_size_render_together_as_they_would_one_at_a_time(s1):
+    from egoavatar.gaussian_predictor import render_gaussians, render_gaussians_views
+    from egoavatar.headset import ego_camera
+    from egoavatar.views import REST_ROOT, named_view
+
+    table = TexelTable.build(s1, 64)
+    pos, n, q = texel_geometry(s1.template.vertices[None], s1.template.faces, table)
+    cfg = GaussianConfig(uv_resolution=64, width=0.125)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        net.base.normal_(0.0, 0.5)
+        g = {k: v[0] for k, v in assemble(net(normal_map(n, table), torch.zeros(1, 3)), table, pos, q, cfg).items()}
+    ego = ego_camera(0.25)
+    ego.world_to_camera = named_view("front", REST_ROOT, 0).world_to_camera
+    cams = [named_view("front", REST_ROOT, 0), ego, named_view("orbit", REST_ROOT, 7), named_view("front", REST_ROOT, 0, size=64)]
+    together = render_gaussians_views(g, cams)
+    for cam, (rgb, alpha) in zip(cams, together, strict=True):
+        one_rgb, one_alpha = render_gaussians(g, cam)
+        assert rgb.shape == (cam.height, cam.width, 3) and rgb.max() > 0.05
+        assert torch.equal(rgb, one_rgb) and torch.equal(alpha, one_alpha)
+    assert not torch.equal(together[0][0], together[2][0])  # two cameras, two images

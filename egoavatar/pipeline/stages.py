@@ -21,7 +21,7 @@ from egoavatar.cameras import Camera
 from egoavatar.character import skeleton as S
 from egoavatar.ego_deformer import EgoDeformerSession
 from egoavatar.errors import InvalidInputError, NotFoundError
-from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians, root_position, without_head
+from egoavatar.gaussian_predictor import GaussianPredictor, render_gaussians_views, root_position, without_head
 from egoavatar.headset import ego_camera_at, headset_camera
 from egoavatar.ik_solver import IKSessionState, IKSolver
 from egoavatar.lru import LRU
@@ -244,17 +244,20 @@ class RenderStage(Stage, stage="render"):
         theta = np.asarray(msg.theta, dtype=np.float32)
         root = root_position(theta, gp.char) if theta.size == S.NUM_DOF else verts.mean(0)
         g = gp.predict(verts, root)
-        headless = None
         out = pb.RenderedFrame(vertices=msg.vertices, num_vertices=n)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = list(msg.theta)
         if "gaussians" in msg.header.outputs:
             out.gaussians_ply = gaussians_ply_bytes(g)
-        for cam in cams:
-            if cam.name == "ego":  # the headset's own camera sits inside the wearer's head: leave the head out
-                headless = headless or without_head(g, gp.table)
-            rgb, _ = render_gaussians(headless if cam.name == "ego" else g, cam)
-            _, jpg = cv2.imencode(".jpg", (rgb.detach().numpy()[:, :, ::-1] * 255).astype(np.uint8))
+        # the headset's own camera sits inside the wearer's head: it sees the Gaussians without the head's
+        ego = [i for i, cam in enumerate(cams) if cam.name == "ego"]
+        rest = [i for i, cam in enumerate(cams) if cam.name != "ego"]
+        images = dict(zip(rest, render_gaussians_views(g, [cams[i] for i in rest]), strict=True))
+        if ego:
+            images.update(zip(ego, render_gaussians_views(without_head(g, gp.table), [cams[i] for i in ego]),
+                              strict=True))
+        for i, cam in enumerate(cams):
+            _, jpg = cv2.imencode(".jpg", (images[i][0].detach().numpy()[:, :, ::-1] * 255).astype(np.uint8))
             out.views.add(name=cam.name, image=jpg.tobytes(), encoding="jpeg", width=cam.width, height=cam.height)
         return out, None
 
