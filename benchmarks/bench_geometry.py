@@ -120,21 +120,27 @@ def main() -> None:
         md_path = bundle.path("motion_deformer")
         md = MotionDeformer(md_path, threads=1)
         out["motion_deformer_model"] = str(md_path)
+        split = MotionDeformer.from_bundle(bundle, threads=1)  # EGNet in ONNX Runtime, the rest in numba
     except BundleError:
         md_path = export_onnx(MotionDeformerNet(char), Path(tempfile.mkdtemp()) / "md.onnx")
         md = MotionDeformer(md_path, threads=1)
         out["motion_deformer_model"] = "random initialisation (no bundle component)"
+        split = MotionDeformer(md_path, threads=1, character=char)
     theta, masks, ignores, egos = frames_from(args.dataset, char, args.frames)
     windows = motion_windows(torch.from_numpy(theta)).numpy()
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
     plain = ort.InferenceSession(str(md_path), opts, providers=["CPUExecutionProvider"])  # no load-time rewrite
-    ours, theirs = [], []
-    for _ in range(10):  # interleaved, so that both see the same load
+    ours, theirs, halves = [], [], []
+    for _ in range(10):  # interleaved, so that all three see the same load
         ours.append(median_ms(lambda: md(windows[:1]), 5, 1))
         theirs.append(median_ms(lambda: plain.run(None, {"theta_window": windows[:1]}), 5, 1))
+        halves.append(median_ms(lambda: split(windows[:1]), 5, 1))
     record(out, "motion_deformer_onnx_ms_per_frame_1_thread", tuple(np.median(ours, axis=0)))
     record(out, "motion_deformer_onnx_plain_session_ms_per_frame_1_thread", tuple(np.median(theirs, axis=0)))
+    record(out, "motion_deformer_split_ms_per_frame_1_thread", tuple(np.median(halves, axis=0)))
+    out["motion_deformer_split_active"] = split._split is not None
+    out["motion_deformer_split_max_abs_m"] = float(np.abs(split(windows[:8])["vertices"] - md(windows[:8])["vertices"]).max())
     record(out, "motion_deformer_onnx_ms_per_frame_batch16_1_thread", median_ms(lambda: md(windows[:16]), 5), 16)
     verts = md.clip(theta)
 
