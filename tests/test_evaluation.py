@@ -132,3 +132,23 @@ def test_the_sharpness_figure_is_one_for_the_truth_lower_for_a_blur_and_ignores_
     assert p == 0.0
     with pytest.raises(InvalidInputError):
         gradient_sums(inside, inside, region[:10])
+
+
+def test_geometry_evaluation_streams_the_realtime_preset_and_its_ground_truth_reference(tmp_path):
+    """`eval geometry` on a θ other than the ground truth's also streams the ground-truth motion through the
+    realtime EgoDeformer (the GT-motion row), and reports how many frames the preset optimised."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from egoavatar.evaluation.geometry import evaluate_geometry
+
+    out = tmp_path / "ds"
+    subprocess.run([sys.executable, "-m", "egoavatar.cli.main", "studio", "capture", "--subject", "s1", "--sequence",
+                    "test_hmd", "--frames", "6", "--views", "0", "--out", str(out)],
+                   check=True, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
+    r = evaluate_geometry("s1", out, preset_name="realtime", theta="ik-gt-noisy", every=3, mask="gt")
+    e = r["presets"]["realtime"]
+    assert e["frames"] == 2 and 0.0 < e["optimised_fraction"] <= 1.0  # frames scored; all 6 streamed
+    assert 0 < r["p2sd_cm"]["gt_motion"] < r["p2sd_cm"]["motion_deformer+ego_deformer"] < 20
+    assert 0.5 < e["silhouette_iou_after"] <= 1.0

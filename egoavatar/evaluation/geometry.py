@@ -251,7 +251,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
     else:
         gt_th = np.asarray(motion["theta"], dtype=np.float32)
         gt_md = md.clip(gt_th)
-        gt_ref, _ = run_ego(gt_md, ego_preset("realtime"), np.arange(T))
+        gt_ref, _, _ = run_ego(gt_md, ego_preset("realtime"), np.arange(T))
         gt_lbs = char.pose_clip(gt_th)
         p2sd["gt_motion"] = p2sd_cm(gt_ref[frames], frames)
         gt_stages = {"lbs_only": p2sd_cm(gt_lbs[frames], frames), "motion_deformer": p2sd_cm(gt_md[frames], frames)}
