@@ -615,9 +615,10 @@ class MotionDeformer:
         return opts
 
     @classmethod
-    def from_bundle(cls, bundle, threads: int = 1) -> MotionDeformer:
-        """The ``motion_deformer`` component of an AvatarBundle (with its character: the split graph)."""
-        return cls(bundle.path("motion_deformer"), threads, bundle.character())
+    def from_bundle(cls, bundle, threads: int = 1, character: Character | None = None) -> MotionDeformer:
+        """The ``motion_deformer`` component of an AvatarBundle, run as the split graph with its character
+        (``character``: the bundle's, when the caller has loaded it already)."""
+        return cls(bundle.path("motion_deformer"), threads, character or bundle.character())
 
     def __call__(self, window: np.ndarray) -> dict[str, np.ndarray]:
         """[B, 3, 54] or [3, 54] -> {"vertices": [B, V, 3], "rotations", "translations", "offsets"}."""

@@ -159,7 +159,7 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
     dataset = data.root
     bundle = AvatarBundle.open(avatar)
     char = bundle.character()
-    md = MotionDeformer.from_bundle(bundle, threads=1)
+    md = MotionDeformer.from_bundle(bundle, threads=1, character=char)
     motion = data.motion()
     body_v = data.meshes()["body_vertices"]
     body_f = data.body_faces(char)

@@ -108,7 +108,7 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     log(f"IK: {time.perf_counter() - t0:.0f} s")
     mpjpe = {k: float(np.linalg.norm(solver.keypoints(th) - gt_joints, axis=-1).mean() * 100)
              for k, th in theta.items()}
-    md = MotionDeformer.from_bundle(bundle, threads=1)
+    md = MotionDeformer.from_bundle(bundle, threads=1, character=char)
     md_v = {k: md.clip(th.astype(np.float32)) for k, th in theta.items()}
     ego_cams = [ego_camera_at(data.ego_camera, motion["head_pose"][t]) for t in range(T)]
     # the headset's pixels: known from the device, not detected

@@ -186,7 +186,7 @@ class GeometryStage(Stage, stage="geometry"):
             char = b.character()
             md = None
             if "motion_deformer" in b.manifest["components"]:
-                md = MotionDeformer.from_bundle(b, threads=ort_threads)
+                md = MotionDeformer.from_bundle(b, threads=ort_threads, character=char)
             return char, md
 
         self.models = AvatarCache(load, max_avatars, allow_paths)
