@@ -313,11 +313,8 @@ class EgoDeformerSession:
         """The session between frames as plain data: the MLP's and Adam's state dicts (None before the first
         optimised frame), the low-pass filter's value and the frame count. A snapshot: later frames do not
         change it."""
-        def copied(sd):
-            return None if sd is None else _clone_tree(sd)
-
-        self._issued = {"mlp": copied(None if self.mlp is None else self.mlp.state_dict()),
-                        "opt": copied(None if self.opt is None else self.opt.state_dict()),
+        self._issued = {"mlp": None if self.mlp is None else _clone_tree(self.mlp.state_dict()),
+                        "opt": None if self.opt is None else _clone_tree(self.opt.state_dict()),
                         "filter": None if self.filter.state is None else np.array(self.filter.state),
                         "frames": self.frames}
         return self._issued
@@ -376,11 +373,11 @@ class EgoDeformerSession:
         wt = torch.from_numpy((_resize(w, cams.width, cams.height) > 0.999).astype(np.float32))[None]
         return tgt, wt
 
-    def _agrees(self, kept: Tensor, mask: np.ndarray, ignore: np.ndarray | None, cams: RenderCameras,
+    def _agrees(self, kept: Tensor, targets: tuple[Tensor, Tensor], cams: RenderCameras,
                 raster: SoftRasterSettings) -> bool:
-        """Whether the kept surface's ego silhouette already matches the target: IoU ≥ ``refine_below_iou`` over
-        the counted pixels, both thresholded at 0.5, at the optimisation's resolution."""
-        tgt, wt = self._targets(mask, ignore, cams)
+        """Whether the kept surface's ego silhouette already matches the target (``_targets`` at ``cams``): IoU ≥
+        ``refine_below_iou`` over the counted pixels, both thresholded at 0.5, at the optimisation's resolution."""
+        tgt, wt = targets
         with torch.no_grad():
             sil = render_silhouettes(kept[None], self.silhouette_faces, cams, raster)
         counted = wt.numpy() > 0
@@ -416,6 +413,7 @@ class EgoDeformerSession:
         R_cw = w2c[:3, :3].T  # camera -> world rotation of the displacement
         fine = full.scaled(cfg.render_scale) if cfg.render_scale != 1.0 else full
         raster = SoftRasterSettings(sigma_px=cfg.sigma_px, reach_px=cfg.reach_px)
+        fine_targets = None
         if skip or (warm and cfg.refine_below_iou < 1.0):
             field_ = self._field
             if field_ is None or cfg.mlp_input != "canonical":
@@ -423,11 +421,13 @@ class EgoDeformerSession:
                 with torch.no_grad():
                     field_ = mlp(x)
             kept = v + field_ @ R_cw.T
-            # a frame between two optimised ones, or one whose kept surface already agrees with the silhouette
-            if skip or self._agrees(kept, mask, ignore, fine, raster):
+            if skip:  # a frame between two optimised ones
+                return kept.double().numpy(), {}, 0
+            fine_targets = self._targets(mask, ignore, fine)
+            if self._agrees(kept, fine_targets, fine, raster):  # the kept surface already matches the silhouette
                 return kept.double().numpy(), {}, 0
         coarse = full.scaled(cfg.render_scale * 0.5)
-        targets = {id(fine): self._targets(mask, ignore, fine)}
+        targets = {id(fine): fine_targets if fine_targets is not None else self._targets(mask, ignore, fine)}
         if cfg.coarse_fraction > 0:
             targets[id(coarse)] = self._targets(mask, ignore, coarse)
         n_coarse = int(cfg.coarse_fraction * cfg.iterations)
