@@ -101,3 +101,10 @@ def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
         capture_parts(cfg, out, shard=(2, 2))
     with pytest.raises(InvalidInputError, match="phase"):
         capture_parts(cfg, out, chunk=30, phases=2, phase=2)
+    # --chunks: only the chunks a stopped capture did not reach (here chunk 1 of phase 0 alone)
+    rest = capture_parts(cfg, tmp_path / "rest", chunk=30, phases=2, phase=0, chunks=(1, 2))
+    plan = next(p for p in plan_parts({"09_01": len(theta)}, 30, 2) if p.chunk == 1 and p.phase == 0)
+    assert [p.name for p in finished_parts(tmp_path / "rest")] == [plan.name]
+    assert rest["this_shard"]["recorded_frames"] == plan.recorded
+    with pytest.raises(InvalidInputError, match="chunks"):
+        capture_parts(cfg, out, chunk=30, phases=2, chunks=(3, 3))

@@ -58,11 +58,13 @@ def capture(
     chunk: Annotated[int, typer.Option(help="Parted capture: 25 fps frames per part (before --phases).")] = 500,
     phase: Annotated[int | None, typer.Option(help="Parted capture: only this phase's parts (0 .. --phases - 1), "
                                                    "e.g. to add a later phase first.")] = None,
+    chunks: Annotated[str | None, typer.Option(help="Parted capture: a:b, only chunks a ≤ i < b (in the sequence's "
+                                                    "round-robin order), e.g. those a stopped capture did not reach.")] = None,
 ) -> None:
     """Render a studio dataset (ego fisheye video + dome views + ground truth). Protocol 2, --shard or --phases
     write a parted capture (resumable: rerun the same command to continue; docs/STUDIO.md)."""
 
-    parted = protocol != 1 or shard is not None or phases > 1 or phase is not None
+    parted = protocol != 1 or shard is not None or phases > 1 or phase is not None or chunks is not None
     if out.exists() and any(out.iterdir()):
         if force:
             shutil.rmtree(out)
@@ -78,6 +80,12 @@ def capture(
             k, n = (int(x) for x in (shard or "0/1").split("/"))
         except ValueError:
             raise InvalidInputError(f"--shard must be k/n (e.g. 0/2), got {shard!r}") from None
+        try:
+            chunk_range = None if chunks is None else tuple(int(x) for x in chunks.split(":"))
+            if chunk_range is not None and len(chunk_range) != 2:
+                raise ValueError
+        except ValueError:
+            raise InvalidInputError(f"--chunks must be a:b (e.g. 34:85), got {chunks!r}") from None
         with _bar() as bar:
             task = bar.add_task(f"capturing {subject}/{sequence} (protocol {protocol}, shard {k}/{n})", total=None,
                                 rate="")
@@ -88,7 +96,7 @@ def capture(
                 bar.update(task, completed=done, total=total, rate=f"{rate:.1f} frames/s")
 
             index = capture_parts(cfg, out, protocol=protocol, chunk=chunk, phases=phases, shard=(k, n),
-                                  progress=part_progress, phase=phase)
+                                  progress=part_progress, phase=phase, chunks=chunk_range)
         mine = index["this_shard"]
         console.print(f"shard {k}/{n}: recorded {mine['recorded_frames']} frames in {mine['seconds']:.0f} s "
                       f"({mine['recorded_frames'] / max(mine['seconds'], 1e-9):.2f} frames/s); {out} holds "

@@ -75,16 +75,19 @@ def finished_parts(out: Path) -> list[Path]:
 
 def capture_parts(cfg: CaptureConfig, out: Path, protocol: int = 2, chunk: int = 500, phases: int = 1,
                   shard: tuple[int, int] = (0, 1), progress: Callable[[int, int], None] | None = None,
-                  phase: int | None = None) -> dict:
+                  phase: int | None = None, chunks: tuple[int, int] | None = None) -> dict:
     """Capture ``cfg.sequence`` of ``protocol`` (or ``cfg.motion``) in parts (those with index % n == k of the shard
     k/n: run n side by side with ``workers=1``; only those of ``phase`` when given, so a later phase can be
-    captured before an earlier one). Resumable: finished parts are kept. Returns the index; it is written to
+    captured before an earlier one; only chunks ``a ≤ chunk < b`` when ``chunks`` is (a, b), e.g. the motions an
+    earlier, stopped capture did not reach). Resumable: finished parts are kept. Returns the index; it is written to
     ``parts.json`` when every part is done (by whichever shard finishes last)."""
     k, n = shard
     if not (n >= 1 and 0 <= k < n):
         raise InvalidInputError(f"shard must be k/n with 0 ≤ k < n, got {k}/{n}")
     if phase is not None and not 0 <= phase < phases:
         raise InvalidInputError(f"phase must be in 0..{phases - 1} (--phases {phases}), got {phase}")
+    if chunks is not None and not 0 <= chunks[0] < chunks[1]:
+        raise InvalidInputError(f"chunks must be a:b with 0 ≤ a < b, got {chunks[0]}:{chunks[1]}")
     if cfg.stride != 1 or cfg.frames is not None:
         raise InvalidInputError("a parted capture records every frame of its clips: use --phases, not --stride/--frames")
     t0 = time.perf_counter()
@@ -92,7 +95,8 @@ def capture_parts(cfg: CaptureConfig, out: Path, protocol: int = 2, chunk: int =
     clips = cfg.motion or sequence_clips(cfg.sequence, protocol)
     motions = {c: sequence_motion(char, [c])[0] for c in clips}  # θ at 25 fps; a few seconds per clip
     plans = plan_parts({c: len(th) for c, th in motions.items()}, chunk, phases)
-    mine = [p for p in plans if p.index % n == k and (phase is None or p.phase == phase)]
+    mine = [p for p in plans if p.index % n == k and (phase is None or p.phase == phase)
+            and (chunks is None or chunks[0] <= p.chunk < chunks[1])]
     out.mkdir(parents=True, exist_ok=True)
     total = sum(p.recorded for p in mine)
     done = recorded = 0
