@@ -10,7 +10,7 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior p2-data p2-detector
+.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior p2-data p2-detector p2-paper
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -188,6 +188,7 @@ pose-detector: pose-data
 # (prior_val, every 3rd frame). Then the subject's detector chain: personalisation from the bundle's committed
 # fp16 weights (else the generic), adopted only when its validation MPJPE is lower. P2_MINUTES per run.
 P2_CAPTURE := --protocol 2 --subject $(SUBJECT) --views 0 --workers 1 --phases 4
+P2_CAPTURE_HV := --protocol 2 --subject $(SUBJECT) --sequence test_hmd --views holdout --size 256 --workers 1 --phases 4
 P2_MINUTES ?= 40
 p2-data: setup
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence train_hmd --out data/$(SUBJECT)_p2_train_hmd --shard 0/2 & pid=$$!; \
@@ -196,6 +197,16 @@ p2-data: setup
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE) --sequence test_hmd --out data/$(SUBJECT)_p2_test_hmd --shard 1/2 && wait $$pid
 	test -f data/$(SUBJECT)_prior_val_s3/dataset.json || $(BIN)/egoavatar studio capture --subject $(SUBJECT) \
 		--sequence prior_val --views 0 --stride 3 --out data/$(SUBJECT)_prior_val_s3 --force
+
+# protocol 2's Tables 2, 3 and 1 (issue #22): its whole test with hold-out views (four phases, two shards), merged
+# into one 25 fps dataset (studio merge-parts), then eval paper on it (about an hour of capture, 30 min of evaluation)
+p2-paper: setup
+	$(BIN)/egoavatar studio capture $(P2_CAPTURE_HV) --out data/$(SUBJECT)_p2_test_hmd_hv --shard 0/2 & pid=$$!; \
+	$(BIN)/egoavatar studio capture $(P2_CAPTURE_HV) --out data/$(SUBJECT)_p2_test_hmd_hv --shard 1/2 && wait $$pid
+	test -f data/$(SUBJECT)_p2_test_hmd_full/dataset.json || $(BIN)/egoavatar studio merge-parts \
+		data/$(SUBJECT)_p2_test_hmd_hv --out data/$(SUBJECT)_p2_test_hmd_full
+	$(BIN)/egoavatar eval paper --subject $(SUBJECT) --dataset data/$(SUBJECT)_p2_test_hmd_full \
+		--json runs/paper/paper_$(SUBJECT)_p2.json --markdown runs/paper/paper_$(SUBJECT)_p2.md
 
 p2-detector: p2-data
 	$(BIN)/egoavatar pose personalize --data data/$(SUBJECT)_p2_train_hmd --val data/$(SUBJECT)_prior_val_s3 \

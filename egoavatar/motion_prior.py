@@ -109,18 +109,25 @@ def refine_clip(
     run_windows,  # (joints [B, W, 25, 3], conf [B, W, 25], head [B, W, 4, 4], present [B, W]) -> world joints [B, 25, 3]
     joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray,  # [T, 25, 3], [T, 25], [T, 4, 4]
     window: int, ref: int, batch: int = 256,
-) -> np.ndarray:  # [T, 25, 3]
-    """Every frame of a clip as the reference of its own window; frames before the start (and after the end)
-    are the first (last) frame repeated, flagged as padding."""
+    frames: np.ndarray | None = None,  # [N] which frames to refine (default: all T)
+) -> np.ndarray:  # [N, 25, 3]
+    """Every frame of a clip (or of ``frames``) as the reference of its own window; frames before the start
+    (and after the end) are the first (last) frame repeated, flagged as padding."""
     T = len(joints)
     pos = np.arange(-ref, T + window - 1 - ref)
     idx = np.clip(pos, 0, T - 1)
     present = ((pos >= 0) & (pos < T)).astype(np.float32)
-    out = np.empty((T, NUM_KEYPOINTS, 3))
-    for s in range(0, T, batch):
-        rows = np.arange(s, min(T, s + batch))[:, None] + np.arange(window)[None]  # window rows in idx
+    frames = np.arange(T) if frames is None else np.asarray(frames, dtype=np.int64)
+    out = np.empty((len(frames), NUM_KEYPOINTS, 3))
+    for s in range(0, len(frames), batch):
+        rows = frames[s:s + batch, None] + np.arange(window)[None]  # window rows in idx
         out[s:s + len(rows)] = run_windows(joints[idx[rows]], conf[idx[rows]], head_c2w[idx[rows]], present[rows])
     return out
+
+
+def smooth_radius(sigma: float) -> int:
+    """Frames on each side that ``temporal_smooth`` reads (scipy's Gaussian kernel, truncated at 4 σ)."""
+    return int(4.0 * sigma + 0.5) if sigma > 0 else 0
 
 
 def temporal_smooth(joints: np.ndarray, sigma: float) -> np.ndarray:  # [T, 25, 3], frames -> [T, 25, 3]
@@ -225,7 +232,28 @@ class MotionPrior:
         if smooth > 0 and self.mode != "windowed":
             raise InvalidInputError("only the windowed motion prior smooths over time (it reads future frames)")
         out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
-        return temporal_smooth(_blend(out, joints, conf, self.blend if blend is None else blend), smooth)
+        return temporal_smooth(blend_refined(out, joints, conf, self.blend if blend is None else blend), smooth)
+
+    @property
+    def reach(self) -> tuple[int, int]:
+        """(past, future): how many frames before and after a frame its refined joints depend on (the window
+        around the reference and, windowed, the temporal filter's radius)."""
+        r = smooth_radius(self.smooth)
+        return self.ref + r, self.window - 1 - self.ref + r
+
+    def refine_at(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray, centre: int) -> np.ndarray:
+        """Frame ``centre`` of a stretch of a clip ([T, 25, 3], [T, 25], [T, 4, 4]) -> its refined joints [25, 3]:
+        ``refine(clip)[centre]`` exactly when the stretch holds ``reach`` frames on each side of it (fewer only
+        where the clip starts or ends). Only the frames the filter reads are refined, so a stream pays for a
+        handful of windows a frame, not the whole stretch."""
+        joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
+        if not 0 <= centre < len(joints):
+            raise InvalidInputError(f"frame {centre} is outside the {len(joints)} frames given")
+        r = smooth_radius(self.smooth)
+        frames = np.arange(max(0, centre - r), min(len(joints), centre + r + 1))
+        out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, frames=frames)
+        blended = blend_refined(out, joints[frames], conf[frames], self.blend)
+        return temporal_smooth(blended, self.smooth)[centre - frames[0]]
 
     def step(self, state: PriorState, joints: np.ndarray, conf: np.ndarray,
              head_c2w: np.ndarray) -> tuple[np.ndarray, PriorState]:
@@ -241,7 +269,7 @@ class MotionPrior:
         state = PriorState(np.concatenate([state.joints[1:], j]), np.concatenate([state.conf[1:], c]),
                            np.concatenate([state.head[1:], h]), np.concatenate([state.present[1:], [1.0]]).astype(np.float32))
         out = self.run_windows(state.joints[None], state.conf[None], state.head[None], state.present[None])
-        return _blend(out, j, c, self.blend)[0], state
+        return blend_refined(out, j, c, self.blend)[0], state
 
 
 @dataclass
@@ -254,7 +282,7 @@ class PriorState:
     present: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # [W]
 
 
-def _blend(refined: np.ndarray, joints: np.ndarray, conf: np.ndarray, w: float) -> np.ndarray:
+def blend_refined(refined: np.ndarray, joints: np.ndarray, conf: np.ndarray, w: float) -> np.ndarray:
     """[T, 25, 3]: w · prior + (1 − w) · detector where the detector has the joint, the prior elsewhere."""
     if w >= 1.0:
         return refined

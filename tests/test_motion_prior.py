@@ -151,6 +151,48 @@ def _ik_stage_run(stage: IKStage, joints, conf, head, frames: int) -> np.ndarray
     return np.stack(thetas)
 
 
+def _detections_msg(joints, conf, head, t: int, stream_frames: int = 0, flow: int = pb.LOSSLESS) -> pb.PoseDetections:
+    msg = pb.PoseDetections(header=pb.FrameHeader(avatar="s1", seq=t, image_width=320, image_height=256, flow=flow,
+                                                  stream_frames=stream_frames))
+    msg.joints_world[:] = joints[t].ravel().tolist()
+    msg.confidence[:] = conf[t].tolist()
+    msg.header.camera_to_world[:] = head[t].ravel().tolist()
+    return msg
+
+
+@pytest.mark.skipif(not prior_path("windowed").is_file(), reason="no committed motion prior (make motion-prior)")
+def test_an_upload_shown_its_next_frames_gets_the_windowed_prior_of_the_whole_clip(walk):
+    """What the windowed prior does to a whole clip (eval ik's windowed rows), the ik stage does to an upload frame
+    by frame, its state through the Redis codec each frame; without the next frames, or live, it is causal."""
+    joints, head = walk
+    T = 40
+    head = head[:T]
+    rng = np.random.default_rng(4)
+    noisy = (joints[:T] + rng.normal(scale=0.03, size=joints[:T].shape)).astype(np.float32).astype(np.float64)
+    conf = rng.uniform(0.2, 1.0, (T, 25)).astype(np.float32).astype(np.float64)
+    conf[10:14, 15:] = 0.0  # a leg unseen for four frames
+    noisy[10:14, 15:] = np.nan
+    stage = IKStage()
+    prior = MotionPrior.load("windowed")
+    msgs = [_detections_msg(noisy, conf, head, t, stream_frames=T) for t in range(T)]
+    state, theta = None, []
+    for t in range(T):
+        n = stage.lookahead(msgs[t])
+        assert n == min(prior.reach[1], T - 1 - t)
+        out, state = stage.process_ahead(msgs[t], state, msgs[t + 1:t + 1 + n])
+        state = stage.load_state(stage.dump_state(state))
+        theta.append(np.array(out.theta))
+    refined = prior.refine(noisy, conf, head)
+    solver = IKSolver.from_bundle(AvatarBundle.open("s1"))
+    sess, rc = solver.session(), refined_confidence(conf, solver.config.min_valid_joints)
+    ref = np.stack([sess.step(refined[t], rc[t]).theta[0] for t in range(T)])
+    np.testing.assert_allclose(np.stack(theta), ref.astype(np.float32), atol=1e-6)
+    # live frames, or a runner that cannot show the next frames: the causal prior, as before
+    assert stage.lookahead(_detections_msg(noisy, conf, head, 0, stream_frames=T, flow=pb.LIVE)) is None
+    causal = _ik_stage_run(IKStage(windowed_prior=False), noisy, conf, head, 12)
+    np.testing.assert_array_equal(_ik_stage_run(stage, noisy, conf, head, 12), causal)
+
+
 def test_prior_off_is_exactly_the_paper_ik(walk):
     joints, head = walk
     rng = np.random.default_rng(2)

@@ -423,3 +423,65 @@ def test_live_frames_overtake_a_batch_backlog(url, slow):
             assert bus.r.xlen(bus.out_stream(s)) == 40
     finally:
         topo.close()
+
+
+class _ReadsAhead(PassThrough):
+    """An ik stage that reads 3 frames ahead of each upload frame (as the windowed MotionPrior does) and records
+    which frames it was shown; live frames and frames of unknown streams get no look-ahead."""
+
+    AHEAD = 3
+
+    def __init__(self):
+        super().__init__("ik", *STAGE_TYPES["ik"], stateful=True)
+        self.seen: dict[tuple[str, int], list | None] = {}
+
+    def lookahead(self, msg):
+        h = msg.header
+        return None if h.flow == pb.LIVE or not h.stream_frames else min(self.AHEAD, h.stream_frames - 1 - h.seq)
+
+    def process(self, msg, state):
+        self.seen[(msg.header.session_id, msg.header.seq)] = None
+        return super().process(msg, state)
+
+    def process_ahead(self, msg, state, future):
+        out = super().process(msg, state)
+        self.seen[(msg.header.session_id, msg.header.seq)] = [None if m is None else m.header.seq for m in future]
+        return out
+
+
+def test_a_stage_that_reads_ahead_is_shown_each_upload_frames_successors(url):
+    """Frames arrive one by one and out of order: the stage waits for the successors it asks for (never for
+    frames past the stream's end), a frame that failed upstream is shown as None, live frames are not held."""
+    bus = RedisBus.from_url(url)
+    stage = _ReadsAhead()
+    topo = Topology(url, replicas=0)
+    try:
+        for name in ("pose", "geometry", "render"):
+            topo.add(name, f"{name}-0")
+        w = StageWorker(stage, RedisBus.from_url(url), WorkerConfig(block_ms=20, lease_ms=2000), "ik-0")
+        t = threading.Thread(target=w.run, daemon=True)
+        t.start()
+        topo.workers.append(w)
+        topo.threads.append(t)
+        up = list(frames("up", 8))
+        for f in up:
+            f.header.stream_frames = 8
+        for i in (0, 2, 1, 3, 5, 4, 6, 7):  # out of order, slowly: frame 0 must wait for 1..3
+            if i == 5:
+                bus.publish("pose", "EgoFrame", "up", 5, b"\xff\xffnot a protobuf")  # fails in pose
+            else:
+                submit(bus, up[i])
+            time.sleep(0.05)
+        for f in frames("live", 3, flow=pb.LIVE):
+            f.header.capture_time, f.header.stream_frames = time.time(), 3
+            submit(bus, f)
+        res = ResultReader(bus, "up").collect(8, 20)
+        assert [result_header(r).seq for r in res] == list(range(8))
+        assert stage.seen[("up", 0)] == [1, 2, 3] and stage.seen[("up", 2)] == [3, 4, None]
+        assert stage.seen[("up", 6)] == [7] and stage.seen[("up", 7)] == []  # the stream's end: nothing waited for
+        assert ("up", 5) not in stage.seen  # its error travelled on
+        ResultReader(bus, "live").collect(3, 20)
+        live = [v for (s, _), v in stage.seen.items() if s == "live"]  # (a superseded live frame is dropped)
+        assert live and all(v is None for v in live)
+    finally:
+        topo.close()

@@ -10,6 +10,7 @@ import pytest
 from egoavatar.bundle import AvatarBundle
 from egoavatar.dataset import StudioDataset, full_rate_sequences, interleave
 from egoavatar.errors import InvalidInputError, NotFoundError
+from egoavatar.head_pose import read_head_pose_csv
 from egoavatar.studio.capture import CaptureConfig, sequence_motion
 from egoavatar.studio.generic import plan_people
 from egoavatar.studio.mocap import (
@@ -21,7 +22,7 @@ from egoavatar.studio.mocap import (
     protocol_sequences,
     sequence_clips,
 )
-from egoavatar.studio.parts import INDEX, capture_parts, finished_parts, plan_parts
+from egoavatar.studio.parts import INDEX, capture_parts, finished_parts, merge_full_rate, plan_parts
 
 
 def test_protocol_2_trains_on_no_test_clip_and_covers_every_training_category():
@@ -101,6 +102,17 @@ def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
         capture_parts(cfg, out, shard=(2, 2))
     with pytest.raises(InvalidInputError, match="phase"):
         capture_parts(cfg, out, chunk=30, phases=2, phase=2)
+    # merged into one 25 fps studio dataset (what eval paper reads), chunk after chunk
+    merged = merge_full_rate(out, tmp_path / "merged")
+    ds = StudioDataset(tmp_path / "merged")
+    assert ds.frames == merged["frames"] == index["frames"] and ds.meta["stride"] == 1
+    np.testing.assert_allclose(ds.motion()["theta"], theta[:ds.frames], atol=1e-5)  # one clip: its chunks in order
+    assert len(ds.meshes()["body_vertices"]) == ds.frames and len(read_head_pose_csv(tmp_path / "merged" / "head_pose.csv")) == ds.frames
+    group = chunks[0]
+    np.testing.assert_array_equal(ds.labels("ego", 1), StudioDataset(group[1]).labels("ego", 0))  # phase 1's first
+    assert full_rate_sequences(tmp_path / "merged") == [[tmp_path / "merged"]]
+    with pytest.raises(InvalidInputError, match="not empty"):
+        merge_full_rate(out, tmp_path / "merged")
     # --chunks: only the chunks a stopped capture did not reach (here chunk 1 of phase 0 alone)
     rest = capture_parts(cfg, tmp_path / "rest", chunk=30, phases=2, phase=0, chunks=(1, 2))
     plan = next(p for p in plan_parts({"09_01": len(theta)}, 30, 2) if p.chunk == 1 and p.phase == 0)

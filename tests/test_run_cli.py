@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from egoavatar.cli.main import app
+from egoavatar.errors import InvalidInputError
 from egoavatar.head_pose import read_head_pose_csv
 from egoavatar.pipeline.embedded import EmbeddedPipeline
 from egoavatar.views import REST_ROOT
@@ -106,3 +107,37 @@ def test_the_stream_reraises_its_input_s_failure_and_stops_when_left_early():
     assert next(stream).WhichOneof("result") == "frame"
     stream.close()  # leaving early: the stage threads stop, nothing hangs
     assert not [t for t in threading.enumerate() if t.name.startswith("embedded-")]
+
+
+@pytest.mark.slow
+def test_a_whole_video_streams_as_an_upload_the_ik_stage_shown_the_frames_ahead():
+    """stream(total=N) (what `egoavatar run` does) is an upload: the ik stage reads the windowed prior's reach ahead,
+    a frame that failed in pose shown as None; its θ are what the stage gives when handed those frames directly."""
+    frames, poses = _frames_and_poses(N)
+    poses = poses.copy()
+    poses[2] = np.nan
+    pipe = EmbeddedPipeline("s1", ["front"], "realtime")
+    ik = pipe.stages["ik"]
+    if ik.windowed is None:
+        pytest.skip("no committed windowed motion prior (make motion-prior)")
+    got = list(pipe.stream(zip(frames, poses, strict=True), total=N))
+    dets = []
+    for seq, (rgb, c2w) in enumerate(zip(frames, poses, strict=True)):
+        try:
+            dets.append(pipe.stages["pose"].process(pipe.ego_frame(seq, rgb, c2w, REST_ROOT, N), None)[0])
+        except InvalidInputError:
+            dets.append(None)
+    state, want, causal_state, causal = None, {}, None, {}
+    for seq, d in enumerate(dets):
+        if d is None:
+            continue
+        n = ik.lookahead(d)
+        out, state = ik.process_ahead(d, state, dets[seq + 1:seq + 1 + n])
+        want[seq] = np.asarray(out.theta)
+        out, causal_state = ik.process(d, causal_state)
+        causal[seq] = np.asarray(out.theta)
+    assert [r.WhichOneof("result") for r in got] == ["frame", "frame", "error", "frame", "frame", "frame"]
+    for seq, r in enumerate(got):
+        if seq in want:
+            np.testing.assert_array_equal(np.asarray(r.frame.theta), want[seq])
+    assert any(not np.array_equal(want[s], causal[s]) for s in want)  # the upload's prior is not the live one

@@ -96,8 +96,9 @@ def paper(
     appearance_frames: Annotated[int, typer.Option(help="Frames rendered into the hold-out views per row.")] = 12,
     outdoor: Annotated[Path | None, typer.Option(help="An outdoor test capture (studio capture --outdoor): the "
                                                   "robustness variant, with a contact sheet next to --json.")] = None,
-    prior: Annotated[str, typer.Option(help="MotionPrior before the IK: auto (the pipeline's), causal, windowed, "
-                                            "or off (the paper's IK alone).")] = "auto",
+    prior: Annotated[str, typer.Option(help="MotionPrior before the IK: auto (the pipeline's for an upload: "
+                                            "windowed), causal (a live stream's), windowed, or off (the paper's "
+                                            "IK alone).")] = "auto",
 ) -> None:
     """The paper's Tables 2, 3 and 1 on the studio benchmark (each subject's test_hmd capture)."""
     subjects = ["s1", "s2", "s3"] if all_subjects else [subject]

@@ -22,7 +22,7 @@ from egoavatar.studio.capture import FPS, CaptureConfig
 from egoavatar.studio.capture import capture as run_capture
 from egoavatar.studio.generic import capture_generic
 from egoavatar.studio.mocap import import_clips
-from egoavatar.studio.parts import capture_parts
+from egoavatar.studio.parts import capture_parts, merge_full_rate
 from egoavatar.studio.protocol import protocol_report
 
 app = typer.Typer(help="The virtual capture studio: motion, clothing, cameras, ray-cast datasets.", no_args_is_help=True)
@@ -176,6 +176,21 @@ def protocol(
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(rep, indent=1) + "\n")
+
+
+@app.command("merge-parts")
+@handle_errors
+def merge_parts(
+    src: Annotated[Path, typer.Argument(help="A parted capture (protocol 2, --phases): its chunks with every phase.")],
+    out: Annotated[Path, typer.Option("--out", help="The merged 25 fps studio dataset (a new directory).")],
+) -> None:
+    """Merge a parted capture's 25 fps sequences into one ordinary studio dataset, chunk after chunk (for the
+    whole-sequence evaluations: eval paper, eval appearance)."""
+    with _bar() as bar:
+        task = bar.add_task(f"merging {src}", total=None, rate="")
+        meta = merge_full_rate(src, out, progress=lambda d, t: bar.update(task, completed=d, total=t))
+    console.print(f"{out}: {meta['frames']} frames at 25 fps from {meta['merged_from']['chunks']} chunks "
+                  f"({meta['merged_from']['parts']} parts)")
 
 
 @app.command("import-mocap")

@@ -6,7 +6,8 @@ its ablations, with the same metrics as the paper:
 
 * Table 2 shape: MPJPE (cm, camera frame, 25 joints) of the generic and the personalised detector.
 * Table 3 shape (one subject): MPJPE (cm, world, after the MotionPrior and the IK; ``prior`` picks
-  the prior: the pipeline's causal one by default, ``windowed`` or ``off`` for the paper's IK alone), P2SD (cm, head excluded, to the
+  the prior: by default the pipeline's for a whole video, the windowed one (an upload's), ``causal`` (a live
+  stream's) or ``off`` for the paper's IK alone), P2SD (cm, head excluded, to the
   full-resolution ground-truth surface) and PSNR / SSIM (hold-out views, head excluded) for
   ``w/o E_Reg``, ``w/o MotionDeformer`` (LBS), ``w/o EgoDeformer``, ``full`` and ``w/ GT motion``.
 * Table 1 shape: PSNR / SSIM of the full method and of the DDC-style baseline (the same meshes,
@@ -74,11 +75,15 @@ def _ego_refine(char, vertices: np.ndarray, masks: np.ndarray, ignores: list[np.
 
 def load_prior(mode: str) -> MotionPrior | None:
     """The committed MotionPrior of ``mode`` ("causal", "windowed"), or None for "off"; "auto" is the pipeline's
-    (causal when committed and not turned off by EGOAVATAR_MOTION_PRIOR)."""
+    for a recorded sequence, as for an upload: windowed (causal where only that is committed), none where
+    EGOAVATAR_MOTION_PRIOR turns the prior off."""
     if mode == "off":
         return None
     if mode == "auto":
-        return MotionPrior.load("causal") if prior_enabled() and prior_path("causal").is_file() else None
+        if not prior_enabled():
+            return None
+        found = [m for m in ("windowed", "causal") if prior_path(m).is_file()]
+        return MotionPrior.load(found[0]) if found else None
     return MotionPrior.load(mode)
 
 

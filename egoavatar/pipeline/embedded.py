@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import itertools
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -54,11 +56,13 @@ class EmbeddedPipeline:
             res.frame.CopyFrom(cur)
         return res
 
-    def ego_frame(self, seq: int, rgb: np.ndarray, camera_to_world: np.ndarray, root_hint: np.ndarray) -> pb.EgoFrame:
+    def ego_frame(self, seq: int, rgb: np.ndarray, camera_to_world: np.ndarray, root_hint: np.ndarray,
+                  stream_frames: int = 0) -> pb.EgoFrame:
         """The pose stage's input for one RGB frame (what the gateway makes of an upload's frame)."""
         h, w = rgb.shape[:2]
         msg = ego_frame(np.ascontiguousarray(rgb).tobytes(), "raw_rgb8", w, h, camera_to_world, session_id="embedded",
-                        seq=seq, avatar=self.avatar, preset=self.preset, outputs=self.outputs)
+                        seq=seq, avatar=self.avatar, preset=self.preset, outputs=self.outputs,
+                        stream_frames=stream_frames)
         self._set_views(msg.header, root_hint)
         return msg
 
@@ -73,11 +77,15 @@ class EmbeddedPipeline:
                 cam = named_view(name, root_hint, hd.seq)
             camera_to_proto(cam, hd.views.add())
 
-    def _step(self, name: str, cur):
-        """One stage on one message -> (its output, None) or (its input, FrameResult with the error)."""
+    def _step(self, name: str, cur, future: list | None = None):
+        """One stage on one message (with the next ones where it reads ahead) -> (its output, None) or (its input,
+        FrameResult with the error)."""
         t = time.perf_counter()
         try:
-            out, self.states[name] = self.stages[name].process(cur, self.states.get(name))
+            if future is None:
+                out, self.states[name] = self.stages[name].process(cur, self.states.get(name))
+            else:
+                out, self.states[name] = self.stages[name].process_ahead(cur, self.states.get(name), future)
         except InvalidInputError as exc:
             res = pb.FrameResult()
             res.error.header.CopyFrom(cur.header)
@@ -96,12 +104,14 @@ class EmbeddedPipeline:
         return cur, None
 
     def stream(self, frames: Iterable[tuple[np.ndarray, np.ndarray]], root: np.ndarray = REST_ROOT,
-               depth: int = 2) -> Iterator[pb.FrameResult]:
+               depth: int = 2, total: int = 0) -> Iterator[pb.FrameResult]:
         """(rgb, camera_to_world) per frame -> one FrameResult per frame, in order: the same results as calling
         ``frame`` on each with the previous frame's root as the hint, but with the stages overlapped (one thread
         per stage, ``depth`` frames queued between two stages), so frame t is detected while frame t − 1 is
         deformed and t − 2 rendered. The named views follow the root of the last rendered frame: they are set
-        just before the render stage, where that frame is known."""
+        just before the render stage, where that frame is known. ``total``: the clip's frame count, when known
+        (a whole video): it is an upload then, and a stage that reads ahead (the ik stage's windowed
+        MotionPrior) is shown the next frames it asks for, as the services' workers do."""
         names = [n for n in STAGE_ORDER if n in self.stages]
         if not names or names[-1] != "render":
             raise InvalidInputError("stream() needs the whole pipeline up to the render stage")
@@ -122,7 +132,7 @@ class EmbeddedPipeline:
         def feed() -> None:
             try:
                 for seq, (rgb, c2w) in enumerate(frames):
-                    if not put(queues[0], (self.ego_frame(seq, rgb, c2w, hint[0]), None)):
+                    if not put(queues[0], (self.ego_frame(seq, rgb, c2w, hint[0], total), None)):
                         return
             except BaseException as exc:  # handed to the consumer, which re-raises it
                 put(queues[0], exc)
@@ -137,19 +147,32 @@ class EmbeddedPipeline:
                     continue
             return done
 
+        def wanted(name: str, item) -> int | None:  # how many later frames the stage reads with this one
+            cur, res = item
+            return self.stages[name].lookahead(cur) if res is None and cur.header.stream_frames else None
+
         def work(i: int, name: str) -> None:
             src, dst = queues[i], queues[i + 1]
+            pending: deque = deque()  # frames taken from src: the next one to process, then those it reads ahead
+            ended = None
             while True:
-                item = get(src)
-                if item is done or isinstance(item, BaseException):
-                    put(dst, item)
+                while ended is None and (not pending or (wanted(name, pending[0]) or 0) > len(pending) - 1):
+                    item = get(src)
+                    if item is done or isinstance(item, BaseException):
+                        ended = item
+                    else:
+                        pending.append(item)
+                if not pending or isinstance(ended, BaseException):
+                    put(dst, ended)
                     return
-                cur, res = item
+                n = wanted(name, pending[0])
+                cur, res = pending.popleft()
                 if res is None:
+                    future = None if n is None else [m if r is None else None for m, r in itertools.islice(pending, n)]
                     try:
                         if name == "render":
                             self._set_views(cur.header, hint[0])
-                        cur, res = self._step(name, cur)
+                        cur, res = self._step(name, cur, future)
                         if name == "render" and res is None and len(cur.theta) == S.NUM_DOF:
                             hint[0] = np.asarray(cur.theta[:3]) + REST_ROOT
                     except BaseException as exc:  # a bug: stop the stream, re-raise it there
@@ -184,8 +207,9 @@ class EmbeddedPipeline:
 def run_video(frames: Iterable[np.ndarray], avatar: str, char: Character, views: list[str], preset: str,
               head_pose: Path | None = None, outputs: tuple[str, ...] = (),
               on_frame: Callable | None = None) -> tuple[list[pb.FrameResult], StageTimes]:
-    """Run a clip's RGB frames through the pipeline; ``char`` is the avatar's character (without a tracked
-    ``head_pose`` file the headset sits where it does on the standing avatar)."""
+    """Run a clip's RGB frames through the pipeline, as an upload (a sequence of known length gets the windowed
+    MotionPrior, as through the gateway); ``char`` is the avatar's character (without a tracked ``head_pose``
+    file the headset sits where it does on the standing avatar)."""
     poses = read_head_pose_csv(head_pose) if head_pose else None
     static = ego_mount(char) if poses is None else None
     pipe = EmbeddedPipeline(avatar, views, preset, outputs)
@@ -199,7 +223,8 @@ def run_video(frames: Iterable[np.ndarray], avatar: str, char: Character, views:
             yield rgb, poses[seq] if poses is not None else static
 
     results = []
-    for seq, res in enumerate(pipe.stream(inputs())):
+    total = len(frames) if isinstance(frames, Sequence) else 0
+    for seq, res in enumerate(pipe.stream(inputs(), total=total)):
         results.append(res)
         if on_frame:
             on_frame(seq, res)

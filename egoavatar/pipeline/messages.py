@@ -32,10 +32,10 @@ def add_span(header: pb.FrameHeader, stage: str, start: float, end: float | None
 def ego_frame(image: bytes, encoding: str, width: int, height: int, camera_to_world=None, *, session_id: str = "",
               seq: int = 0, avatar: str = "", preset: str = "realtime", flow: int = pb.LOSSLESS,
               capture_time: float | None = None, tenant: str = "", outputs: Sequence[str] = (),
-              views: Iterable[pb.VirtualCamera] = ()) -> pb.EgoFrame:
+              views: Iterable[pb.VirtualCamera] = (), stream_frames: int = 0) -> pb.EgoFrame:
     """The pose stage's input: one encoded headset frame (``encoding``: jpeg, png or raw_rgb8) and the frame's
     header, which carries the ego camera for every stage: the image size and the headset's camera_to_world [4, 4]
-    (None: none tracked); capture time: now unless given."""
+    (None: none tracked); capture time: now unless given; ``stream_frames``: an upload's frame count (0: unknown)."""
     f = pb.EgoFrame(image=image, encoding=encoding)
     h = f.header
     h.image_width, h.image_height = width, height
@@ -44,6 +44,7 @@ def ego_frame(image: bytes, encoding: str, width: int, height: int, camera_to_wo
     h.session_id, h.seq, h.avatar, h.preset, h.flow, h.tenant = session_id, seq, avatar, preset, flow, tenant
     h.capture_time = time.time() if capture_time is None else capture_time
     h.outputs[:] = list(outputs)
+    h.stream_frames = stream_frames
     h.views.extend(views)
     return f
 

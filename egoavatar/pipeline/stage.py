@@ -36,6 +36,18 @@ class Stage:
         """(input message, session state or None) -> (output message, new state)."""
         raise NotImplementedError
 
+    def lookahead(self, msg: Any) -> int | None:
+        """How many of the session's next input messages this stateful stage wants to see with ``msg`` (None: it
+        does not read ahead here; 0: it does, but the stream ends with ``msg``). A runner that can show them
+        calls ``process_ahead``; one that cannot calls ``process``, and the stage does without (the ik stage:
+        the windowed MotionPrior for uploads, the causal one otherwise)."""
+        return None
+
+    def process_ahead(self, msg: Any, state: Any | None, future: list) -> tuple[Any, Any | None]:
+        """``process`` with the next ``lookahead(msg)`` input messages of the session (fewer only where the
+        stream ends; None for a frame that failed upstream or never came)."""
+        return self.process(msg, state)
+
     def ready(self) -> bool:
         """Models loaded and usable (readiness probe)."""
         return True

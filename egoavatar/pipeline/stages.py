@@ -26,7 +26,16 @@ from egoavatar.headset import ego_camera_at, headset_camera
 from egoavatar.ik_solver import IKSessionState, IKSolver
 from egoavatar.lru import LRU
 from egoavatar.motion_deformer import MotionDeformer
-from egoavatar.motion_prior import MotionPrior, PriorState, prior_enabled, prior_path, refined_confidence
+from egoavatar.motion_prior import (
+    MotionPrior,
+    PriorState,
+    blend_refined,
+    prior_enabled,
+    prior_path,
+    refine_clip,
+    refined_confidence,
+    temporal_smooth,
+)
 from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.messages import matrix, next_header, pack_floats
 from egoavatar.pipeline.registry import stage_spec
@@ -133,33 +142,68 @@ state_codec.register(IKSessionState)
 
 @state_codec.register
 @dataclass
+class WindowedState:
+    """An upload's windowed-prior memory: the last frames' detections (as many as the prior reads behind a
+    frame) and the blended, not yet filtered, refinements of the frames the temporal filter still reads."""
+
+    seqs: list = field(default_factory=list)  # the detections' frame numbers, oldest first
+    joints: list = field(default_factory=list)  # [25, 3] world joints per frame
+    conf: list = field(default_factory=list)  # [25]
+    head: list = field(default_factory=list)  # [4, 4]
+    blended: dict = field(default_factory=dict)  # frame number -> [25, 3]
+
+
+@state_codec.register
+@dataclass
 class IKState:
-    """The ik stage's session state: the IK session's and the causal MotionPrior's window (None: no prior, or
-    the first frame)."""
+    """The ik stage's session state: the IK session's, the causal MotionPrior's window (None: no prior, or
+    the first frame) and, for uploads, the windowed prior's memory."""
 
     session: IKSessionState | None = None
     prior: PriorState | None = None
+    windowed: WindowedState | None = None
 
 
 class IKStage(Stage, stage="ik"):
-    """The causal MotionPrior (unless ``EGOAVATAR_MOTION_PRIOR=off``), then the IKSolver."""
+    """The MotionPrior (unless ``EGOAVATAR_MOTION_PRIOR=off``), then the IKSolver. Live streams get the causal
+    prior; uploads (LOSSLESS, their length in the header) the windowed one, which reads ``reach`` frames ahead:
+    a runner that can show the stage the session's next frames calls ``process_ahead``, one that cannot
+    (``process``) gets the causal prior."""
 
-    def __init__(self, max_avatars: int = 4, allow_paths: bool = False, motion_prior: bool | None = None, **_):
+    def __init__(self, max_avatars: int = 4, allow_paths: bool = False, motion_prior: bool | None = None,
+                 windowed_prior: bool | None = None, **_):
         self.solvers = AvatarCache(lambda name: IKSolver.from_bundle(_bundle(name)), max_avatars, allow_paths)
-        # default: the committed causal prior unless EGOAVATAR_MOTION_PRIOR=off (a tree without it runs the paper's IK)
+        # default: the committed priors unless EGOAVATAR_MOTION_PRIOR=off (a tree without them runs the paper's IK)
         use = prior_enabled() and prior_path("causal").is_file() if motion_prior is None else motion_prior
         self.prior = MotionPrior.load("causal") if use else None
+        use_w = use and prior_path("windowed").is_file() if windowed_prior is None else use and windowed_prior
+        self.windowed = MotionPrior.load("windowed") if use_w else None
+
+    def _windowed_for(self, msg: pb.PoseDetections) -> bool:
+        h = msg.header
+        return self.windowed is not None and h.flow != pb.LIVE and h.stream_frames > 0
+
+    def lookahead(self, msg: pb.PoseDetections) -> int | None:
+        if not self._windowed_for(msg):
+            return None
+        return max(0, min(self.windowed.reach[1], int(msg.header.stream_frames) - 1 - int(msg.header.seq)))
 
     def process(self, msg: pb.PoseDetections, state: IKState | None):
+        return self._solve(msg, state, None)
+
+    def process_ahead(self, msg: pb.PoseDetections, state: IKState | None, future: list):
+        return self._solve(msg, state, list(future) if self._windowed_for(msg) else None)
+
+    def _solve(self, msg: pb.PoseDetections, state: IKState | None, future: list | None):
         solver = self.solvers.get(msg.header.avatar)
-        joints = np.asarray(msg.joints_world, dtype=np.float64)
-        conf = np.asarray(msg.confidence, dtype=np.float64)
-        if joints.size != S.NUM_KEYPOINTS * 3 or conf.size != S.NUM_KEYPOINTS:
-            raise InvalidInputError(f"detections need 25 joints and 25 confidences, got {joints.size // 3} and {conf.size}")
-        joints = joints.reshape(S.NUM_KEYPOINTS, 3)
+        joints, conf = _detections(msg)
         st = state or IKState()
-        prior_state = st.prior
-        if self.prior is not None:
+        prior_state, windowed = st.prior, st.windowed
+        if future is not None and self.windowed is not None:
+            raw = conf
+            joints, windowed = self._windowed(msg, joints, conf, future, st.windowed or WindowedState())
+            conf = refined_confidence(raw, solver.config.min_valid_joints)
+        elif self.prior is not None:
             joints, prior_state = self.prior.step(st.prior or PriorState(), joints, conf, matrix(msg.header.camera_to_world))
             conf = refined_confidence(conf, solver.config.min_valid_joints)
         sess = solver.session().restore(st.session)
@@ -167,7 +211,55 @@ class IKStage(Stage, stage="ik"):
         out = pb.Motion(flags=int(res.flags[0]), silhouette=msg.silhouette)
         out.header.CopyFrom(next_header(msg))
         out.theta[:] = pack_floats(res.theta[0])
-        return out, IKState(sess.state(), prior_state)
+        return out, IKState(sess.state(), prior_state, windowed)
+
+    def _windowed(self, msg, joints, conf, future: list, ws: WindowedState) -> tuple[np.ndarray, WindowedState]:
+        """This frame's windowed refinement from the remembered frames behind it and ``future`` ahead of it:
+        the whole clip's ``MotionPrior.refine`` exactly, at about one window a frame (the blended refinements
+        the temporal filter reads are kept)."""
+        prior, seq = self.windowed, int(msg.header.seq)
+        behind = prior.reach[0]
+        r = behind - prior.ref  # the temporal filter's radius
+        head = matrix(msg.header.camera_to_world)
+        seqs, J, C, H = list(ws.seqs), list(ws.joints), list(ws.conf), list(ws.head)
+        seqs.append(seq), J.append(joints), C.append(conf), H.append(head)
+        last = (seq, joints, conf, head)
+        for k, m in enumerate(future):
+            if m is not None:
+                try:
+                    jj, cc = _detections(m)
+                    last = (seq + 1 + k, jj, cc, matrix(m.header.camera_to_world))
+                except InvalidInputError:
+                    m = None
+            if m is None:  # failed upstream: no detections, the headset where it was last
+                last = (seq + 1 + k, np.full_like(joints, np.nan), np.zeros_like(conf), last[3])
+            seqs.append(last[0]), J.append(last[1]), C.append(last[2]), H.append(last[3])
+        centre = len(ws.seqs)
+        J, C, H = np.stack(J), np.stack(C), np.stack(H)
+        if not np.isfinite(H).all():
+            raise InvalidInputError("the windowed motion prior needs the tracked headset pose of every frame")
+        frames = np.arange(max(0, centre - r), min(len(seqs), centre + r + 1))
+        blended = dict(ws.blended)
+        todo = [f for f in frames if seqs[f] not in blended]
+        if todo:
+            out = refine_clip(prior.run_windows, J, C, H, prior.window, prior.ref, frames=np.asarray(todo))
+            for f, b in zip(todo, blend_refined(out, J[todo], C[todo], prior.blend), strict=True):
+                blended[seqs[f]] = b
+        refined = temporal_smooth(np.stack([blended[seqs[f]] for f in frames]), prior.smooth)[centre - frames[0]]
+        keep = seqs[max(0, centre + 1 - behind):centre + 1]
+        nxt = WindowedState(keep, [J[i] for i in range(centre + 1 - len(keep), centre + 1)],
+                            [C[i] for i in range(centre + 1 - len(keep), centre + 1)],
+                            [H[i] for i in range(centre + 1 - len(keep), centre + 1)],
+                            {q: b for q, b in blended.items() if q > seq - r})
+        return refined, nxt
+
+
+def _detections(msg: pb.PoseDetections) -> tuple[np.ndarray, np.ndarray]:  # -> joints [25, 3], conf [25]
+    joints = np.asarray(msg.joints_world, dtype=np.float64)
+    conf = np.asarray(msg.confidence, dtype=np.float64)
+    if joints.size != S.NUM_KEYPOINTS * 3 or conf.size != S.NUM_KEYPOINTS:
+        raise InvalidInputError(f"detections need 25 joints and 25 confidences, got {joints.size // 3} and {conf.size}")
+    return joints.reshape(S.NUM_KEYPOINTS, 3), conf
 
 
 # ----------------------------------------------------------------------------- geometry

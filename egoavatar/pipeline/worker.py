@@ -336,13 +336,20 @@ class StageWorker:
                 break
             done += 1
             msg = self._frame(e)
+            future = None
+            ahead = self.stage.lookahead(msg) if msg is not None and not self.bus.is_live(e.stream) else None
+            if ahead is not None:
+                future = self._ahead(session, nxt, ahead)
+                if future is None:  # the next frames are not here yet: wait for them, the session keeps its place
+                    stash[nxt] = e
+                    break
             if msg is not None and self._stale(msg, newest > nxt):
                 self._drop(e, msg, state)  # a newer frame of the session is already here: skip this one's work
                 new_state = state
             elif self.bus.is_live(e.stream):
                 new_state = self._handle(e, state, msg)
             else:
-                new_state = self._batch_turn(partial(self._handle, e, state, msg))
+                new_state = self._batch_turn(partial(self._handle, e, state, msg, future))
                 if session not in self._cache:  # the live entries served meanwhile lost this partition
                     return False
             self._cache[session] = (new_state, nxt + 1)
@@ -351,6 +358,16 @@ class StageWorker:
             self._stash.pop(session, None)
             self._stash_since.pop(session, None)
         return False
+
+    def _ahead(self, session: str, seq: int, n: int) -> list | None:
+        """The session's next ``n`` input frames after ``seq`` from the stash (None for one that failed upstream),
+        or None while some have not arrived, until ``gap_timeout_s`` without progress: then the missing ones are
+        None too (lost upstream, or an upload that was cancelled), so a session never stalls on them."""
+        stash = self._stash[session]
+        waited = time.monotonic() - self._stash_since.get(session, time.monotonic())
+        if any(seq + k not in stash for k in range(1, n + 1)) and waited <= self.cfg.gap_timeout_s:
+            return None
+        return [self._frame(stash[seq + k]) if seq + k in stash else None for k in range(1, n + 1)]
 
     def _flush_gaps(self) -> None:
         """A frame that never comes (lost upstream) must not stall its session forever."""
@@ -415,9 +432,10 @@ class StageWorker:
                           f"{msg.header.session_id or '-'}/{msg.header.seq}")
         return msg, None
 
-    def _handle(self, e: Entry, state, msg=None):
-        """Process one entry (in order, for stateful stages), ``msg`` its payload if already decoded; returns
-        the new session state."""
+    def _handle(self, e: Entry, state, msg=None, future: list | None = None):
+        """Process one entry (in order, for stateful stages), ``msg`` its payload if already decoded, ``future``
+        the session's next frames where the stage reads ahead (``Stage.lookahead``); returns the new session
+        state."""
         FRAMES_IN.labels(self.stage.name).inc()
         if self.bus.is_live(e.stream):
             self._note_live()
@@ -441,7 +459,10 @@ class StageWorker:
             return state
         t0 = time.time()
         try:
-            out, new_state = self.stage.process(msg, state)
+            if future is None:
+                out, new_state = self.stage.process(msg, state)
+            else:
+                out, new_state = self.stage.process_ahead(msg, state, future)
             add_span(out.header, self.stage.name, t0)
         except (InvalidInputError, NotFoundError) as exc:
             code = "not_found" if isinstance(exc, NotFoundError) else "invalid_input"

@@ -13,18 +13,24 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from egoavatar.bundle import AvatarBundle
+from egoavatar.dataset import StudioDataset, full_rate_sequences, interleave
 from egoavatar.errors import InvalidInputError
-from egoavatar.studio.capture import CaptureConfig, capture, sequence_motion
+from egoavatar.head_pose import write_head_pose_csv
+from egoavatar.studio.capture import CaptureConfig, capture, dataset_readme, sequence_motion
 from egoavatar.studio.generic import window_motion
 from egoavatar.studio.mocap import sequence_clips
+from egoavatar.video import write_video
 
 INDEX = "parts.json"
 
@@ -119,3 +125,83 @@ def capture_parts(cfg: CaptureConfig, out: Path, protocol: int = 2, chunk: int =
     if {p.name for p in finished} >= {p.name for p in plans}:
         (out / INDEX).write_text(json.dumps(index, indent=1))
     return index
+
+
+_PER_FRAME_FILES = {"images": "jpg", "labels": "png", "masks": "png", "depth": "png"}
+
+
+def merge_full_rate(src: Path, out: Path, progress: Callable[[int, int], None] | None = None) -> dict:
+    """A parted capture's 25 fps sequences (the chunks whose phases are all finished) -> one ordinary studio
+    dataset at ``out``, the chunks one after another in capture order, each at the full frame rate (what the
+    whole-sequence evaluations read: ``eval paper``, ``eval appearance``; the IK's jump logic takes the cut
+    between two chunks as it takes the cut between two clips of a protocol-1 sequence). Per-frame files are
+    hard links where the file system allows. Written to ``out`` with ``dataset.json`` last; refuses a
+    non-empty ``out``."""
+    src, out = Path(src), Path(out)
+    groups = full_rate_sequences(src)
+    if out.exists() and any(out.iterdir()):
+        raise InvalidInputError(f"{out} exists and is not empty")
+    firsts = [StudioDataset(g[0]) for g in groups]
+    views = firsts[0].meta["views"]
+    if any(d.meta["views"] != views for d in firsts):
+        raise InvalidInputError(f"{src}: its parts were captured with different views")
+    cams = ["ego", *views]
+    motion: dict[str, list] = {}
+    meshes: dict[str, list] = {}
+    static_m: dict = {}
+    static_s: dict = {}
+    clips, done, total = [], 0, sum(StudioDataset(p).frames for g in groups for p in g)
+    for group in groups:
+        parts = [StudioDataset(p) for p in group]
+        P = len(parts)
+        n = sum(d.frames for d in parts)
+        for kind, ext in _PER_FRAME_FILES.items():
+            for cam in cams:
+                if not (group[0] / kind / cam).is_dir():
+                    continue
+                (out / kind / cam).mkdir(parents=True, exist_ok=True)
+                for i in range(n):
+                    _link(group[i % P] / kind / cam / f"{i // P:06d}.{ext}", out / kind / cam / f"{done + i:06d}.{ext}")
+        ms = [d.motion() for d in parts]
+        for k, v in ms[0].items():
+            if k == "theta_25fps":
+                motion.setdefault(k, []).append(v)
+            elif np.ndim(v) and len(v) == parts[0].frames and k != "frame_index":
+                motion.setdefault(k, []).append(interleave([m[k] for m in ms]))
+            else:
+                static_m.setdefault(k, v)
+        for k in ("body_vertices", "template_vertices"):
+            meshes.setdefault(k, []).append(interleave([d.meshes()[k] for d in parts]))
+        with parts[0].meshes() as m0:
+            for k in m0.files:
+                if k not in ("body_vertices", "template_vertices"):
+                    static_s.setdefault(k, m0[k])
+        clips += [{**c, "part": group[0].name.rsplit("_p", 1)[0], "first_frame": done} for c in parts[0].meta["clips"]]
+        done += n
+        if progress:
+            progress(done, total)
+    out.mkdir(parents=True, exist_ok=True)
+    merged_m = {k: np.concatenate(v) for k, v in motion.items()}
+    static_m.update(fps=np.float32(25.0), frame_index=np.arange(done, dtype=np.int32))
+    np.savez_compressed(out / "motion.npz", **merged_m, **static_m)
+    np.savez_compressed(out / "meshes.npz", **{k: np.concatenate(v) for k, v in meshes.items()}, **static_s)
+    write_head_pose_csv(out / "head_pose.csv", merged_m["head_pose"])
+    write_video(out / "ego.mp4", [cv2.imread(str(out / "images" / "ego" / f"{i:06d}.jpg"))[:, :, ::-1]
+                                  for i in range(done)], 25.0)
+    cameras = json.loads((group[0] / "cameras.json").read_text())
+    cameras["fps"] = 25.0
+    (out / "cameras.json").write_text(json.dumps(cameras, indent=1))
+    meta = dict(firsts[0].meta)
+    meta.update(frames=done, fps=25.0, stride=1, clips=clips,
+                config={**meta["config"], "stride": 1, "offset": 0},
+                merged_from={"capture": str(src), "chunks": len(groups), "parts": sum(len(g) for g in groups)})
+    (out / "README.md").write_text(dataset_readme(meta))
+    (out / "dataset.json").write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+def _link(a: Path, b: Path) -> None:
+    try:
+        os.link(a, b)
+    except OSError:
+        shutil.copyfile(a, b)

@@ -493,7 +493,8 @@ class JobRunner:
             root = root_hint_from_head(c2w) if job.head_pose == "track" else state["root"]
             f = ego_frame(jpg.tobytes(), "jpeg", bgr.shape[1], bgr.shape[0], c2w, session_id=job.id, seq=seq,
                           avatar=job.avatar, preset=job.preset, flow=pb.LOSSLESS, capture_time=t0, tenant=job.tenant,
-                          outputs=outputs, views=spec.cameras_for(seq, root, c2w, (bgr.shape[1], bgr.shape[0])))
+                          outputs=outputs, views=spec.cameras_for(seq, root, c2w, (bgr.shape[1], bgr.shape[0])),
+                          stream_frames=job.frames_total)
             add_span(f.header, "gateway", t0)
             published = self.bus.publish_fenced(STAGE_ORDER[0], "EgoFrame", job.id, seq, f.SerializeToString(),
                                                 self.store.lease_key(job.id), self.owner, self.store.key(job.id),
