@@ -485,3 +485,28 @@ def test_a_stage_that_reads_ahead_is_shown_each_upload_frames_successors(url):
         assert live and all(v is None for v in live)
     finally:
         topo.close()
+
+
+def test_a_stage_reading_ahead_goes_on_without_frames_that_never_come(url):
+    """An upload whose last frames never arrive (the gateway died, the job was cancelled): after gap_timeout_s
+    without progress the frames that are there are processed, the missing successors shown as None."""
+    bus = RedisBus.from_url(url)
+    stage = _ReadsAhead()
+    topo = Topology(url, replicas=0)
+    try:
+        for name in ("pose", "geometry", "render"):
+            topo.add(name, f"{name}-0")
+        w = StageWorker(stage, RedisBus.from_url(url), WorkerConfig(block_ms=20, lease_ms=2000, gap_timeout_s=0.5),
+                        "ik-0")
+        t = threading.Thread(target=w.run, daemon=True)
+        t.start()
+        topo.workers.append(w)
+        topo.threads.append(t)
+        for f in frames("cut", 3):
+            f.header.stream_frames = 10
+            submit(bus, f)
+        res = ResultReader(bus, "cut").collect(3, 20)
+        assert [result_header(r).seq for r in res] == [0, 1, 2]
+        assert stage.seen[("cut", 0)] == [1, 2, None] and stage.seen[("cut", 2)] == [None, None, None]
+    finally:
+        topo.close()
