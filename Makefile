@@ -199,13 +199,14 @@ p2-data: setup
 		--sequence prior_val --views 0 --stride 3 --out data/$(SUBJECT)_prior_val_s3 --force
 
 # protocol 2's Tables 2, 3 and 1 (issue #22): its whole test with hold-out views (four phases, two shards), merged
-# into one 25 fps dataset (studio merge-parts), then eval paper on it (about an hour of capture, 30 min of evaluation)
+# into one 25 fps dataset (studio merge-parts), then eval paper on it (about an hour of capture, 30 min of evaluation;
+# P2SD on every 16th of its 4,616 frames)
 p2-paper: setup
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE_HV) --out data/$(SUBJECT)_p2_test_hmd_hv --shard 0/2 & pid=$$!; \
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE_HV) --out data/$(SUBJECT)_p2_test_hmd_hv --shard 1/2 && wait $$pid
 	test -f data/$(SUBJECT)_p2_test_hmd_full/dataset.json || $(BIN)/egoavatar studio merge-parts \
 		data/$(SUBJECT)_p2_test_hmd_hv --out data/$(SUBJECT)_p2_test_hmd_full
-	$(BIN)/egoavatar eval paper --subject $(SUBJECT) --dataset data/$(SUBJECT)_p2_test_hmd_full \
+	$(BIN)/egoavatar eval paper --subject $(SUBJECT) --dataset data/$(SUBJECT)_p2_test_hmd_full --every 16 \
 		--json runs/paper/paper_$(SUBJECT)_p2.json --markdown runs/paper/paper_$(SUBJECT)_p2.md
 
 p2-detector: p2-data
