@@ -200,7 +200,7 @@ p2-data: setup
 
 # protocol 2's Tables 2, 3 and 1 (issue #22): its whole test with hold-out views (four phases, two shards), merged
 # into one 25 fps dataset (studio merge-parts), then eval paper on it (about an hour of capture, 30 min of evaluation;
-# P2SD on every 16th of its 4,616 frames)
+# P2SD on every 16th of its 4,588 frames)
 p2-paper: setup
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE_HV) --out data/$(SUBJECT)_p2_test_hmd_hv --shard 0/2 & pid=$$!; \
 	$(BIN)/egoavatar studio capture $(P2_CAPTURE_HV) --out data/$(SUBJECT)_p2_test_hmd_hv --shard 1/2 && wait $$pid
