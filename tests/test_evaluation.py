@@ -9,7 +9,9 @@ import pytest
 from egoavatar.errors import InvalidInputError
 from egoavatar.evaluation import ROWS, markdown, orderings, paper_tables
 from egoavatar.evaluation.metrics import gradient_sums
+from egoavatar.evaluation.paper import load_prior
 from egoavatar.evaluation.pose import frame_clips
+from egoavatar.motion_prior import ENV_SWITCH, prior_path
 
 
 def result(p2sd_full: float = 1.7, psnr_gt: float = 27.0) -> dict:
@@ -152,3 +154,12 @@ def test_geometry_evaluation_streams_the_realtime_preset_and_its_ground_truth_re
     assert e["frames"] == 2 and 0.0 < e["optimised_fraction"] <= 1.0  # frames scored; all 6 streamed
     assert 0 < r["p2sd_cm"]["gt_motion"] < r["p2sd_cm"]["motion_deformer+ego_deformer"] < 20
     assert 0.5 < e["silhouette_iou_after"] <= 1.0
+
+
+@pytest.mark.skipif(not prior_path("windowed").is_file(), reason="no committed motion prior (make motion-prior)")
+def test_the_paper_tables_default_prior_is_what_an_upload_gets(monkeypatch):
+    """eval paper describes a recorded video, so by default the windowed prior (the ik stage's for uploads)."""
+    assert load_prior("auto").mode == "windowed" and load_prior("causal").mode == "causal"
+    assert load_prior("off") is None
+    monkeypatch.setenv(ENV_SWITCH, "off")
+    assert load_prior("auto") is None
