@@ -3,6 +3,7 @@ per-camera images, masks and part labels, for every training and evaluation path
 
 from __future__ import annotations
 
+import itertools
 import json
 from functools import cached_property
 from pathlib import Path
@@ -87,6 +88,17 @@ class StudioDataset:
     @property
     def frames(self) -> int:
         return int(self.meta["frames"])
+
+    @property
+    def segments(self) -> list[slice]:
+        """The dataset's stretches of continuous motion: the whole capture, or one per chunk of a parted capture
+        merged by ``studio merge-parts`` (chunk after chunk, without a transition: a temporal model must start
+        afresh at each)."""
+        starts = {0}
+        if "merged_from" in self.meta:
+            starts |= {int(c["first_frame"]) for c in self.meta["clips"] if "first_frame" in c}
+        bounds = [*sorted(s for s in starts if s < self.frames), self.frames]
+        return [slice(a, b) for a, b in itertools.pairwise(bounds)]
 
     @cached_property
     def cameras(self) -> list[Camera]:

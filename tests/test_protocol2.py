@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -111,6 +112,10 @@ def test_a_sharded_parted_capture_resumes_and_indexes_itself(tmp_path):
     group = chunks[0]
     np.testing.assert_array_equal(ds.labels("ego", 1), StudioDataset(group[1]).labels("ego", 0))  # phase 1's first
     assert full_rate_sequences(tmp_path / "merged") == [[tmp_path / "merged"]]
+    # its chunks are separate stretches of motion (the evaluations start each stream afresh there)
+    starts = np.cumsum([0] + [sum(StudioDataset(p).frames for p in g) for g in chunks]).tolist()
+    assert [(s.start, s.stop) for s in ds.segments] == list(itertools.pairwise(starts))
+    assert StudioDataset(group[0]).segments == [slice(0, StudioDataset(group[0]).frames)]
     with pytest.raises(InvalidInputError, match="not empty"):
         merge_full_rate(out, tmp_path / "merged")
     # --chunks: only the chunks a stopped capture did not reach (here chunk 1 of phase 0 alone)

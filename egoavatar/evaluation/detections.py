@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from egoavatar.bundle import AvatarBundle
+from egoavatar.dataset import StudioDataset
 from egoavatar.evaluation.pose import detect_dataset
 from egoavatar.ik_solver import IKSolver
 from egoavatar.pose_detector import EgoPoseDetector
@@ -33,7 +34,12 @@ def detector_joints(avatar: str | Path, dataset: Path) -> Path:
 
 
 def detector_theta(avatar: str | Path, dataset: Path) -> np.ndarray:
-    """θ [T, 54] of the streaming IKSolver on the bundle's detections of a dataset (the pipeline's motion)."""
+    """θ [T, 54] of the streaming IKSolver on the bundle's detections of a dataset (the pipeline's motion; one
+    session per stretch of continuous motion, ``StudioDataset.segments``)."""
     det = np.load(detector_joints(avatar, dataset))
-    sess = IKSolver.from_bundle(AvatarBundle.open(avatar)).session()
-    return np.stack([sess.step(j, c).theta[0] for j, c in zip(det["joints_world"], det["confidence"], strict=True)])
+    solver = IKSolver.from_bundle(AvatarBundle.open(avatar))
+    out = []
+    for seg in StudioDataset(dataset).segments:
+        sess = solver.session()
+        out += [sess.step(j, c).theta[0] for j, c in zip(det["joints_world"][seg], det["confidence"][seg], strict=True)]
+    return np.stack(out)

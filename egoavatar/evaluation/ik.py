@@ -41,7 +41,9 @@ def _sequences(avatar: str, dataset: Path, joints: str) -> list[dict[str, np.nda
             seq["dc"] = interleave([d["confidence"] for d in dets]).astype(np.float64)
             if seq["dj"].shape != seq["gt"].shape:
                 raise InvalidInputError(f"joints {seq['dj'].shape} do not match the capture's {seq['gt'].shape}")
-        out.append(seq)
+        # a merged parted capture (studio merge-parts) holds its chunks one after another: each its own stream
+        segments = StudioDataset(group[0]).segments if len(group) == 1 else [slice(0, len(seq["gt"]))]
+        out += [{k: v[sl] for k, v in seq.items()} for sl in segments]
     return out
 
 

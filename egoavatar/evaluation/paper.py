@@ -57,13 +57,22 @@ ROW_THETA = {"w/o E_Reg": "w/o E_Reg", "w/o MotionDeformer": "full", "w/o EgoDef
 def stream_ik(
     solver, joints: np.ndarray, conf: np.ndarray,  # IKSolver, [T, 25, 3] world, [T, 25]
     prior: MotionPrior | None = None, head: np.ndarray | None = None,  # a MotionPrior and the headset poses [T, 4, 4]
+    segments: list[slice] | None = None,  # stretches of continuous motion (default: one)
 ) -> np.ndarray:  # [T, 54]
-    """θ of a whole sequence through one streaming IK session (warm start and temporal term, as served),
-    behind the MotionPrior when one is given."""
+    """θ of a whole sequence through one streaming IK session per segment (warm start and temporal term, as
+    served), behind the MotionPrior when one is given."""
+    if segments is not None:
+        return np.concatenate([stream_ik(solver, joints[s], conf[s], prior, None if head is None else head[s])
+                               for s in segments])
     if prior is not None:
         joints, conf = prior.refine(joints, conf, head), refined_confidence(conf, solver.config.min_valid_joints)
     sess = solver.session()
     return np.stack([sess.step(j, c).theta[0] for j, c in zip(joints, conf, strict=True)])
+
+
+def per_segment(fn, segments: list[slice], *arrays) -> np.ndarray:
+    """``fn`` over each segment's stretch of ``arrays`` (lists or arrays indexed by frame), concatenated."""
+    return np.concatenate([fn(*(a[s] for a in arrays)) for s in segments])
 
 
 def _ego_refine(char, vertices: np.ndarray, masks: np.ndarray, ignores: list[np.ndarray], cams: list[Camera]
@@ -103,18 +112,19 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
     sources = {ROW_THETA[r] for r in rows}  # only the θ the requested rows need
     mp = load_prior(prior)
     head = motion["head_pose"]
-    theta = {"full": stream_ik(solver, det["joints_world"], det["confidence"], mp, head)}
+    segs = data.segments  # a merged parted capture: each chunk its own stream
+    theta = {"full": stream_ik(solver, det["joints_world"], det["confidence"], mp, head, segs)}
     if "w/o E_Reg" in sources:
         no_reg = IKSolver.from_bundle(bundle)
         no_reg.config = replace(no_reg.config, w_reg=0.0)
-        theta["w/o E_Reg"] = stream_ik(no_reg, det["joints_world"], det["confidence"], mp, head)
+        theta["w/o E_Reg"] = stream_ik(no_reg, det["joints_world"], det["confidence"], mp, head, segs)
     if "w/ GT motion" in sources:
         theta["w/ GT motion"] = motion["theta"].astype(np.float64)
     log(f"IK: {time.perf_counter() - t0:.0f} s")
     mpjpe = {k: float(np.linalg.norm(solver.keypoints(th) - gt_joints, axis=-1).mean() * 100)
              for k, th in theta.items()}
     md = MotionDeformer.from_bundle(bundle, threads=1, character=char)
-    md_v = {k: md.clip(th.astype(np.float32)) for k, th in theta.items()}
+    md_v = {k: per_segment(md.clip, segs, th.astype(np.float32)) for k, th in theta.items()}
     ego_cams = [ego_camera_at(data.ego_camera, motion["head_pose"][t]) for t in range(T)]
     # the headset's pixels: known from the device, not detected
     ignores = [body_target(data.labels("ego", t))[1] for t in range(T)]
@@ -125,7 +135,7 @@ def geometry_and_motion(avatar: str, dataset: Path, every: int = 4, log: Log = l
             continue
         # w/o MotionDeformer: LBS of the full method's θ
         base = char.pose_clip(theta["full"].astype(np.float32)) if row == "w/o MotionDeformer" else md_v[ROW_THETA[row]]
-        verts[row] = _ego_refine(char, base, masks, ignores, ego_cams)
+        verts[row] = per_segment(lambda *a: _ego_refine(char, *a), segs, base, masks, ignores, ego_cams)
         log(f"EgoDeformer {row}: {time.perf_counter() - t0:.0f} s")
     p2s = SurfaceDistance(data.body_faces(char), meshes["body_vertices"].shape[1])
     keep = (char.template.parts != S.PARTS.index("head")).numpy()
