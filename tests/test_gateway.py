@@ -130,6 +130,9 @@ def test_settings_refuse_unsafe_defaults(monkeypatch):
     assert ok.token_tenants == {"x" * 24: "a", "y" * 24: "b"}
     monkeypatch.setenv("EGOAVATAR_ENVIRONMENT", "development")
     assert Settings().token_tenants == {"changethis": "dev"}  # development only
+    # fewer frames in flight than the ik stage reads ahead of an upload's frame would stall every job
+    with pytest.raises(ValidationError, match="job_inflight"):
+        Settings(job_inflight=8)
 
 
 def test_domain_errors_map_once_to_http_and_grpc():

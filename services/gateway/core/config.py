@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Literal
 from urllib.parse import urlsplit
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PLACEHOLDERS = {"changethis", "change-me", "changeme", "secret", "password", "token"}
@@ -67,9 +67,9 @@ class Settings(BaseSettings):
 
     # jobs
     job_workers: int = 2  # jobs run at once per gateway; the rest wait queued
-    # frames submitted and not yet returned, per job (backpressure); more than the ik stage's windowed MotionPrior
-    # reads ahead of a frame (23), or that stage would wait for frames the gateway holds back
-    job_inflight: int = 48
+    # frames submitted and not yet returned, per job (backpressure); well above what the ik stage's windowed
+    # MotionPrior reads ahead of a frame (23), or that stage would wait for frames the gateway holds back
+    job_inflight: int = Field(48, ge=32)
     job_result_timeout_s: float = 60.0  # no result for this long fails the job
     job_ttl_s: int = 86400
     job_lease_ms: int = 10_000  # a job whose gateway died is adopted by another runner this long after
