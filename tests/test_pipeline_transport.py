@@ -449,20 +449,26 @@ class _ReadsAhead(PassThrough):
         return out
 
 
+def _with_reads_ahead(url: str, cfg: WorkerConfig) -> tuple[Topology, _ReadsAhead]:
+    """Pass-through pose, geometry and render workers around a ``_ReadsAhead`` ik worker."""
+    stage = _ReadsAhead()
+    topo = Topology(url, replicas=0)
+    for name in ("pose", "geometry", "render"):
+        topo.add(name, f"{name}-0")
+    w = StageWorker(stage, RedisBus.from_url(url), cfg, "ik-0")
+    t = threading.Thread(target=w.run, daemon=True)
+    t.start()
+    topo.workers.append(w)
+    topo.threads.append(t)
+    return topo, stage
+
+
 def test_a_stage_that_reads_ahead_is_shown_each_upload_frames_successors(url):
     """Frames arrive one by one and out of order: the stage waits for the successors it asks for (never for
     frames past the stream's end), a frame that failed upstream is shown as None, live frames are not held."""
     bus = RedisBus.from_url(url)
-    stage = _ReadsAhead()
-    topo = Topology(url, replicas=0)
+    topo, stage = _with_reads_ahead(url, WorkerConfig(block_ms=20, lease_ms=2000))
     try:
-        for name in ("pose", "geometry", "render"):
-            topo.add(name, f"{name}-0")
-        w = StageWorker(stage, RedisBus.from_url(url), WorkerConfig(block_ms=20, lease_ms=2000), "ik-0")
-        t = threading.Thread(target=w.run, daemon=True)
-        t.start()
-        topo.workers.append(w)
-        topo.threads.append(t)
         up = list(frames("up", 8))
         for f in up:
             f.header.stream_frames = 8
@@ -491,17 +497,8 @@ def test_a_stage_reading_ahead_goes_on_without_frames_that_never_come(url):
     """An upload whose last frames never arrive (the gateway died, the job was cancelled): after gap_timeout_s
     without progress the frames that are there are processed, the missing successors shown as None."""
     bus = RedisBus.from_url(url)
-    stage = _ReadsAhead()
-    topo = Topology(url, replicas=0)
+    topo, stage = _with_reads_ahead(url, WorkerConfig(block_ms=20, lease_ms=2000, gap_timeout_s=0.5))
     try:
-        for name in ("pose", "geometry", "render"):
-            topo.add(name, f"{name}-0")
-        w = StageWorker(stage, RedisBus.from_url(url), WorkerConfig(block_ms=20, lease_ms=2000, gap_timeout_s=0.5),
-                        "ik-0")
-        t = threading.Thread(target=w.run, daemon=True)
-        t.start()
-        topo.workers.append(w)
-        topo.threads.append(t)
         for f in frames("cut", 3):
             f.header.stream_frames = 10
             submit(bus, f)
