@@ -241,20 +241,6 @@ class MotionPrior:
         r = smooth_radius(self.smooth)
         return self.ref + r, self.window - 1 - self.ref + r
 
-    def refine_at(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray, centre: int) -> np.ndarray:
-        """Frame ``centre`` of a stretch of a clip ([T, 25, 3], [T, 25], [T, 4, 4]) -> its refined joints [25, 3]:
-        ``refine(clip)[centre]`` exactly when the stretch holds ``reach`` frames on each side of it (fewer only
-        where the clip starts or ends). Only the frames the filter reads are refined, so a stream pays for a
-        handful of windows a frame, not the whole stretch."""
-        joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
-        if not 0 <= centre < len(joints):
-            raise InvalidInputError(f"frame {centre} is outside the {len(joints)} frames given")
-        r = smooth_radius(self.smooth)
-        frames = np.arange(max(0, centre - r), min(len(joints), centre + r + 1))
-        out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, frames=frames)
-        blended = blend_refined(out, joints[frames], conf[frames], self.blend)
-        return temporal_smooth(blended, self.smooth)[centre - frames[0]]
-
     def step(self, state: PriorState, joints: np.ndarray, conf: np.ndarray,
              head_c2w: np.ndarray) -> tuple[np.ndarray, PriorState]:
         """Causal streaming: one frame ([25, 3], [25], [4, 4]) -> its refined joints [25, 3] and the new state.

@@ -34,6 +34,7 @@ from egoavatar.motion_prior import (
     prior_path,
     refine_clip,
     refined_confidence,
+    smooth_radius,
     temporal_smooth,
 )
 from egoavatar.pipeline import state_codec
@@ -218,8 +219,7 @@ class IKStage(Stage, stage="ik"):
         the whole clip's ``MotionPrior.refine`` exactly, at about one window a frame (the blended refinements
         the temporal filter reads are kept)."""
         prior, seq = self.windowed, int(msg.header.seq)
-        behind = prior.reach[0]
-        r = behind - prior.ref  # the temporal filter's radius
+        behind, r = prior.reach[0], smooth_radius(prior.smooth)  # frames read behind; the temporal filter's radius
         head = matrix(msg.header.camera_to_world)
         seqs, J, C, H = list(ws.seqs), list(ws.joints), list(ws.conf), list(ws.head)
         seqs.append(seq), J.append(joints), C.append(conf), H.append(head)
@@ -246,11 +246,9 @@ class IKStage(Stage, stage="ik"):
             for f, b in zip(todo, blend_refined(out, J[todo], C[todo], prior.blend), strict=True):
                 blended[seqs[f]] = b
         refined = temporal_smooth(np.stack([blended[seqs[f]] for f in frames]), prior.smooth)[centre - frames[0]]
-        keep = seqs[max(0, centre + 1 - behind):centre + 1]
-        nxt = WindowedState(keep, [J[i] for i in range(centre + 1 - len(keep), centre + 1)],
-                            [C[i] for i in range(centre + 1 - len(keep), centre + 1)],
-                            [H[i] for i in range(centre + 1 - len(keep), centre + 1)],
-                            {q: b for q, b in blended.items() if q > seq - r})
+        lo = max(0, centre + 1 - behind)  # what the next frame reads behind it: up to and including this one
+        nxt = WindowedState(seqs[lo:centre + 1], list(J[lo:centre + 1]), list(C[lo:centre + 1]),
+                            list(H[lo:centre + 1]), {q: b for q, b in blended.items() if q > seq - r})
         return refined, nxt
 
 

@@ -133,8 +133,8 @@ _PER_FRAME_FILES = {"images": "jpg", "labels": "png", "masks": "png", "depth": "
 def merge_full_rate(src: Path, out: Path, progress: Callable[[int, int], None] | None = None) -> dict:
     """A parted capture's 25 fps sequences (the chunks whose phases are all finished) -> one ordinary studio
     dataset at ``out``, the chunks one after another in capture order, each at the full frame rate (what the
-    whole-sequence evaluations read: ``eval paper``, ``eval appearance``; the IK's jump logic takes the cut
-    between two chunks as it takes the cut between two clips of a protocol-1 sequence). Per-frame files are
+    whole-sequence evaluations read: ``eval paper``, ``eval appearance``; each chunk is one of its
+    ``StudioDataset.segments``, where they start their streams afresh). Per-frame files are
     hard links where the file system allows. Written to ``out`` with ``dataset.json`` last; refuses a
     non-empty ``out``."""
     src, out = Path(src), Path(out)
@@ -170,12 +170,15 @@ def merge_full_rate(src: Path, out: Path, progress: Callable[[int, int], None] |
                 motion.setdefault(k, []).append(interleave([m[k] for m in ms]))
             else:
                 static_m.setdefault(k, v)
-        for k in ("body_vertices", "template_vertices"):
-            meshes.setdefault(k, []).append(interleave([d.meshes()[k] for d in parts]))
-        with parts[0].meshes() as m0:
-            for k in m0.files:
-                if k not in ("body_vertices", "template_vertices"):
-                    static_s.setdefault(k, m0[k])
+        per_frame = ("body_vertices", "template_vertices")
+        per_part = []
+        for d in parts:  # each meshes.npz opened once
+            with d.meshes() as mz:
+                per_part.append({k: mz[k] for k in per_frame})
+                if not static_s:  # faces and indices: the same in every part
+                    static_s.update({k: mz[k] for k in mz.files if k not in per_frame})
+        for k in per_frame:
+            meshes.setdefault(k, []).append(interleave([m[k] for m in per_part]))
         clips += [{**c, "part": group[0].name.rsplit("_p", 1)[0], "first_frame": done} for c in parts[0].meta["clips"]]
         done += n
         if progress:
