@@ -1,11 +1,12 @@
 """MotionPrior ablation per joint group (issue #23): detector, IK without the prior, the prior alone and
 prior + IK (causal and windowed), blends of prior and detector before the IK, on the detector's joints and on noisy ground-truth joints (2 cm per axis, 10 % dropped, as `eval ik`).
 
-Run: .venv/bin/python benchmarks/prior_ablation.py --avatar s1 --dataset data/s1_prior_val [--json OUT]
+Run: .venv/bin/python benchmarks/prior_ablation.py --avatar s1 --dataset data/s1_prior_val [--leg-blends 0.5,0.75,1]
+[--json OUT]
 (choose on a validation capture such as data/s1_prior_val; a test capture only reports).
 
 The rule (docs/BENCHMARKS.md, MotionPrior): per mode, the lowest MPJPE on the detector's joints among the
-settings (blend; windowed: blend and temporal filter) whose noisy-ground-truth MPJPE stays within 5 % of the IK
+settings (blend, the legs' blend; windowed: and the temporal filter) whose noisy-ground-truth MPJPE stays within 5 % of the IK
 alone's and whose jitter on noisy ground truth is at most the ground truth's + 20 % (the jitter bound is dropped
 where no setting meets it); printed at the end."""
 
@@ -31,13 +32,14 @@ NOISY_TOLERANCE = 1.05  # a setting may cost clean-ish input at most 5 % against
 JITTER_TOLERANCE = 1.2  # issue #23: jitter on noisy ground truth at most the ground truth's + 20 %
 
 
-def row_name(mode: str, w: float, smooth: float) -> str:
-    return f"{mode} prior {w:g} + input {1 - w:g}" + (f", smooth {smooth:g}" if smooth else "") + ", + IK"
+def row_name(mode: str, w: float, smooth: float, w_legs: float | None = None) -> str:
+    legs = f", legs {w_legs:g}" if w_legs is not None and w_legs != w else ""
+    return f"{mode} prior {w:g} + input {1 - w:g}{legs}" + (f", smooth {smooth:g}" if smooth else "") + ", + IK"
 
 
 def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
                   priors: dict[str, MotionPrior], blends: list[float],
-                  smooths: list[float]) -> dict[str, np.ndarray]:
+                  smooths: list[float], leg_blends: list[float] = ()) -> dict[str, np.ndarray]:
     """Every variant's world joints [T, 25, 3] on one input ([T, 25, 3], [T, 25], headset poses [T, 4, 4])."""
     rows = {"input": joints, "IK without the prior": solver.keypoints(stream_ik(solver, joints, conf))}
     for sm in smooths:  # the filter alone, to tell what the learned prior adds to it
@@ -46,10 +48,12 @@ def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: 
     for mode, prior in priors.items():
         rows[f"{mode} prior alone"] = prior.refine(joints, conf, head, blend=1.0, smooth=0.0)
         for w in sorted({1.0, prior.blend, *blends}, reverse=True):
-            for sm in sorted({0.0, prior.smooth, *smooths}) if mode == "windowed" else [0.0]:
-                refined = prior.refine(joints, conf, head, blend=w, smooth=sm)
-                tag = " (the model's)" if (w, sm) == (prior.blend, prior.smooth) else ""
-                rows[row_name(mode, w, sm) + tag] = solver.keypoints(stream_ik(solver, refined, ik_conf))
+            for wl in sorted({w, *leg_blends} | ({prior.blend_legs} if w == prior.blend else set()), reverse=True):
+                for sm in sorted({0.0, prior.smooth, *smooths}) if mode == "windowed" else [0.0]:
+                    refined = prior.refine(joints, conf, head, blend=w, smooth=sm, blend_legs=wl)
+                    model = (w, wl, sm) == (prior.blend, prior.blend_legs, prior.smooth)
+                    rows[row_name(mode, w, sm, wl) + (" (the model's)" if model else "")] = \
+                        solver.keypoints(stream_ik(solver, refined, ik_conf))
     return rows
 
 
@@ -75,6 +79,9 @@ def main() -> None:
     ap.add_argument("--avatar", default="s1")
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--blends", default="0.25,0.5,0.75", help="weights of the prior against the detector")
+    ap.add_argument("--leg-blends", default="",
+                    help="weights of the prior on the knees, ankles and toes, each with every --blends weight "
+                         "(default: the same weight as the rest)")
     ap.add_argument("--smooths", default="0.6,0.8,1.0,1.2",
                     help="windowed: widths (σ, frames) of the temporal filter over the blended joints")
     ap.add_argument("--json", type=Path)
@@ -88,9 +95,10 @@ def main() -> None:
     priors = {mode: MotionPrior.load(mode) for mode in MODES if prior_path(mode).is_file()}
     blends = [float(x) for x in a.blends.split(",") if x]
     smooths = [float(x) for x in a.smooths.split(",") if x]
-    det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends, smooths), gt)
+    leg_blends = [float(x) for x in a.leg_blends.split(",") if x]
+    det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends, smooths, leg_blends), gt)
     nj, nc = noisy_joints(gt, np.random.default_rng(0))
-    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends, smooths), gt)
+    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends, smooths, leg_blends), gt)
     gt_jitter = float(acceleration(gt).mean())
     print_table(f"MPJPE (cm) on the detector's joints, {a.dataset} ({len(gt)} frames), avatar {a.avatar}", det_table)
     print_table(f"MPJPE (cm) on noisy ground-truth joints (2 cm per axis, 10 % dropped); ground truth's jitter "

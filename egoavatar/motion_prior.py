@@ -31,7 +31,7 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 from torch import Tensor, nn
 
-from egoavatar.character.skeleton import KEYPOINT_MIRROR, NUM_KEYPOINTS
+from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, NUM_KEYPOINTS
 from egoavatar.errors import InvalidInputError
 from egoavatar.onnx_model import load_onnx_model
 from egoavatar.paths import assets_dir
@@ -41,6 +41,8 @@ FEATURES = NUM_KEYPOINTS * 3 + NUM_KEYPOINTS + 6 + 3 + 1  # joints, confidences,
 META_KEY = "egoavatar.motion_prior"
 FORMAT_VERSION = 1
 ENV_SWITCH = "EGOAVATAR_MOTION_PRIOR"  # "off" turns the prior off everywhere (the paper's IK)
+# the joints the camera sees worst (knees, ankles, toes): they may take more of the prior (``blend_legs``)
+LEG_JOINTS: tuple[int, ...] = KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"]
 
 
 def prior_path(mode: str) -> Path:
@@ -201,9 +203,11 @@ class MotionPrior:
         self.session, self.meta = load_onnx_model(path, "motion prior", META_KEY, FORMAT_VERSION, threads,
                                                   ["CPUExecutionProvider"])
         self.mode, self.window, self.ref = self.meta["mode"], int(self.meta["window"]), int(self.meta["ref"])
-        # how much of the prior's joint the IK gets where the detector saw the joint, and (windowed) the
-        # temporal filter's width in frames over the blended joints; both chosen on validation
+        # how much of the prior's joint the IK gets where the detector saw the joint (``blend_legs`` for the
+        # knees, ankles and toes; the same as ``blend`` in files that predate it), and (windowed) the temporal
+        # filter's width in frames over the blended joints; all chosen on validation
         self.blend = float(self.meta.get("blend", 1.0))
+        self.blend_legs = float(self.meta.get("blend_legs", self.blend))
         self.smooth = float(self.meta.get("smooth", 0.0))
         self.path = Path(path)
 
@@ -219,20 +223,30 @@ class MotionPrior:
         (out,) = self.session.run(None, {"window": feats})
         return from_canonical(out.astype(np.float64), R, origin)
 
+    @property
+    def weights(self) -> np.ndarray:
+        """The model's blend per joint [25]: ``blend_legs`` on the legs' joints, ``blend`` elsewhere."""
+        return joint_blend(self.blend, self.blend_legs)
+
     def refine(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray, batch: int = 256,
-               blend: float | None = None, smooth: float | None = None) -> np.ndarray:
+               blend: float | None = None, smooth: float | None = None,
+               blend_legs: float | None = None) -> np.ndarray:
         """A whole clip ([T, 25, 3] world, [T, 25], [T, 4, 4]) -> refined world joints [T, 25, 3].
 
         Each frame is the reference of its own window; frames before the start (and, windowed, after
         the end) are the first (last) frame repeated, flagged as padding. Detected joints are the
-        ``blend`` mix of the prior's and the detector's (default: the model's), missing ones the prior's;
-        windowed, the mix is then filtered over time with ``smooth`` (frames; default: the model's)."""
+        ``blend`` mix of the prior's and the detector's (``blend_legs`` on the legs: default ``blend`` when
+        that is given, else the model's), missing ones the prior's; windowed, the mix is then filtered over
+        time with ``smooth`` (frames; default: the model's)."""
         joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
         smooth = self.smooth if smooth is None else smooth
         if smooth > 0 and self.mode != "windowed":
             raise InvalidInputError("only the windowed motion prior smooths over time (it reads future frames)")
+        if blend_legs is None:
+            blend_legs = self.blend_legs if blend is None else blend
+        w = joint_blend(self.blend if blend is None else blend, blend_legs)
         out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
-        return temporal_smooth(blend_refined(out, joints, conf, self.blend if blend is None else blend), smooth)
+        return temporal_smooth(blend_refined(out, joints, conf, w), smooth)
 
     @property
     def reach(self) -> tuple[int, int]:
@@ -255,7 +269,7 @@ class MotionPrior:
         state = PriorState(np.concatenate([state.joints[1:], j]), np.concatenate([state.conf[1:], c]),
                            np.concatenate([state.head[1:], h]), np.concatenate([state.present[1:], [1.0]]).astype(np.float32))
         out = self.run_windows(state.joints[None], state.conf[None], state.head[None], state.present[None])
-        return blend_refined(out, j, c, self.blend)[0], state
+        return blend_refined(out, j, c, self.weights)[0], state
 
 
 @dataclass
@@ -268,10 +282,20 @@ class PriorState:
     present: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # [W]
 
 
-def blend_refined(refined: np.ndarray, joints: np.ndarray, conf: np.ndarray, w: float) -> np.ndarray:
-    """[T, 25, 3]: w · prior + (1 − w) · detector where the detector has the joint, the prior elsewhere."""
-    if w >= 1.0:
+def joint_blend(blend: float, blend_legs: float) -> np.ndarray:  # -> [25]
+    """Per-joint weights of the prior against the detector: ``blend_legs`` on LEG_JOINTS, ``blend`` elsewhere."""
+    w = np.full(NUM_KEYPOINTS, float(blend))
+    w[list(LEG_JOINTS)] = float(blend_legs)
+    return w
+
+
+def blend_refined(refined: np.ndarray, joints: np.ndarray, conf: np.ndarray, w: float | np.ndarray) -> np.ndarray:
+    """[T, 25, 3]: w · prior + (1 − w) · detector where the detector has the joint, the prior elsewhere; ``w``
+    one weight or one per joint [25]."""
+    w = np.asarray(w, dtype=np.float64)
+    if (w >= 1.0).all():
         return refined
+    w = w[:, None] if w.ndim == 1 else w
     seen = (np.nan_to_num(conf) > 0) & np.isfinite(joints).all(-1)
     return np.where(seen[..., None], w * refined + (1.0 - w) * np.nan_to_num(joints), refined)
 

@@ -293,6 +293,42 @@ def test_blend_mixes_prior_and_detector_only_where_the_detector_saw_the_joint(ti
     np.testing.assert_array_equal(tiny_prior.refine(joints, conf, head, blend=0.0)[:, :3], joints[:, :3])
 
 
+def test_the_legs_blend_weights_only_the_knees_ankles_and_toes(tmp_path, tiny_prior, walk):
+    """``blend_legs`` mixes the legs' joints, ``blend`` the rest; a file without it uses ``blend`` for both, and
+    `prior settings` writes it (the causal stream's ``step`` uses the same weights as ``refine``)."""
+    from egoavatar.character.skeleton import KEYPOINT_GROUPS
+    from egoavatar.motion_prior import LEG_JOINTS, PriorState
+
+    assert set(LEG_JOINTS) == set(KEYPOINT_GROUPS["knees"]) | set(KEYPOINT_GROUPS["ankles/toes"])
+    joints, head = walk
+    conf = np.ones(joints.shape[:2])
+    full = tiny_prior.refine(joints, conf, head, blend=1.0)
+    mixed = tiny_prior.refine(joints, conf, head, blend=0.0, blend_legs=1.0)
+    legs = list(LEG_JOINTS)
+    rest = [i for i in range(joints.shape[1]) if i not in LEG_JOINTS]
+    np.testing.assert_allclose(mixed[:, legs], full[:, legs])
+    np.testing.assert_array_equal(mixed[:, rest], joints[:, rest])
+    committed = MotionPrior.load("causal")
+    if "blend_legs" not in committed.meta:  # a file that predates the setting
+        assert committed.blend_legs == committed.blend
+    np.testing.assert_array_equal(tiny_prior.refine(joints, conf, head, blend=0.0), joints)  # legs follow blend
+    path = tmp_path / "p.onnx"
+    path.write_bytes(tiny_prior.path.read_bytes())
+    meta = mp.write_settings(path, "test", blend=0.25, blend_legs=0.75)
+    assert (meta["blend"], meta["blend_legs"]) == (0.25, 0.75)
+    assert mp.write_settings(path, "test", blend=0.5)["blend_legs"] == 0.75  # not given: kept
+    prior = MotionPrior(path)
+    np.testing.assert_array_equal(prior.weights[legs], 0.75)
+    np.testing.assert_array_equal(prior.weights[rest], 0.5)
+    state, streamed = PriorState(), []
+    for t in range(len(joints)):
+        out, state = prior.step(state, joints[t], conf[t], head[t])
+        streamed.append(out)
+    np.testing.assert_allclose(np.stack(streamed), prior.refine(joints, conf, head), atol=1e-9)
+    with pytest.raises(InvalidInputError, match="blend_legs"):
+        mp.write_settings(path, "test", blend_legs=1.5)
+
+
 def test_causal_convolutions_give_every_frame_a_causal_read_out():
     """With causal convolutions each frame's read-out (the dense training term) is blind to later frames,
     and the last frame's read-out is the exported network's output."""

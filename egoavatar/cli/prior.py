@@ -79,6 +79,7 @@ def train(
     console.print(json.dumps(rec))
 
 
+BLEND_LEGS_HELP = "The blend on the knees, ankles and toes (which the camera sees worst)."
 SMOOTH_HELP = ("Windowed only: the width (σ, frames) of the zero-phase temporal filter over the blended joints, 0 for "
                "none (chosen on validation with benchmarks/prior_ablation.py).")
 
@@ -92,6 +93,7 @@ def export(
         "Weight of the prior's joints against the detector's where the detector saw the joint (chosen on "
         "validation with benchmarks/prior_ablation.py)."))] = 1.0,
     smooth: Annotated[float, typer.Option(min=0.0, help=SMOOTH_HELP)] = 0.0,
+    blend_legs: Annotated[float | None, typer.Option(min=0.0, max=1.0, help=BLEND_LEGS_HELP + " Default: --blend.")] = None,
 ) -> None:
     """Export a run's best checkpoint to assets/models/motion_prior_{mode}.onnx when its validation is better."""
     import torch
@@ -113,7 +115,7 @@ def export(
             raise InvalidInputError(f"validation {saved['val']:.3f} cm is not better than the committed prior's "
                                     f"{old:.3f} cm; not replaced (--force to replace anyway)")
         console.print(f"validation {saved['val']:.3f} cm against the committed prior's {old:.3f} cm")
-    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth)
+    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth, blend_legs)
     console.print(f"wrote {out} (validation {saved['val']:.3f} cm at step {saved['step']})")
 
 
@@ -124,10 +126,13 @@ def settings(
     blend: Annotated[float | None, typer.Option(min=0.0, max=1.0, help="The prior's weight against the detector's "
                                                                         "joints (unchanged if not given).")] = None,
     smooth: Annotated[float | None, typer.Option(min=0.0, help=SMOOTH_HELP + " Unchanged if not given.")] = None,
+    blend_legs: Annotated[float | None, typer.Option(min=0.0, max=1.0, help=(
+        BLEND_LEGS_HELP + " Not given: unchanged where it was set apart from the blend, else it follows --blend."))] = None,
 ) -> None:
     """Set the committed prior's runtime settings (blend, windowed temporal filter) without retraining it."""
     path = prior_path(mode)
     command = f"egoavatar prior settings --mode {mode}" + (f" --blend {blend:g}" if blend is not None else "") + \
-        (f" --smooth {smooth:g}" if smooth is not None else "")
-    meta = mp.write_settings(path, command, blend, smooth)
-    console.print(f"{path}: blend {meta['blend']:g}, smooth {meta['smooth']:g} frames")
+        (f" --smooth {smooth:g}" if smooth is not None else "") + \
+        (f" --blend-legs {blend_legs:g}" if blend_legs is not None else "")
+    meta = mp.write_settings(path, command, blend, smooth, blend_legs)
+    console.print(f"{path}: blend {meta['blend']:g} (legs {meta['blend_legs']:g}), smooth {meta['smooth']:g} frames")

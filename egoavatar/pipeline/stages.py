@@ -243,7 +243,7 @@ class IKStage(Stage, stage="ik"):
         todo = [f for f in frames if seqs[f] not in blended]
         if todo:
             out = refine_clip(prior.run_windows, J, C, H, prior.window, prior.ref, frames=np.asarray(todo))
-            for f, b in zip(todo, blend_refined(out, J[todo], C[todo], prior.blend), strict=True):
+            for f, b in zip(todo, blend_refined(out, J[todo], C[todo], prior.weights), strict=True):
                 blended[seqs[f]] = b
         refined = temporal_smooth(np.stack([blended[seqs[f]] for f in frames]), prior.smooth)[centre - frames[0]]
         lo = max(0, centre + 1 - behind)  # what the next frame reads behind it: up to and including this one

@@ -439,14 +439,15 @@ def plot_curves(history: list[dict], path: Path, title: str) -> None:
 
 
 def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | None = None, blend: float = 1.0,
-                history: list[dict] | None = None, smooth: float = 0.0) -> Path:
+                history: list[dict] | None = None, smooth: float = 0.0, blend_legs: float | None = None) -> Path:
     """A best.pt -> the ONNX prior (input ``window`` [B, W, F], output ``joints`` [B, 25, 3]) with its metadata
     (the runs and the validation history too, so that a later run can start from this file)."""
     if not checkpoint.is_file():
         raise NotFoundError(f"no motion prior checkpoint {checkpoint}")
     saved = torch.load(checkpoint, weights_only=False)
     cfg = PriorConfig(**saved["config"])
-    _check_settings(cfg.mode, blend, smooth)  # before anything is written
+    blend_legs = blend if blend_legs is None else blend_legs
+    _check_settings(cfg.mode, blend, smooth, blend_legs)  # before anything is written
     net = build_net(cfg)
     net.load_state_dict(saved["model"])
     net.eval()
@@ -458,24 +459,27 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
     model = onnx.load(str(out))
     meta = {"format_version": FORMAT_VERSION, "mode": cfg.mode, "kind": cfg.kind, "window": cfg.window, "ref": cfg.ref,
             "causal_conv": cfg.causal_conv,
-            "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "smooth": smooth,
-            "runs": runs or [], "history": history or []}
+            "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "blend_legs": blend_legs,
+            "smooth": smooth, "runs": runs or [], "history": history or []}
     model.metadata_props.add(key=META_KEY, value=json.dumps(meta))
     onnx.save(model, str(out))
     return out
 
 
-def _check_settings(mode: str, blend: float, smooth: float) -> None:
-    if not 0.0 <= blend <= 1.0:
-        raise InvalidInputError(f"blend must be in [0, 1], got {blend}")
+def _check_settings(mode: str, blend: float, smooth: float, blend_legs: float | None = None) -> None:
+    for name, w in (("blend", blend), ("blend_legs", blend if blend_legs is None else blend_legs)):
+        if not 0.0 <= w <= 1.0:
+            raise InvalidInputError(f"{name} must be in [0, 1], got {w}")
     if smooth < 0 or (smooth > 0 and mode != "windowed"):
         raise InvalidInputError(f"smooth must be ≥ 0 frames, and 0 for a {mode} prior (only the windowed one may read "
                                 f"future frames); got {smooth}")
 
 
-def write_settings(path: Path, command: str, blend: float | None = None, smooth: float | None = None) -> dict:
-    """Change a prior's runtime settings (the blend, the windowed temporal filter) in its ONNX metadata, the
-    weights untouched; the change is appended to the metadata's ``settings`` log. -> the new metadata."""
+def write_settings(path: Path, command: str, blend: float | None = None, smooth: float | None = None,
+                   blend_legs: float | None = None) -> dict:
+    """Change a prior's runtime settings (the blends, the windowed temporal filter) in its ONNX metadata, the
+    weights untouched; the change is appended to the metadata's ``settings`` log. -> the new metadata.
+    ``blend_legs`` not given: unchanged where it was set apart from ``blend``, else it follows ``blend``."""
     if not path.is_file():
         raise NotFoundError(f"no motion prior {path}")
     model = onnx.load(str(path))
@@ -483,11 +487,16 @@ def write_settings(path: Path, command: str, blend: float | None = None, smooth:
     if entry is None:
         raise InvalidInputError(f"{path} has no {META_KEY} metadata: not a motion prior")
     meta = json.loads(entry.value)
-    blend = float(meta.get("blend", 1.0)) if blend is None else blend
+    old_blend = float(meta.get("blend", 1.0))
+    blend = old_blend if blend is None else blend
+    if blend_legs is None:
+        old_legs = float(meta.get("blend_legs", old_blend))
+        blend_legs = blend if old_legs == old_blend else old_legs
     smooth = float(meta.get("smooth", 0.0)) if smooth is None else smooth
-    _check_settings(meta["mode"], blend, smooth)
-    meta["blend"], meta["smooth"] = blend, smooth
-    meta.setdefault("settings", []).append({"command": command, "blend": blend, "smooth": smooth})
+    _check_settings(meta["mode"], blend, smooth, blend_legs)
+    meta["blend"], meta["blend_legs"], meta["smooth"] = blend, blend_legs, smooth
+    meta.setdefault("settings", []).append({"command": command, "blend": blend, "blend_legs": blend_legs,
+                                            "smooth": smooth})
     entry.value = json.dumps(meta)
     onnx.save(model, str(path))
     return meta
