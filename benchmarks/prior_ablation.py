@@ -84,6 +84,7 @@ def main() -> None:
                          "(default: the same weight as the rest)")
     ap.add_argument("--smooths", default="0.6,0.8,1.0,1.2",
                     help="windowed: widths (σ, frames) of the temporal filter over the blended joints")
+    ap.add_argument("--modes", default=",".join(MODES), help="which committed priors")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     m = StudioDataset(a.dataset).motion()
@@ -92,7 +93,7 @@ def main() -> None:
     det = detections(bundle.path("pose_detector"), a.dataset, log=lambda m: None)
     dj, dc = det["joints"].astype(np.float64), det["conf"].astype(np.float64)
     solver = IKSolver.from_bundle(bundle)
-    priors = {mode: MotionPrior.load(mode) for mode in MODES if prior_path(mode).is_file()}
+    priors = {mode: MotionPrior.load(mode) for mode in a.modes.split(",") if prior_path(mode).is_file()}
     blends = [float(x) for x in a.blends.split(",") if x]
     smooths = [float(x) for x in a.smooths.split(",") if x]
     leg_blends = [float(x) for x in a.leg_blends.split(",") if x]
