@@ -396,3 +396,36 @@ def test_prior_settings_command_rewrites_the_committed_prior(tmp_path, monkeypat
     assert prior.meta["settings"][-1]["command"] == "egoavatar prior settings --mode windowed --smooth 0.8"
     r = CliRunner().invoke(app, ["prior", "settings", "--mode", "causal", "--smooth", "1"])
     assert r.exit_code == 2 and "windowed" in r.output
+
+
+@pytest.mark.slow
+def test_export_scores_the_run_and_the_committed_prior_on_the_same_detections(tmp_path, monkeypatch):
+    """A run's recorded validation figure may be on another detector's output (the detector was retrained
+    since): `prior export` scores the checkpoint again beside the committed prior on today's detections, so a
+    worse network with a flattering recorded figure is refused and the committed file stays as it was."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from egoavatar.cli.main import app
+    from egoavatar.studio.capture import CaptureConfig, capture
+
+    real = prior_path("causal").parent.parent
+    (tmp_path / "models").mkdir()
+    for f in (real / "models").iterdir():  # the real assets, the committed causal prior a copy
+        (tmp_path / "models" / f.name).symlink_to(f)
+    (tmp_path / "models" / prior_path("causal").name).unlink()
+    shutil.copy(prior_path("causal"), tmp_path / "models" / prior_path("causal").name)
+    for d in real.iterdir():
+        if d.name != "models":
+            (tmp_path / d.name).symlink_to(d)
+    monkeypatch.setenv("EGOAVATAR_ASSETS", str(tmp_path))
+    val = tmp_path / "val"
+    capture(CaptureConfig(subject="s1", sequence="prior_val", motion=["07_09"], frames=24, views="0", workers=1), val)
+    cfg = mp.PriorConfig(mode="causal", window=8, width=16, depth=2)  # random weights: far worse than the committed
+    torch.save({"model": mp.build_net(cfg).state_dict(), "config": vars(cfg), "step": 0, "val": 0.0,
+                "val_sets": [str(val)]}, tmp_path / "best.pt")
+    before = prior_path("causal").read_bytes()
+    r = CliRunner().invoke(app, ["prior", "export", "--checkpoint", str(tmp_path / "best.pt")])
+    assert r.exit_code == 2 and "not better than the committed prior" in r.output, r.output
+    assert prior_path("causal").read_bytes() == before

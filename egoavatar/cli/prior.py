@@ -106,15 +106,21 @@ def export(
     if target.is_file() and not force:
         committed = MotionPrior(target)
         val_sets = [Path(v) for v in saved.get("val_sets", [])]
-        if val_sets:  # the committed prior scored on the same validation captures as the checkpoint
+        new = saved["val"]
+        if val_sets:  # both scored on the same detections of the checkpoint's validation captures (the detectors
+            # may have changed since the run: its own figure would then be on other input)
+            runs = _runs(val_sets, console.print)
             refine = lambda j, c, h: committed.refine(j, c, h, blend=1.0, smooth=0.0)  # noqa: E731  (the network alone)
-            old = mp.refine_and_score(refine, _runs(val_sets, console.print))["val_cm"]
+            old = mp.refine_and_score(refine, runs)["val_cm"]
+            net = mp.build_net(mp.PriorConfig(**saved["config"]))
+            net.load_state_dict(saved["model"])
+            new = mp.refine_and_score(mp.torch_refiner(net.eval()), runs)["val_cm"]
         else:
             old = committed.meta.get("val_mpjpe_cm", float("inf"))
-        if saved["val"] >= old:
-            raise InvalidInputError(f"validation {saved['val']:.3f} cm is not better than the committed prior's "
+        if new >= old:
+            raise InvalidInputError(f"validation {new:.3f} cm is not better than the committed prior's "
                                     f"{old:.3f} cm; not replaced (--force to replace anyway)")
-        console.print(f"validation {saved['val']:.3f} cm against the committed prior's {old:.3f} cm")
+        console.print(f"validation {new:.3f} cm against the committed prior's {old:.3f} cm")
     out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth, blend_legs)
     console.print(f"wrote {out} (validation {saved['val']:.3f} cm at step {saved['step']})")
 
