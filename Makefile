@@ -238,7 +238,7 @@ PRIOR_MINUTES ?= 20
 PRIOR_BLEND_CAUSAL ?= 0.5  # chosen on validation: benchmarks/prior_ablation.py (docs/BENCHMARKS.md, MotionPrior)
 PRIOR_BLEND_LEGS_CAUSAL ?= 0.75  # the knees', ankles' and toes' blend, chosen the same way
 PRIOR_BLEND_WINDOWED ?= 0.5
-PRIOR_BLEND_LEGS_WINDOWED ?= 0.5
+PRIOR_BLEND_LEGS_WINDOWED ?= 0.75
 PRIOR_SMOOTH_WINDOWED ?= 0.8  # the windowed prior's temporal filter (σ, frames), chosen the same way
 motion-prior: prior-data
 	$(BIN)/egoavatar prior train --mode causal --causal-conv --dense 0.5 --minutes $(PRIOR_MINUTES) --run runs/prior/causal_tcn_cc $(PRIOR_PAIRS)
