@@ -163,3 +163,33 @@ def test_the_paper_tables_default_prior_is_what_an_upload_gets(monkeypatch):
     assert load_prior("off") is None
     monkeypatch.setenv(ENV_SWITCH, "off")
     assert load_prior("auto") is None
+
+
+@pytest.mark.slow
+def test_cached_detections_belong_to_the_detector_file_that_made_them(tmp_path):
+    """`eval ik`/`eval paper` reuse a capture's detections only when the same model file made them: a copy of the
+    bundle with another detector (older on disk than the cache, so a newer-than-the-model rule would reuse them)
+    gets its own detections."""
+    import json
+    import os
+    import shutil
+
+    from egoavatar.bundle import AvatarBundle, sha256_file
+    from egoavatar.evaluation.detections import detector_joints
+    from egoavatar.pose_detector import generic_model_path
+    from egoavatar.studio.capture import CaptureConfig, capture
+
+    ds = tmp_path / "clip"
+    capture(CaptureConfig(subject="s1", sequence="prior_val", motion=["07_09"], frames=8, views="0", workers=1), ds)
+    first = np.load(detector_joints("s1", ds))["joints_world"]
+    np.testing.assert_array_equal(np.load(detector_joints("s1", ds))["joints_world"], first)  # reused
+    other = tmp_path / "s1"
+    shutil.copytree(AvatarBundle.open("s1").root, other)
+    model = other / AvatarBundle.open(other).manifest["components"]["pose_detector"]["file"]
+    shutil.copy(generic_model_path(), model)
+    os.utime(model, (0, 0))
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["components"]["pose_detector"].update(sha256=sha256_file(model), bytes=model.stat().st_size)
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    second = np.load(detector_joints(other, ds))["joints_world"]
+    assert np.abs(second - first).max() > 1e-3

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egoavatar.bundle import AvatarBundle
+from egoavatar.bundle import AvatarBundle, sha256_file
 from egoavatar.dataset import StudioDataset
 from egoavatar.evaluation.pose import detect_dataset
 from egoavatar.ik_solver import IKSolver
@@ -16,20 +16,23 @@ from egoavatar.pose_detector import EgoPoseDetector
 
 def detector_joints(avatar: str | Path, dataset: Path) -> Path:
     """Run the bundle's EgoPoseDetector over a dataset's ego frames -> .npz (joints_world, confidence,
-    silhouette, flip_test), reused while it is newer than the model and made with the same flip test."""
+    silhouette, flip_test, model_sha256), reused when it was made by this model file (its sha256: another
+    bundle of the same subject, e.g. a copy of an earlier detector, has its own) with the same flip test."""
     bundle = AvatarBundle.open(avatar)
     out = Path(dataset) / f"detections_{bundle.subject}.npz"
     model_file = bundle.path("pose_detector")
     det = EgoPoseDetector(model_file, threads=1)
-    if out.is_file() and out.stat().st_mtime > model_file.stat().st_mtime:
+    digest = sha256_file(model_file)
+    if out.is_file():
         with np.load(out) as cached:  # made by this model, with the detector's current flip test
-            if "silhouette" in cached.files and "flip_test" in cached.files and bool(cached["flip_test"]) == det.flip_test:
+            if {"silhouette", "flip_test", "model_sha256"} <= set(cached.files) and \
+                    str(cached["model_sha256"]) == digest and bool(cached["flip_test"]) == det.flip_test:
                 return out
     found = detect_dataset(det, Path(dataset))
     joints, conf = [d.joints_world for d in found], [d.confidence for d in found]
     sil = [(d.silhouette >= 0.5).astype(np.uint8) for d in found]
     np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil),
-                        flip_test=np.array(det.flip_test))
+                        flip_test=np.array(det.flip_test), model_sha256=np.array(digest))
     return out
 
 

@@ -29,7 +29,7 @@ import numpy as np
 import onnx
 import torch
 
-from egoavatar.bundle import AvatarBundle
+from egoavatar.bundle import AvatarBundle, sha256_file
 from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, KEYPOINT_NAMES, NUM_KEYPOINTS
 from egoavatar.dataset import StudioDataset
 from egoavatar.errors import InvalidInputError, NotFoundError
@@ -123,12 +123,14 @@ def detections(model: Path, dataset: Path, log: Log = print) -> dict[str, np.nda
     m = StudioDataset(dataset).motion()
     truth = {"gt": m["joints_world"].astype(np.float64), "head": m["head_pose"].astype(np.float64),
              "personalised": Path(model).resolve() != generic_model_path().resolve()}
-    if out.is_file() and out.stat().st_mtime > model.stat().st_mtime:
-        with np.load(out) as d:
-            return {"joints": d["joints_world"], "conf": d["confidence"], **truth}
+    digest = sha256_file(model)
+    if out.is_file():
+        with np.load(out) as d:  # made by this very model file
+            if "model_sha256" in d.files and str(d["model_sha256"]) == digest:
+                return {"joints": d["joints_world"], "conf": d["confidence"], **truth}
     found = detect_dataset(EgoPoseDetector(model, threads=1), dataset)
     joints, conf = [d.joints_world for d in found], [d.confidence for d in found]
-    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf))
+    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), model_sha256=np.array(digest))
     log(f"ran {model} over {dataset} ({len(joints)} frames)")
     return {"joints": np.stack(joints), "conf": np.stack(conf), **truth}
 
