@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -61,6 +62,19 @@ def full_rate_sequences(root: str | Path) -> list[list[Path]]:
         raise InvalidInputError(f"{root}: no chunk of this parted capture has every phase finished (25 fps "
                                 "sequences need them all: rerun the capture without --phase)")
     return out
+
+
+def write_npz(path: str | Path, **arrays: np.ndarray) -> Path:
+    """A compressed .npz written whole or not at all (a temporary file beside it, then renamed): a process
+    reading the cache beside the one writing it never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def interleave(arrays: list[np.ndarray]) -> np.ndarray:

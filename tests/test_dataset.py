@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from egoavatar.cameras import Camera, look_at
-from egoavatar.dataset import StudioDataset
+from egoavatar.dataset import StudioDataset, write_npz
 from egoavatar.errors import InvalidInputError
 from egoavatar.headset import LABEL_HEADSET, ego_camera
 
@@ -46,3 +46,16 @@ def test_it_reads_every_part_of_a_capture(tmp_path):
 def test_an_unfinished_capture_is_refused_with_the_hint(tmp_path):
     with pytest.raises(InvalidInputError, match=r"not a finished studio dataset .*make it with X"):
         StudioDataset(tmp_path, "; make it with X")
+
+
+def test_write_npz_replaces_a_cache_whole_or_not_at_all(tmp_path):
+    class Unreadable:
+        def __array__(self, *a, **k):
+            raise RuntimeError("the detector died mid-run")
+
+    out = write_npz(tmp_path / "cache.npz", a=np.arange(3))
+    with pytest.raises(RuntimeError):
+        write_npz(out, a=Unreadable())
+    np.testing.assert_array_equal(np.load(out)["a"], np.arange(3))  # the old cache, intact
+    assert [p.name for p in tmp_path.iterdir()] == ["cache.npz"]  # no temporary left behind
+    np.testing.assert_array_equal(np.load(write_npz(out, a=np.ones(2)))["a"], np.ones(2))

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from egoavatar.bundle import AvatarBundle, sha256_file
-from egoavatar.dataset import StudioDataset
+from egoavatar.dataset import StudioDataset, write_npz
 from egoavatar.evaluation.pose import detect_dataset
 from egoavatar.ik_solver import IKSolver
 from egoavatar.pose_detector import EgoPoseDetector
@@ -31,9 +31,8 @@ def detector_joints(avatar: str | Path, dataset: Path) -> Path:
     found = detect_dataset(det, Path(dataset))
     joints, conf = [d.joints_world for d in found], [d.confidence for d in found]
     sil = [(d.silhouette >= 0.5).astype(np.uint8) for d in found]
-    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil),
-                        flip_test=np.array(det.flip_test), model_sha256=np.array(digest))
-    return out
+    return write_npz(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil),
+                     flip_test=np.array(det.flip_test), model_sha256=np.array(digest))
 
 
 def detector_theta(avatar: str | Path, dataset: Path) -> np.ndarray:

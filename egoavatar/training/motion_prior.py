@@ -31,7 +31,7 @@ import torch
 
 from egoavatar.bundle import AvatarBundle, sha256_file
 from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, KEYPOINT_NAMES, NUM_KEYPOINTS
-from egoavatar.dataset import StudioDataset
+from egoavatar.dataset import StudioDataset, write_npz
 from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.evaluation.pose import detect_dataset
 from egoavatar.headset import head_poses
@@ -130,7 +130,7 @@ def detections(model: Path, dataset: Path, log: Log = print) -> dict[str, np.nda
                 return {"joints": d["joints_world"], "conf": d["confidence"], **truth}
     found = detect_dataset(EgoPoseDetector(model, threads=1), dataset)
     joints, conf = [d.joints_world for d in found], [d.confidence for d in found]
-    np.savez_compressed(out, joints_world=np.stack(joints), confidence=np.stack(conf), model_sha256=np.array(digest))
+    write_npz(out, joints_world=np.stack(joints), confidence=np.stack(conf), model_sha256=np.array(digest))
     log(f"ran {model} over {dataset} ({len(joints)} frames)")
     return {"joints": np.stack(joints), "conf": np.stack(conf), **truth}
 
