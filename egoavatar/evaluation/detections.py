@@ -14,17 +14,14 @@ from egoavatar.ik_solver import IKSolver
 from egoavatar.pose_detector import EgoPoseDetector
 
 
-def detector_joints(avatar: str | Path, dataset: Path) -> Path:
-    """Run the bundle's EgoPoseDetector over a dataset's ego frames -> .npz (joints_world, confidence,
-    silhouette, flip_test, model_sha256), reused when it was made by this model file (its sha256: another
-    bundle of the same subject, e.g. a copy of an earlier detector, has its own) with the same flip test."""
-    bundle = AvatarBundle.open(avatar)
-    out = Path(dataset) / f"detections_{bundle.subject}.npz"
-    model_file = bundle.path("pose_detector")
+def cached_detections(model_file: Path, dataset: Path, out: Path) -> Path:
+    """A detector model file over a dataset's ego frames -> .npz ``out`` (joints_world, confidence, silhouette,
+    flip_test, model_sha256), reused when it was made by this model file (its sha256: another detector of the
+    same subject, e.g. a copy of an earlier bundle, has its own) with the same flip test."""
     det = EgoPoseDetector(model_file, threads=1)
     digest = sha256_file(model_file)
     if out.is_file():
-        with np.load(out) as cached:  # made by this model, with the detector's current flip test
+        with np.load(out) as cached:
             if {"silhouette", "flip_test", "model_sha256"} <= set(cached.files) and \
                     str(cached["model_sha256"]) == digest and bool(cached["flip_test"]) == det.flip_test:
                 return out
@@ -33,6 +30,14 @@ def detector_joints(avatar: str | Path, dataset: Path) -> Path:
     sil = [(d.silhouette >= 0.5).astype(np.uint8) for d in found]
     return write_npz(out, joints_world=np.stack(joints), confidence=np.stack(conf), silhouette=np.stack(sil),
                      flip_test=np.array(det.flip_test), model_sha256=np.array(digest))
+
+
+def detector_joints(avatar: str | Path, dataset: Path) -> Path:
+    """The bundle's EgoPoseDetector over a dataset (``cached_detections``, as ``detections_<subject>.npz`` next
+    to it)."""
+    bundle = AvatarBundle.open(avatar)
+    return cached_detections(bundle.path("pose_detector"), Path(dataset),
+                             Path(dataset) / f"detections_{bundle.subject}.npz")
 
 
 def detector_theta(avatar: str | Path, dataset: Path) -> np.ndarray:

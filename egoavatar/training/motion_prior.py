@@ -29,11 +29,11 @@ import numpy as np
 import onnx
 import torch
 
-from egoavatar.bundle import AvatarBundle, sha256_file
+from egoavatar.bundle import AvatarBundle
 from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, KEYPOINT_NAMES, NUM_KEYPOINTS
-from egoavatar.dataset import StudioDataset, write_npz
+from egoavatar.dataset import StudioDataset
 from egoavatar.errors import InvalidInputError, NotFoundError
-from egoavatar.evaluation.pose import detect_dataset
+from egoavatar.evaluation.detections import cached_detections
 from egoavatar.headset import head_poses
 from egoavatar.motion_prior import (
     FEATURES,
@@ -47,7 +47,7 @@ from egoavatar.motion_prior import (
     refine_clip,
     window_features,
 )
-from egoavatar.pose_detector import EgoPoseDetector, generic_model_path
+from egoavatar.pose_detector import generic_model_path
 from egoavatar.studio.mocap import load_clip, prior_training_clips
 from egoavatar.studio.retarget import retarget
 from egoavatar.training.curves import Panel, plot_panels
@@ -123,16 +123,12 @@ def detections(model: Path, dataset: Path, log: Log = print) -> dict[str, np.nda
     m = StudioDataset(dataset).motion()
     truth = {"gt": m["joints_world"].astype(np.float64), "head": m["head_pose"].astype(np.float64),
              "personalised": Path(model).resolve() != generic_model_path().resolve()}
-    digest = sha256_file(model)
-    if out.is_file():
-        with np.load(out) as d:  # made by this very model file
-            if "model_sha256" in d.files and str(d["model_sha256"]) == digest:
-                return {"joints": d["joints_world"], "conf": d["confidence"], **truth}
-    found = detect_dataset(EgoPoseDetector(model, threads=1), dataset)
-    joints, conf = [d.joints_world for d in found], [d.confidence for d in found]
-    write_npz(out, joints_world=np.stack(joints), confidence=np.stack(conf), model_sha256=np.array(digest))
-    log(f"ran {model} over {dataset} ({len(joints)} frames)")
-    return {"joints": np.stack(joints), "conf": np.stack(conf), **truth}
+    before = out.stat().st_mtime_ns if out.is_file() else None
+    with np.load(cached_detections(Path(model), dataset, out)) as d:
+        joints, conf = d["joints_world"], d["confidence"]
+    if out.stat().st_mtime_ns != before:
+        log(f"ran {model} over {dataset} ({len(joints)} frames)")
+    return {"joints": joints, "conf": conf, **truth}
 
 
 def detector_models(subject: str) -> list[Path]:
