@@ -71,8 +71,9 @@ def local_gateway(data_dir: Path, tokens: dict[str, str] | None = None, stages: 
         redis_url = stack.enter_context(redis_server(secrets.token_hex(12)))
         if stages:
             stack.enter_context(pass_through_workers(redis_url, work_s))
+        http_port = free_port()
         s = Settings(environment="development", tokens=",".join(f"{k}:{v}" for k, v in tokens.items()),
-                     redis_url=redis_url, data_dir=data_dir, http_port=free_port(), headset_port=free_port(),
+                     redis_url=redis_url, data_dir=data_dir, http_port=http_port, headset_port=free_port({http_port}),
                      **settings)
         gw = Gateway(s)
         stop = threading.Event()
@@ -107,7 +108,8 @@ class GatewayProcess:
 def start_gateway(redis_url: str, data_dir: Path, tokens: dict[str, str], log: Path, env: dict[str, str] | None = None,
                   http_port: int | None = None, headset_port: int | None = None) -> GatewayProcess:
     """One gateway process (a replica: the same Redis and job folder as its peers), not waited for."""
-    http_port, headset_port = http_port or free_port(), headset_port or free_port()
+    http_port = http_port or free_port({headset_port} if headset_port else frozenset())
+    headset_port = headset_port or free_port({http_port})
     genv = {**os.environ, "EGOAVATAR_ENVIRONMENT": "development", "EGOAVATAR_REDIS_URL": redis_url,
             "EGOAVATAR_TOKENS": ",".join(f"{k}:{v}" for k, v in tokens.items()), "EGOAVATAR_DATA_DIR": str(data_dir),
             "EGOAVATAR_HTTP_PORT": str(http_port), "EGOAVATAR_HEADSET_PORT": str(headset_port),

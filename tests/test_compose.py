@@ -22,7 +22,7 @@ import redis
 from test_gateway_e2e import avatar_pixels
 from test_readiness import _free_run
 
-from egoavatar.pipeline.topology import free_port
+from egoavatar.pipeline.topology import distinct_ports
 from egoavatar.pipeline.transport import RedisBus
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.video import Mp4Writer
@@ -80,7 +80,7 @@ def stack(tmp_path_factory) -> Stack:
            "EGOAVATAR_TOKENS": ",".join(f"{t}:{k}" for t, k in TOKENS.items()),
            "EGOAVATAR_VERSION": IMAGE.rsplit(":", 1)[1],
            "CT_REDIS_IMAGE": os.environ.get("EGOAVATAR_COMPOSE_REDIS_IMAGE", "egoavatar-redis:bookworm"),
-           "CT_REDIS_PORT": str(free_port()), "CT_HTTP_PORT": str(free_port()), "CT_HEADSET_PORT": str(free_port()),
+           **dict(zip(("CT_REDIS_PORT", "CT_HTTP_PORT", "CT_HEADSET_PORT"), map(str, distinct_ports(3)))),
            "CT_METRICS_PORTS": f"{ranges['metrics']}-{ranges['metrics'] + 7}",
            **{f"CT_{s.upper()}_PORTS": f"{p}-{p + 3}" for s, p in ranges.items() if s != "metrics"}}
     project = f"egoavatar-ct-{os.getpid()}"

@@ -133,3 +133,21 @@ def test_replicas_in_one_network_namespace_take_distinct_ports(tmp_path):
                 s.set()
             for t in threads:
                 t.join(30)
+
+
+def test_stack_up_shows_why_the_gateway_exited(tmp_path):
+    """A gateway that exits during `egoavatar stack up` (here: a token too short for its settings) makes stack up
+    fail with the end of the gateway's log, so a failure on a machine one cannot log in to (CI) says why."""
+    import subprocess
+    import sys
+
+    from egoavatar.paths import REPO_ROOT
+    from egoavatar.pipeline.topology import distinct_ports
+
+    port, grpc_port = distinct_ports(2)
+    proc = subprocess.run([sys.executable, "-m", "egoavatar.cli.stack", "up", "--passthrough", "--token", "tenantA:ab",
+                           "--port", str(port), "--grpc-port", str(grpc_port), "--log-dir", str(tmp_path),
+                           "--timeout", "120"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "the gateway exited with 2; its log ends" in proc.stderr and "invalid configuration" in proc.stderr
+    assert (tmp_path / "gateway-0.log").exists()

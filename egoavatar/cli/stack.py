@@ -66,13 +66,14 @@ def redis_process(password: str) -> Iterator[str]:
         yield url
 
 
-def wait_gateway(url: str, proc, timeout_s: float) -> None:
+def wait_gateway(url: str, stack: LocalStack, timeout_s: float) -> None:
     import httpx
 
+    proc = next(p for p in stack.procs if p.service == "gateway")
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.popen.poll() is not None:
-            raise InvalidInputError(f"the gateway exited with {proc.popen.returncode} (see its log)")
+            raise InvalidInputError(f"the gateway exited with {proc.popen.returncode}; its log ends:\n{stack.log_tail(proc)}")
         try:
             if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
                 return
@@ -130,7 +131,7 @@ def up(
         base = f"http://127.0.0.1:{port}"
         try:
             stack.up(timeout_s=timeout)
-            wait_gateway(base, next(p for p in stack.procs if p.service == "gateway"), timeout)
+            wait_gateway(base, stack, timeout)
         except (RuntimeError, TimeoutError, InvalidInputError) as exc:
             raise InvalidInputError(f"{exc}; logs in {log_dir}") from None
         console.print(f"headset gRPC: 127.0.0.1:{grpc_port}; tokens: {spec}" + ("; stages in pass-through" if passthrough else ""))

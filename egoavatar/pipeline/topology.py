@@ -45,10 +45,24 @@ def load_compose(path: Path | None = None) -> dict:
     return data
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_port(taken: set[int] | frozenset[int] = frozenset()) -> int:
+    """A loopback port nothing listens on now and not in ``taken`` (ports handed out but not yet bound: the
+    kernel may offer a port again as soon as the probe closes it, before its new owner has bound it)."""
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in taken:
+            return port
+    raise RuntimeError("no free loopback port")
+
+
+def distinct_ports(n: int) -> list[int]:
+    """``n`` different free loopback ports (for services that will bind them later)."""
+    taken: set[int] = set()
+    for _ in range(n):
+        taken.add(free_port(taken))
+    return sorted(taken)
 
 
 @dataclass
@@ -72,6 +86,9 @@ class LocalStack:
         self.log_dir = log_dir
         self.procs: list[Proc] = []
         self.names = [n for n in self.compose["services"] if n not in INFRA and (services is None or n in services)]
+        # the gateway's own ports come in through the environment: no stage may be handed one of them
+        self.taken = {int(v) for k, v in self.extra_env.items()
+                      if k in ("EGOAVATAR_HTTP_PORT", "EGOAVATAR_HEADSET_PORT") and str(v).isdigit()}
 
     def _service_env(self, name: str) -> dict[str, str]:
         spec = self.compose["services"][name]
@@ -90,7 +107,8 @@ class LocalStack:
         elif cmd[0] == "egoavatar-service":  # the console script, run by this interpreter
             cmd[:1] = [sys.executable, "-m", "services"]
         env = self._service_env(name)
-        port = free_port()
+        port = free_port(self.taken)
+        self.taken.add(port)
         if "EGOAVATAR_GRPC_PORT" in env or name != "gateway":
             env["EGOAVATAR_GRPC_PORT"] = str(port)
         index = index if index is not None else sum(p.service == name for p in self.procs)
@@ -116,10 +134,21 @@ class LocalStack:
                 continue
             while not check("127.0.0.1", p.grpc_port, timeout=1.0):
                 if p.popen.poll() is not None:
-                    raise RuntimeError(f"{p.service}-{p.index} exited with {p.popen.returncode}")
+                    raise RuntimeError(f"{p.service}-{p.index} exited with {p.popen.returncode}; its log ends:\n"
+                                       f"{self.log_tail(p)}")
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"{p.service}-{p.index} not ready after {timeout_s:.0f} s")
                 time.sleep(0.2)
+
+    def log_tail(self, proc: Proc, lines: int = 15) -> str:
+        """The last lines of a service's log (what to show when it exited), or '' without a log folder."""
+        if self.log_dir is None:
+            return ""
+        try:
+            text = (self.log_dir / f"{proc.service}-{proc.index}.log").read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.splitlines()[-lines:])
 
     def kill(self, proc: Proc, sig: int = signal.SIGKILL) -> None:
         with contextlib.suppress(ProcessLookupError):
@@ -162,7 +191,8 @@ def stack_process(logs: Path, tokens: dict[str, str], passthrough: bool = False,
     """Run ``egoavatar stack up`` (its own redis-server unless ``redis_url``) until it prints the gateway line;
     SIGTERM on exit (and SIGKILL if it has not stopped after a minute)."""
     logs.mkdir(parents=True, exist_ok=True)
-    port, grpc_port = free_port(), free_port()
+    port = free_port()
+    grpc_port = free_port({port})
     cmd = [sys.executable, "-m", "egoavatar.cli.stack", "up", "--port", str(port), "--grpc-port", str(grpc_port),
            "--log-dir", str(logs), "--timeout", str(timeout_s)]
     cmd += [a for tenant, token in tokens.items() for a in ("--token", f"{tenant}:{token}")]
