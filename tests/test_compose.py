@@ -80,7 +80,7 @@ def stack(tmp_path_factory) -> Stack:
            "EGOAVATAR_TOKENS": ",".join(f"{t}:{k}" for t, k in TOKENS.items()),
            "EGOAVATAR_VERSION": IMAGE.rsplit(":", 1)[1],
            "CT_REDIS_IMAGE": os.environ.get("EGOAVATAR_COMPOSE_REDIS_IMAGE", "egoavatar-redis:bookworm"),
-           **dict(zip(("CT_REDIS_PORT", "CT_HTTP_PORT", "CT_HEADSET_PORT"), map(str, distinct_ports(3)))),
+           **dict(zip(("CT_REDIS_PORT", "CT_HTTP_PORT", "CT_HEADSET_PORT"), map(str, distinct_ports(3)), strict=True)),
            "CT_METRICS_PORTS": f"{ranges['metrics']}-{ranges['metrics'] + 7}",
            **{f"CT_{s.upper()}_PORTS": f"{p}-{p + 3}" for s, p in ranges.items() if s != "metrics"}}
     project = f"egoavatar-ct-{os.getpid()}"
