@@ -25,34 +25,63 @@ from egoavatar.evaluation.ik import noisy_joints
 from egoavatar.evaluation.metrics import acceleration
 from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
-from egoavatar.motion_prior import MODES, MotionPrior, prior_path, refined_confidence, temporal_smooth
+from egoavatar.motion_prior import (
+    MODES,
+    MotionPrior,
+    blend_refined,
+    joint_blend,
+    prior_path,
+    refined_confidence,
+    temporal_smooth,
+)
 from egoavatar.training.motion_prior import detections
 
 NOISY_TOLERANCE = 1.05  # a setting may cost clean-ish input at most 5 % against the IK alone
 JITTER_TOLERANCE = 1.2  # issue #23: jitter on noisy ground truth at most the ground truth's + 20 %
 
 
-def row_name(mode: str, w: float, smooth: float, w_legs: float | None = None) -> str:
+def row_name(mode: str, w: float, smooth: float, w_legs: float | None = None, slow: float = 0.0,
+             speed: float = 1.0) -> str:
     legs = f", legs {w_legs:g}" if w_legs is not None and w_legs != w else ""
-    return f"{mode} prior {w:g} + input {1 - w:g}{legs}" + (f", smooth {smooth:g}" if smooth else "") + ", + IK"
+    adaptive = f" (at rest {slow:g}, speed {speed:g} cm/frame)" if slow and slow != smooth else ""
+    return f"{mode} prior {w:g} + input {1 - w:g}{legs}" + (f", smooth {smooth:g}{adaptive}" if smooth or adaptive
+                                                           else "") + ", + IK"
+
+
+def filters(prior: MotionPrior, smooths: list[float], slows: list[float],
+            speeds: list[float]) -> list[tuple[float, float, float]]:
+    """The windowed temporal filters to try: (σ, σ at rest, speed): fixed widths, then each adaptive one."""
+    fixed = [(sm, 0.0, 1.0) for sm in sorted({0.0, prior.smooth, *smooths})]
+    adaptive = [(sm, sl, sp) for sm in sorted({prior.smooth, *smooths}) for sl in slows if sl > sm for sp in speeds]
+    model = (prior.smooth, prior.smooth_slow, prior.smooth_speed)
+    return fixed + adaptive + ([model] if prior.smooth_slow and model not in adaptive else [])
+
+
+def _filter_key(smooth: float, slow: float, speed: float) -> tuple[float, float, float]:
+    """One key per distinct filter (a width at rest of 0 or equal to σ is the fixed filter, whatever the speed)."""
+    return (smooth, 0.0, 0.0) if slow in (0.0, smooth) else (smooth, slow, speed)
 
 
 def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
                   priors: dict[str, MotionPrior], blends: list[float],
-                  smooths: list[float], leg_blends: list[float] = ()) -> dict[str, np.ndarray]:
+                  smooths: list[float], leg_blends: list[float] = (), slows: list[float] = (),
+                  speeds: list[float] = (1.0,)) -> dict[str, np.ndarray]:
     """Every variant's world joints [T, 25, 3] on one input ([T, 25, 3], [T, 25], headset poses [T, 4, 4])."""
     rows = {"input": joints, "IK without the prior": solver.keypoints(stream_ik(solver, joints, conf))}
     for sm in smooths:  # the filter alone, to tell what the learned prior adds to it
         rows[f"IK on the input, smooth {sm:g}"] = solver.keypoints(stream_ik(solver, temporal_smooth(joints, sm), conf))
     ik_conf = refined_confidence(conf, solver.config.min_valid_joints)
     for mode, prior in priors.items():
-        rows[f"{mode} prior alone"] = prior.refine(joints, conf, head, blend=1.0, smooth=0.0)
+        alone = prior.refine(joints, conf, head, blend=1.0, smooth=0.0, smooth_slow=0.0)  # the network's joints
+        rows[f"{mode} prior alone"] = alone
+        model_filter = _filter_key(prior.smooth, prior.smooth_slow, prior.smooth_speed)
         for w in sorted({1.0, prior.blend, *blends}, reverse=True):
             for wl in sorted({w, *leg_blends} | ({prior.blend_legs} if w == prior.blend else set()), reverse=True):
-                for sm in sorted({0.0, prior.smooth, *smooths}) if mode == "windowed" else [0.0]:
-                    refined = prior.refine(joints, conf, head, blend=w, smooth=sm, blend_legs=wl)
-                    model = (w, wl, sm) == (prior.blend, prior.blend_legs, prior.smooth)
-                    rows[row_name(mode, w, sm, wl) + (" (the model's)" if model else "")] = \
+                blended = blend_refined(alone, joints, conf, joint_blend(w, wl))  # as MotionPrior.refine
+                for sm, sl, sp in filters(prior, smooths, slows, speeds) if mode == "windowed" else [(0.0, 0.0, 1.0)]:
+                    refined = prior.filter(blended, sm, sl, sp)
+                    model = (w, wl) == (prior.blend, prior.blend_legs) and _filter_key(sm, sl, sp) == model_filter
+                    rows[row_name(mode, w, sm, wl, sl, sp) + (" (the model's)" if model else "")] = \
                         solver.keypoints(stream_ik(solver, refined, ik_conf))
     return rows
 
@@ -84,6 +113,11 @@ def main() -> None:
                          "(default: the same weight as the rest)")
     ap.add_argument("--smooths", default="0.6,0.8,1.0,1.2",
                     help="windowed: widths (σ, frames) of the temporal filter over the blended joints")
+    ap.add_argument("--smooth-slows", default="",
+                    help="windowed: widths (σ, frames) at rest of the adaptive filter, each with every --smooths width "
+                         "below it (motion_prior.adaptive_smooth)")
+    ap.add_argument("--smooth-speeds", default="1",
+                    help="windowed: the adaptive filter's speeds (cm/frame) between the two widths")
     ap.add_argument("--modes", default=",".join(MODES), help="which committed priors")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
@@ -97,9 +131,12 @@ def main() -> None:
     blends = [float(x) for x in a.blends.split(",") if x]
     smooths = [float(x) for x in a.smooths.split(",") if x]
     leg_blends = [float(x) for x in a.leg_blends.split(",") if x]
-    det_table = scores(ablation_rows(solver, dj, dc, head, priors, blends, smooths, leg_blends), gt)
+    slows = [float(x) for x in a.smooth_slows.split(",") if x]
+    speeds = [float(x) for x in a.smooth_speeds.split(",") if x]
+    grid = (blends, smooths, leg_blends, slows, speeds)
+    det_table = scores(ablation_rows(solver, dj, dc, head, priors, *grid), gt)
     nj, nc = noisy_joints(gt, np.random.default_rng(0))
-    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, blends, smooths, leg_blends), gt)
+    noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, *grid), gt)
     gt_jitter = float(acceleration(gt).mean())
     print_table(f"MPJPE (cm) on the detector's joints, {a.dataset} ({len(gt)} frames), avatar {a.avatar}", det_table)
     print_table(f"MPJPE (cm) on noisy ground-truth joints (2 cm per axis, 10 % dropped); ground truth's jitter "

@@ -43,6 +43,7 @@ FORMAT_VERSION = 1
 ENV_SWITCH = "EGOAVATAR_MOTION_PRIOR"  # "off" turns the prior off everywhere (the paper's IK)
 # the joints the camera sees worst (knees, ankles, toes): they may take more of the prior (``blend_legs``)
 LEG_JOINTS: tuple[int, ...] = KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"]
+SPEED_SPAN = 3  # the adaptive filter's speed estimate: the joint's displacement over ±3 frames
 
 
 def prior_path(mode: str) -> Path:
@@ -140,6 +141,36 @@ def temporal_smooth(joints: np.ndarray, sigma: float) -> np.ndarray:  # [T, 25, 
     return gaussian_filter1d(joints, sigma, axis=0, mode="nearest")
 
 
+def filter_radius(sigma: float, sigma_slow: float = 0.0) -> int:
+    """Frames on each side that ``adaptive_smooth`` reads."""
+    if sigma_slow <= 0 or sigma_slow == sigma:
+        return smooth_radius(sigma)
+    return max(smooth_radius(max(sigma, sigma_slow)), SPEED_SPAN)
+
+
+def adaptive_smooth(joints: np.ndarray, sigma: float, sigma_slow: float = 0.0,
+                    speed_cm: float = 1.0) -> np.ndarray:  # [T, 25, 3] -> [T, 25, 3]
+    """``temporal_smooth`` whose width follows each joint's speed: ``sigma`` frames where the joint moves much
+    faster than ``speed_cm`` cm a frame, ``sigma_slow`` where it rests, σ = sigma + (sigma_slow − sigma) ·
+    exp(−v / speed_cm) between. Noise costs the most jitter where the motion is slow, and a wide filter costs the
+    least accuracy there (the idea of the One Euro filter, zero-phase here). The speed v is the joint's over
+    ±SPEED_SPAN frames; the ends are extended by their frame. ``sigma_slow`` 0 (or equal to ``sigma``): the fixed
+    filter exactly."""
+    if sigma_slow <= 0 or sigma_slow == sigma:
+        return temporal_smooth(joints, sigma)
+    T = len(joints)
+    t = np.arange(T)
+    fwd, back = joints[np.minimum(t + SPEED_SPAN, T - 1)], joints[np.maximum(t - SPEED_SPAN, 0)]
+    v = np.linalg.norm(fwd - back, axis=-1) * (100.0 / (2 * SPEED_SPAN))  # [T, 25] cm per frame
+    s = np.maximum(sigma + (sigma_slow - sigma) * np.exp(-v / max(speed_cm, 1e-6)), 1e-3)
+    R = filter_radius(sigma, sigma_slow)
+    k = np.arange(-R, R + 1)
+    w = np.exp(-0.5 * (k / s[..., None]) ** 2)  # [T, 25, K]
+    w /= w.sum(-1, keepdims=True)
+    x = joints[np.clip(t[:, None] + k, 0, T - 1)]  # [T, K, 25, 3]
+    return np.einsum("tjk,tkjc->tjc", w, x)
+
+
 def mirror_camera_frame(points: np.ndarray) -> np.ndarray:
     """Points in the headset camera frame [..., 25, 3] of the mirrored person (x negated, left/right swapped)."""
     out = points[..., list(KEYPOINT_MIRROR), :].copy()
@@ -209,6 +240,10 @@ class MotionPrior:
         self.blend = float(self.meta.get("blend", 1.0))
         self.blend_legs = float(self.meta.get("blend_legs", self.blend))
         self.smooth = float(self.meta.get("smooth", 0.0))
+        # windowed: the filter's width where a joint rests and the speed (cm a frame) of the change between the
+        # two (``adaptive_smooth``); files without them filter with ``smooth`` alone
+        self.smooth_slow = float(self.meta.get("smooth_slow", 0.0))
+        self.smooth_speed = float(self.meta.get("smooth_speed", 1.0))
         self.path = Path(path)
 
     @classmethod
@@ -228,31 +263,46 @@ class MotionPrior:
         """The model's blend per joint [25]: ``blend_legs`` on the legs' joints, ``blend`` elsewhere."""
         return joint_blend(self.blend, self.blend_legs)
 
+    def filter(self, blended: np.ndarray, smooth: float | None = None, smooth_slow: float | None = None,
+               smooth_speed: float | None = None) -> np.ndarray:  # [T, 25, 3] -> [T, 25, 3]
+        """The windowed mode's temporal filter over blended joints (the model's settings unless given)."""
+        return adaptive_smooth(blended, self.smooth if smooth is None else smooth,
+                               self.smooth_slow if smooth_slow is None else smooth_slow,
+                               self.smooth_speed if smooth_speed is None else smooth_speed)
+
+    @property
+    def filter_radius(self) -> int:
+        """Frames on each side of a frame that its temporal filter reads."""
+        return filter_radius(self.smooth, self.smooth_slow)
+
     def refine(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray, batch: int = 256,
                blend: float | None = None, smooth: float | None = None,
-               blend_legs: float | None = None) -> np.ndarray:
+               blend_legs: float | None = None, smooth_slow: float | None = None,
+               smooth_speed: float | None = None) -> np.ndarray:
         """A whole clip ([T, 25, 3] world, [T, 25], [T, 4, 4]) -> refined world joints [T, 25, 3].
 
         Each frame is the reference of its own window; frames before the start (and, windowed, after
         the end) are the first (last) frame repeated, flagged as padding. Detected joints are the
         ``blend`` mix of the prior's and the detector's (``blend_legs`` on the legs: default ``blend`` when
         that is given, else the model's), missing ones the prior's; windowed, the mix is then filtered over
-        time with ``smooth`` (frames; default: the model's)."""
+        time with ``smooth`` (frames; ``smooth_slow`` / ``smooth_speed``: ``adaptive_smooth``; default: the
+        model's)."""
         joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
         smooth = self.smooth if smooth is None else smooth
-        if smooth > 0 and self.mode != "windowed":
+        smooth_slow = self.smooth_slow if smooth_slow is None else smooth_slow
+        if (smooth > 0 or smooth_slow > 0) and self.mode != "windowed":
             raise InvalidInputError("only the windowed motion prior smooths over time (it reads future frames)")
         if blend_legs is None:
             blend_legs = self.blend_legs if blend is None else blend
         w = joint_blend(self.blend if blend is None else blend, blend_legs)
         out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
-        return temporal_smooth(blend_refined(out, joints, conf, w), smooth)
+        return self.filter(blend_refined(out, joints, conf, w), smooth, smooth_slow, smooth_speed)
 
     @property
     def reach(self) -> tuple[int, int]:
         """(past, future): how many frames before and after a frame its refined joints depend on (the window
         around the reference and, windowed, the temporal filter's radius)."""
-        r = smooth_radius(self.smooth)
+        r = self.filter_radius
         return self.ref + r, self.window - 1 - self.ref + r
 
     def step(self, state: PriorState, joints: np.ndarray, conf: np.ndarray,

@@ -19,10 +19,13 @@ from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import (
     MotionPrior,
     PriorState,
+    adaptive_smooth,
+    filter_radius,
     from_canonical,
     heading_frames,
     prior_path,
     refined_confidence,
+    temporal_smooth,
     to_canonical,
     window_features,
 )
@@ -161,9 +164,21 @@ def _detections_msg(joints, conf, head, t: int, stream_frames: int = 0, flow: in
 
 
 @pytest.mark.skipif(not prior_path("windowed").is_file(), reason="no committed motion prior (make motion-prior)")
-def test_an_upload_shown_its_next_frames_gets_the_windowed_prior_of_the_whole_clip(walk):
+@pytest.mark.parametrize("adaptive", [False, True], ids=["committed", "adaptive-filter"])
+def test_an_upload_shown_its_next_frames_gets_the_windowed_prior_of_the_whole_clip(walk, adaptive, tmp_path, monkeypatch):
     """What the windowed prior does to a whole clip (eval ik's windowed rows), the ik stage does to an upload frame
-    by frame, its state through the Redis codec each frame; without the next frames, or live, it is causal."""
+    by frame, its state through the Redis codec each frame; without the next frames, or live, it is causal. Also
+    with a speed-adaptive temporal filter, whose radius is wider than the fixed one's."""
+    if adaptive:
+        import shutil
+
+        (tmp_path / "models").mkdir()
+        (tmp_path / "avatars").symlink_to(AvatarBundle.open("s1").root.parent)
+        for mode in ("causal", "windowed"):
+            shutil.copy(prior_path(mode), tmp_path / "models" / prior_path(mode).name)
+        monkeypatch.setenv("EGOAVATAR_ASSETS", str(tmp_path))
+        mp.write_settings(prior_path("windowed"), "test", smooth_slow=2.0, smooth_speed=0.5)
+        assert MotionPrior.load("windowed").filter_radius == 8
     joints, head = walk
     T = 40
     head = head[:T]
@@ -375,6 +390,37 @@ def test_only_the_windowed_prior_smooths_over_time_and_settings_rewrite_only_the
     assert np.linalg.norm(smooth - joints, axis=-1).mean() < np.linalg.norm(noisy - joints, axis=-1).mean()
 
 
+def test_the_adaptive_filter_smooths_resting_joints_more_and_reads_only_its_radius():
+    """adaptive_smooth: a joint at rest, then moving fast, with 2 cm noise. At rest it is filtered more than by the
+    fixed filter (less jitter and error), at speed about as much; without a width at rest it is the fixed filter
+    exactly; a frame's output reads no frame beyond ``filter_radius``."""
+    rng = np.random.default_rng(0)
+    T = 200
+    truth = np.zeros((T, 25, 3))
+    truth[100:, :, 0] = 0.08 * np.arange(100)[:, None]  # 8 cm a frame after frame 100
+    noisy = truth + rng.normal(scale=0.02, size=truth.shape)
+    fixed = temporal_smooth(noisy, 0.8)
+    np.testing.assert_array_equal(adaptive_smooth(noisy, 0.8, 0.0), fixed)
+    np.testing.assert_array_equal(adaptive_smooth(noisy, 0.8, 0.8, 3.0), fixed)
+    adaptive = adaptive_smooth(noisy, 0.8, 2.5, 1.0)
+    rest, moving = slice(10, 90), slice(110, 190)
+
+    def err(x, s):
+        return np.linalg.norm(x[s] - truth[s], axis=-1).mean()
+
+    assert acceleration(adaptive[rest]).mean() < 0.5 * acceleration(fixed[rest]).mean()
+    assert err(adaptive, rest) < 0.8 * err(fixed, rest)
+    assert err(adaptive, moving) < 1.1 * err(fixed, moving)
+    R = filter_radius(0.8, 2.5)
+    assert R == 10
+    t = 50
+    far, near = noisy.copy(), noisy.copy()
+    far[t + R + 1] += 1.0
+    near[t + R] += 1.0
+    assert np.array_equal(adaptive_smooth(far, 0.8, 2.5, 1.0)[t], adaptive[t])
+    assert not np.array_equal(adaptive_smooth(near, 0.8, 2.5, 1.0)[t], adaptive[t])
+
+
 def test_prior_settings_command_rewrites_the_committed_prior(tmp_path, monkeypatch):
     """`egoavatar prior settings` on a copy of the committed windowed prior: the new settings load, the command is
     logged; a causal prior refuses a temporal filter with a clear error (exit 2)."""
@@ -394,7 +440,13 @@ def test_prior_settings_command_rewrites_the_committed_prior(tmp_path, monkeypat
     prior = MotionPrior.load("windowed")
     assert prior.smooth == 0.8 and prior.blend == blend  # the blend not given: kept
     assert prior.meta["settings"][-1]["command"] == "egoavatar prior settings --mode windowed --smooth 0.8"
+    r = CliRunner().invoke(app, ["prior", "settings", "--mode", "windowed", "--smooth-slow", "2", "--smooth-speed", "0.5"])
+    assert r.exit_code == 0, r.output
+    prior = MotionPrior.load("windowed")
+    assert (prior.smooth, prior.smooth_slow, prior.smooth_speed) == (0.8, 2.0, 0.5)
     r = CliRunner().invoke(app, ["prior", "settings", "--mode", "causal", "--smooth", "1"])
+    assert r.exit_code == 2 and "windowed" in r.output
+    r = CliRunner().invoke(app, ["prior", "settings", "--mode", "causal", "--smooth-slow", "1"])
     assert r.exit_code == 2 and "windowed" in r.output
 
 

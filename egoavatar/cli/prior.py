@@ -83,6 +83,11 @@ BLEND_LEGS_HELP = "The blend on the knees, ankles and toes (which the camera see
 SMOOTH_HELP = ("Windowed only: the width (σ, frames) of the zero-phase temporal filter over the blended joints, 0 for "
                "none (chosen on validation with benchmarks/prior_ablation.py).")
 
+SMOOTH_SLOW_HELP = ("Windowed only: the filter's width (σ, frames) where a joint rests; --smooth is its width at speed, "
+                    "and 0 (or --smooth's value) keeps one width.")
+SMOOTH_SPEED_HELP = ("Windowed only: the joint speed (cm a frame) over which the width goes from --smooth-slow to "
+                     "--smooth (σ = smooth + (slow − smooth)·exp(−v / speed)).")
+
 
 @app.command()
 @handle_errors
@@ -94,6 +99,8 @@ def export(
         "validation with benchmarks/prior_ablation.py)."))] = 1.0,
     smooth: Annotated[float, typer.Option(min=0.0, help=SMOOTH_HELP)] = 0.0,
     blend_legs: Annotated[float | None, typer.Option(min=0.0, max=1.0, help=BLEND_LEGS_HELP + " Default: --blend.")] = None,
+    smooth_slow: Annotated[float, typer.Option(min=0.0, help=SMOOTH_SLOW_HELP)] = 0.0,
+    smooth_speed: Annotated[float, typer.Option(min=1e-3, help=SMOOTH_SPEED_HELP)] = 1.0,
 ) -> None:
     """Export a run's best checkpoint to assets/models/motion_prior_{mode}.onnx when its validation is better."""
     import torch
@@ -121,7 +128,8 @@ def export(
             raise InvalidInputError(f"validation {new:.3f} cm is not better than the committed prior's "
                                     f"{old:.3f} cm; not replaced (--force to replace anyway)")
         console.print(f"validation {new:.3f} cm against the committed prior's {old:.3f} cm")
-    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth, blend_legs)
+    out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth, blend_legs, smooth_slow,
+                         smooth_speed)
     console.print(f"wrote {out} (validation {saved['val']:.3f} cm at step {saved['step']})")
 
 
@@ -134,11 +142,16 @@ def settings(
     smooth: Annotated[float | None, typer.Option(min=0.0, help=SMOOTH_HELP + " Unchanged if not given.")] = None,
     blend_legs: Annotated[float | None, typer.Option(min=0.0, max=1.0, help=(
         BLEND_LEGS_HELP + " Not given: unchanged where it was set apart from the blend, else it follows --blend."))] = None,
+    smooth_slow: Annotated[float | None, typer.Option(min=0.0, help=SMOOTH_SLOW_HELP + " Unchanged if not given.")] = None,
+    smooth_speed: Annotated[float | None, typer.Option(min=1e-3, help=SMOOTH_SPEED_HELP + " Unchanged if not given.")] = None,
 ) -> None:
     """Set the committed prior's runtime settings (blend, windowed temporal filter) without retraining it."""
     path = prior_path(mode)
     command = f"egoavatar prior settings --mode {mode}" + (f" --blend {blend:g}" if blend is not None else "") + \
         (f" --smooth {smooth:g}" if smooth is not None else "") + \
-        (f" --blend-legs {blend_legs:g}" if blend_legs is not None else "")
-    meta = mp.write_settings(path, command, blend, smooth, blend_legs)
-    console.print(f"{path}: blend {meta['blend']:g} (legs {meta['blend_legs']:g}), smooth {meta['smooth']:g} frames")
+        (f" --blend-legs {blend_legs:g}" if blend_legs is not None else "") + \
+        (f" --smooth-slow {smooth_slow:g}" if smooth_slow is not None else "") + \
+        (f" --smooth-speed {smooth_speed:g}" if smooth_speed is not None else "")
+    meta = mp.write_settings(path, command, blend, smooth, blend_legs, smooth_slow, smooth_speed)
+    slow = f" ({meta['smooth_slow']:g} at rest, speed {meta['smooth_speed']:g} cm/frame)" if meta["smooth_slow"] else ""
+    console.print(f"{path}: blend {meta['blend']:g} (legs {meta['blend_legs']:g}), smooth {meta['smooth']:g} frames{slow}")

@@ -34,8 +34,6 @@ from egoavatar.motion_prior import (
     prior_path,
     refine_clip,
     refined_confidence,
-    smooth_radius,
-    temporal_smooth,
 )
 from egoavatar.pipeline import state_codec
 from egoavatar.pipeline.messages import matrix, next_header, pack_floats
@@ -219,7 +217,7 @@ class IKStage(Stage, stage="ik"):
         the whole clip's ``MotionPrior.refine`` exactly, at about one window a frame (the blended refinements
         the temporal filter reads are kept)."""
         prior, seq = self.windowed, int(msg.header.seq)
-        behind, r = prior.reach[0], smooth_radius(prior.smooth)  # frames read behind; the temporal filter's radius
+        behind, r = prior.reach[0], prior.filter_radius  # frames read behind; the temporal filter's radius
         head = matrix(msg.header.camera_to_world)
         seqs, J, C, H = list(ws.seqs), list(ws.joints), list(ws.conf), list(ws.head)
         seqs.append(seq), J.append(joints), C.append(conf), H.append(head)
@@ -245,7 +243,7 @@ class IKStage(Stage, stage="ik"):
             out = refine_clip(prior.run_windows, J, C, H, prior.window, prior.ref, frames=np.asarray(todo))
             for f, b in zip(todo, blend_refined(out, J[todo], C[todo], prior.weights), strict=True):
                 blended[seqs[f]] = b
-        refined = temporal_smooth(np.stack([blended[seqs[f]] for f in frames]), prior.smooth)[centre - frames[0]]
+        refined = prior.filter(np.stack([blended[seqs[f]] for f in frames]))[centre - frames[0]]
         lo = max(0, centre + 1 - behind)  # what the next frame reads behind it: up to and including this one
         nxt = WindowedState(seqs[lo:centre + 1], list(J[lo:centre + 1]), list(C[lo:centre + 1]),
                             list(H[lo:centre + 1]), {q: b for q, b in blended.items() if q > seq - r})
