@@ -6,7 +6,7 @@ Run: .venv/bin/python benchmarks/prior_ablation.py --avatar s1 --dataset data/s1
 (choose on a validation capture such as data/s1_prior_val; a test capture only reports).
 
 The rule (docs/BENCHMARKS.md, MotionPrior): per mode, the lowest MPJPE on the detector's joints among the
-settings (blend, the legs' blend; windowed: and the temporal filter) whose noisy-ground-truth MPJPE stays within 5 % of the IK
+settings (blend, the legs' blend; windowed: and the temporal filter; causal: and the One Euro filter) whose noisy-ground-truth MPJPE stays within 5 % of the IK
 alone's and whose jitter on noisy ground truth is at most the ground truth's + 20 % (the jitter bound is dropped
 where no setting meets it); printed at the end."""
 
@@ -65,7 +65,7 @@ def _filter_key(smooth: float, slow: float, speed: float) -> tuple[float, float,
 def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
                   priors: dict[str, MotionPrior], blends: list[float],
                   smooths: list[float], leg_blends: list[float] = (), slows: list[float] = (),
-                  speeds: list[float] = (1.0,)) -> dict[str, np.ndarray]:
+                  speeds: list[float] = (1.0,), euros: list[tuple[float, float]] = ()) -> dict[str, np.ndarray]:
     """Every variant's world joints [T, 25, 3] on one input ([T, 25, 3], [T, 25], headset poses [T, 4, 4])."""
     rows = {"input": joints, "IK without the prior": solver.keypoints(stream_ik(solver, joints, conf))}
     for sm in smooths:  # the filter alone, to tell what the learned prior adds to it
@@ -78,7 +78,15 @@ def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: 
         for w in sorted({1.0, prior.blend, *blends}, reverse=True):
             for wl in sorted({w, *leg_blends} | ({prior.blend_legs} if w == prior.blend else set()), reverse=True):
                 blended = blend_refined(alone, joints, conf, joint_blend(w, wl))  # as MotionPrior.refine
-                for sm, sl, sp in filters(prior, smooths, slows, speeds) if mode == "windowed" else [(0.0, 0.0, 1.0)]:
+                if mode == "causal":
+                    for cut, beta in sorted({(0.0, 0.0), (prior.euro_cutoff, prior.euro_beta), *euros}):
+                        refined = prior.causal_filter(blended, None, (cut, beta))[0]
+                        model = (w, wl, cut, beta) == (prior.blend, prior.blend_legs, prior.euro_cutoff, prior.euro_beta)
+                        euro = f", One Euro {cut:g}/{beta:g}" if cut else ""
+                        rows[row_name(mode, w, 0.0, wl).replace(", + IK", f"{euro}, + IK")
+                             + (" (the model's)" if model else "")] = solver.keypoints(stream_ik(solver, refined, ik_conf))
+                    continue
+                for sm, sl, sp in filters(prior, smooths, slows, speeds):
                     refined = prior.filter(blended, sm, sl, sp)
                     model = (w, wl) == (prior.blend, prior.blend_legs) and _filter_key(sm, sl, sp) == model_filter
                     rows[row_name(mode, w, sm, wl, sl, sp) + (" (the model's)" if model else "")] = \
@@ -118,6 +126,8 @@ def main() -> None:
                          "below it (motion_prior.adaptive_smooth)")
     ap.add_argument("--smooth-speeds", default="1",
                     help="windowed: the adaptive filter's speeds (cm/frame) between the two widths")
+    ap.add_argument("--euro-cutoffs", default="", help="causal: One Euro cutoffs (cycles/frame) at rest to try")
+    ap.add_argument("--euro-betas", default="0", help="causal: One Euro betas, each with every --euro-cutoffs value")
     ap.add_argument("--modes", default=",".join(MODES), help="which committed priors")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
@@ -133,7 +143,8 @@ def main() -> None:
     leg_blends = [float(x) for x in a.leg_blends.split(",") if x]
     slows = [float(x) for x in a.smooth_slows.split(",") if x]
     speeds = [float(x) for x in a.smooth_speeds.split(",") if x]
-    grid = (blends, smooths, leg_blends, slows, speeds)
+    euros = [(float(c), float(b)) for c in a.euro_cutoffs.split(",") if c for b in a.euro_betas.split(",") if b]
+    grid = (blends, smooths, leg_blends, slows, speeds, euros)
     det_table = scores(ablation_rows(solver, dj, dc, head, priors, *grid), gt)
     nj, nc = noisy_joints(gt, np.random.default_rng(0))
     noisy_table = scores(ablation_rows(solver, nj, nc, head, priors, *grid), gt)

@@ -44,6 +44,7 @@ ENV_SWITCH = "EGOAVATAR_MOTION_PRIOR"  # "off" turns the prior off everywhere (t
 # the joints the camera sees worst (knees, ankles, toes): they may take more of the prior (``blend_legs``)
 LEG_JOINTS: tuple[int, ...] = KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"]
 SPEED_SPAN = 3  # the adaptive filter's speed estimate: the joint's displacement over ±3 frames
+EURO_D_CUTOFF = 0.04  # the causal One Euro filter's speed estimate: low-passed at 1 Hz (at 25 fps), as its authors'
 
 
 def prior_path(mode: str) -> Path:
@@ -171,6 +172,39 @@ def adaptive_smooth(joints: np.ndarray, sigma: float, sigma_slow: float = 0.0,
     return np.einsum("tjk,tkjc->tjc", w, x)
 
 
+def _euro_alpha(cutoff: np.ndarray | float) -> np.ndarray:
+    """A first-order low-pass's smoothing factor at ``cutoff`` cycles a frame (a sample period of one frame)."""
+    return 1.0 / (1.0 + 1.0 / (2.0 * np.pi * np.asarray(cutoff, dtype=np.float64)))
+
+
+def one_euro(joints: np.ndarray, min_cutoff: float, beta: float, state: EuroState | None = None,
+             d_cutoff: float = EURO_D_CUTOFF) -> tuple[np.ndarray, EuroState]:  # [T, 25, 3] -> [T, 25, 3]
+    """The One Euro filter (Casiez et al. 2012), causal, per joint: a first-order low-pass whose cutoff (cycles a
+    frame) rises from ``min_cutoff`` with the joint's filtered speed v (cm a frame) as min_cutoff + beta · v, so a
+    resting joint is smoothed much and a moving one lags little. It reads no future frame; ``state`` carries it
+    from one call to the next (streaming one frame at a time gives the whole clip's output exactly)."""
+    out = np.empty_like(joints)
+    prev, dprev = (None, None) if state is None else (state.value, state.speed)
+    a_d = _euro_alpha(d_cutoff)
+    for t, x in enumerate(joints):
+        if prev is None:
+            prev, dprev = x.copy(), np.zeros_like(x)
+        else:
+            dprev = a_d * (x - prev) + (1.0 - a_d) * dprev
+            a = _euro_alpha(min_cutoff + beta * 100.0 * np.linalg.norm(dprev, axis=-1, keepdims=True))
+            prev = a * x + (1.0 - a) * prev
+        out[t] = prev
+    return out, EuroState(prev.copy(), dprev.copy())
+
+
+@dataclass
+class EuroState:
+    """``one_euro`` between calls: the last filtered joints [25, 3] and their filtered change a frame [25, 3]."""
+
+    value: np.ndarray
+    speed: np.ndarray
+
+
 def mirror_camera_frame(points: np.ndarray) -> np.ndarray:
     """Points in the headset camera frame [..., 25, 3] of the mirrored person (x negated, left/right swapped)."""
     out = points[..., list(KEYPOINT_MIRROR), :].copy()
@@ -244,6 +278,9 @@ class MotionPrior:
         # two (``adaptive_smooth``); files without them filter with ``smooth`` alone
         self.smooth_slow = float(self.meta.get("smooth_slow", 0.0))
         self.smooth_speed = float(self.meta.get("smooth_speed", 1.0))
+        # causal: the One Euro filter over the blended joints (``one_euro``; min cutoff 0: none)
+        self.euro_cutoff = float(self.meta.get("euro_cutoff", 0.0))
+        self.euro_beta = float(self.meta.get("euro_beta", 0.0))
         self.path = Path(path)
 
     @classmethod
@@ -278,7 +315,7 @@ class MotionPrior:
     def refine(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray, batch: int = 256,
                blend: float | None = None, smooth: float | None = None,
                blend_legs: float | None = None, smooth_slow: float | None = None,
-               smooth_speed: float | None = None) -> np.ndarray:
+               smooth_speed: float | None = None, euro: tuple[float, float] | None = None) -> np.ndarray:
         """A whole clip ([T, 25, 3] world, [T, 25], [T, 4, 4]) -> refined world joints [T, 25, 3].
 
         Each frame is the reference of its own window; frames before the start (and, windowed, after
@@ -286,7 +323,7 @@ class MotionPrior:
         ``blend`` mix of the prior's and the detector's (``blend_legs`` on the legs: default ``blend`` when
         that is given, else the model's), missing ones the prior's; windowed, the mix is then filtered over
         time with ``smooth`` (frames; ``smooth_slow`` / ``smooth_speed``: ``adaptive_smooth``; default: the
-        model's)."""
+        model's); causal, with the One Euro filter (``euro``: min cutoff and beta; default: the model's)."""
         joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
         smooth = self.smooth if smooth is None else smooth
         smooth_slow = self.smooth_slow if smooth_slow is None else smooth_slow
@@ -296,7 +333,19 @@ class MotionPrior:
             blend_legs = self.blend_legs if blend is None else blend
         w = joint_blend(self.blend if blend is None else blend, blend_legs)
         out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
-        return self.filter(blend_refined(out, joints, conf, w), smooth, smooth_slow, smooth_speed)
+        blended = blend_refined(out, joints, conf, w)
+        if self.mode == "causal":
+            return self.causal_filter(blended, None, euro)[0]
+        return self.filter(blended, smooth, smooth_slow, smooth_speed)
+
+    def causal_filter(self, blended: np.ndarray, state: EuroState | None = None,
+                      euro: tuple[float, float] | None = None) -> tuple[np.ndarray, EuroState | None]:
+        """The causal mode's filter over blended joints [T, 25, 3] (the model's One Euro settings unless given;
+        none: the input and no state)."""
+        cutoff, beta = (self.euro_cutoff, self.euro_beta) if euro is None else euro
+        if cutoff <= 0:
+            return blended, None
+        return one_euro(blended, cutoff, beta, state)
 
     @property
     def reach(self) -> tuple[int, int]:
@@ -316,10 +365,11 @@ class MotionPrior:
         W = self.window
         if state.joints is None:
             state = PriorState(np.repeat(j, W, 0), np.repeat(c, W, 0), np.repeat(h, W, 0), np.zeros(W, np.float32))
-        state = PriorState(np.concatenate([state.joints[1:], j]), np.concatenate([state.conf[1:], c]),
-                           np.concatenate([state.head[1:], h]), np.concatenate([state.present[1:], [1.0]]).astype(np.float32))
-        out = self.run_windows(state.joints[None], state.conf[None], state.head[None], state.present[None])
-        return blend_refined(out, j, c, self.weights)[0], state
+        window = (np.concatenate([state.joints[1:], j]), np.concatenate([state.conf[1:], c]),
+                  np.concatenate([state.head[1:], h]), np.concatenate([state.present[1:], [1.0]]).astype(np.float32))
+        out = self.run_windows(window[0][None], window[1][None], window[2][None], window[3][None])
+        out, euro = self.causal_filter(blend_refined(out, j, c, self.weights), state.euro)
+        return out[0], PriorState(*window, euro=euro)
 
 
 @dataclass
@@ -330,6 +380,7 @@ class PriorState:
     conf: np.ndarray | None = None  # [W, 25]
     head: np.ndarray | None = None  # [W, 4, 4]
     present: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # [W]
+    euro: EuroState | None = None  # the One Euro filter's, when the prior has one
 
 
 def joint_blend(blend: float, blend_legs: float) -> np.ndarray:  # -> [25]

@@ -23,6 +23,7 @@ from egoavatar.motion_prior import (
     filter_radius,
     from_canonical,
     heading_frames,
+    one_euro,
     prior_path,
     refined_confidence,
     temporal_smooth,
@@ -99,7 +100,20 @@ def test_features_are_invariant_to_where_the_performance_happens(walk):
     np.testing.assert_allclose(f1, f2, atol=1e-5)
 
 
-def test_causal_prior_never_reads_a_future_frame(tiny_prior, walk):
+@pytest.fixture(params=["network", "one-euro"])
+def causal_prior(request, tiny_prior, tmp_path):
+    """The tiny causal prior as exported, and a copy with half the detector's joints and the One Euro filter."""
+    if request.param == "network":
+        return tiny_prior
+    import shutil
+
+    path = shutil.copy(tiny_prior.path, tmp_path / "euro.onnx")
+    mp.write_settings(Path(path), "test", blend=0.5, euro_cutoff=0.05, euro_beta=0.1)
+    return MotionPrior(path)
+
+
+def test_causal_prior_never_reads_a_future_frame(causal_prior, walk):
+    tiny_prior = causal_prior
     joints, head = walk
     conf = np.ones(joints.shape[:2])
     out = tiny_prior.refine(joints, conf, head)
@@ -111,14 +125,41 @@ def test_causal_prior_never_reads_a_future_frame(tiny_prior, walk):
     assert not np.allclose(out[t + 1:], out2[t + 1:])
 
 
-def test_streaming_equals_the_whole_clip(tiny_prior, walk):
+def test_streaming_equals_the_whole_clip(causal_prior, walk):
+    """Frame by frame, the state through the Redis codec each frame (as the ik stage keeps it), is the whole clip."""
+    from egoavatar.pipeline import state_codec
+
     joints, head = walk
     conf = np.random.default_rng(1).uniform(0.2, 1.0, joints.shape[:2])
-    batch = tiny_prior.refine(joints, conf, head)
+    batch = causal_prior.refine(joints, conf, head)
     st = PriorState()
     for t in range(30):
-        out, st = tiny_prior.step(st, joints[t], conf[t], head[t])
+        out, st = causal_prior.step(st, joints[t], conf[t], head[t])
+        st = state_codec.decode(state_codec.encode(st))
         np.testing.assert_allclose(out, batch[t], atol=1e-5)
+    assert (st.euro is None) == (causal_prior.euro_cutoff == 0)
+
+
+def test_the_one_euro_filter_smooths_a_resting_joint_and_follows_a_moving_one():
+    """one_euro: 2 cm noise on a joint at rest, then moving at 8 cm a frame: at rest far less jitter and error than
+    the input; moving, a lag of under a frame's motion; whole clip = two halves with the state carried."""
+    rng = np.random.default_rng(0)
+    T = 200
+    truth = np.zeros((T, 25, 3))
+    truth[100:, :, 0] = 0.08 * np.arange(100)[:, None]
+    noisy = truth + rng.normal(scale=0.02, size=truth.shape)
+    out, _ = one_euro(noisy, 0.02, 0.05)
+    rest, moving = slice(20, 90), slice(120, 200)
+
+    def err(x, s):
+        return np.linalg.norm(x[s] - truth[s], axis=-1).mean()
+
+    assert acceleration(out[rest]).mean() < 0.3 * acceleration(noisy[rest]).mean()
+    assert err(out, rest) < 0.5 * err(noisy, rest)
+    assert err(out, moving) < 0.08 + err(noisy, moving)  # lags less than one frame's 8 cm beyond the noise
+    first, st = one_euro(noisy[:77], 0.02, 0.05)
+    second, _ = one_euro(noisy[77:], 0.02, 0.05, st)
+    np.testing.assert_array_equal(np.concatenate([first, second]), out)
 
 
 def test_bad_input_is_refused(tiny_prior, walk):

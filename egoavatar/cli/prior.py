@@ -85,6 +85,9 @@ SMOOTH_HELP = ("Windowed only: the width (σ, frames) of the zero-phase temporal
 
 SMOOTH_SLOW_HELP = ("Windowed only: the filter's width (σ, frames) where a joint rests; --smooth is its width at speed, "
                     "and 0 (or --smooth's value) keeps one width.")
+EURO_CUTOFF_HELP = ("Causal only: the One Euro filter's cutoff (cycles a frame) for a resting joint, 0 for no filter "
+                    "(motion_prior.one_euro).")
+EURO_BETA_HELP = "Causal only: how fast the One Euro filter's cutoff rises with a joint's speed ((cycles/frame) per cm/frame)."
 SMOOTH_SPEED_HELP = ("Windowed only: the joint speed (cm a frame) over which the width goes from --smooth-slow to "
                      "--smooth (σ = smooth + (slow − smooth)·exp(−v / speed)).")
 
@@ -101,6 +104,8 @@ def export(
     blend_legs: Annotated[float | None, typer.Option(min=0.0, max=1.0, help=BLEND_LEGS_HELP + " Default: --blend.")] = None,
     smooth_slow: Annotated[float, typer.Option(min=0.0, help=SMOOTH_SLOW_HELP)] = 0.0,
     smooth_speed: Annotated[float, typer.Option(min=1e-3, help=SMOOTH_SPEED_HELP)] = 1.0,
+    euro_cutoff: Annotated[float, typer.Option(min=0.0, help=EURO_CUTOFF_HELP)] = 0.0,
+    euro_beta: Annotated[float, typer.Option(min=0.0, help=EURO_BETA_HELP)] = 0.0,
 ) -> None:
     """Export a run's best checkpoint to assets/models/motion_prior_{mode}.onnx when its validation is better."""
     import torch
@@ -129,7 +134,7 @@ def export(
                                     f"{old:.3f} cm; not replaced (--force to replace anyway)")
         console.print(f"validation {new:.3f} cm against the committed prior's {old:.3f} cm")
     out = mp.export_onnx(checkpoint, target, hist["runs"], blend, hist["history"], smooth, blend_legs, smooth_slow,
-                         smooth_speed)
+                         smooth_speed, euro_cutoff, euro_beta)
     console.print(f"wrote {out} (validation {saved['val']:.3f} cm at step {saved['step']})")
 
 
@@ -144,6 +149,8 @@ def settings(
         BLEND_LEGS_HELP + " Not given: unchanged where it was set apart from the blend, else it follows --blend."))] = None,
     smooth_slow: Annotated[float | None, typer.Option(min=0.0, help=SMOOTH_SLOW_HELP + " Unchanged if not given.")] = None,
     smooth_speed: Annotated[float | None, typer.Option(min=1e-3, help=SMOOTH_SPEED_HELP + " Unchanged if not given.")] = None,
+    euro_cutoff: Annotated[float | None, typer.Option(min=0.0, help=EURO_CUTOFF_HELP + " Unchanged if not given.")] = None,
+    euro_beta: Annotated[float | None, typer.Option(min=0.0, help=EURO_BETA_HELP + " Unchanged if not given.")] = None,
 ) -> None:
     """Set the committed prior's runtime settings (blend, windowed temporal filter) without retraining it."""
     path = prior_path(mode)
@@ -151,7 +158,11 @@ def settings(
         (f" --smooth {smooth:g}" if smooth is not None else "") + \
         (f" --blend-legs {blend_legs:g}" if blend_legs is not None else "") + \
         (f" --smooth-slow {smooth_slow:g}" if smooth_slow is not None else "") + \
-        (f" --smooth-speed {smooth_speed:g}" if smooth_speed is not None else "")
-    meta = mp.write_settings(path, command, blend, smooth, blend_legs, smooth_slow, smooth_speed)
+        (f" --smooth-speed {smooth_speed:g}" if smooth_speed is not None else "") + \
+        (f" --euro-cutoff {euro_cutoff:g}" if euro_cutoff is not None else "") + \
+        (f" --euro-beta {euro_beta:g}" if euro_beta is not None else "")
+    meta = mp.write_settings(path, command, blend, smooth, blend_legs, smooth_slow, smooth_speed, euro_cutoff, euro_beta)
     slow = f" ({meta['smooth_slow']:g} at rest, speed {meta['smooth_speed']:g} cm/frame)" if meta["smooth_slow"] else ""
-    console.print(f"{path}: blend {meta['blend']:g} (legs {meta['blend_legs']:g}), smooth {meta['smooth']:g} frames{slow}")
+    euro = f", One Euro cutoff {meta['euro_cutoff']:g} beta {meta['euro_beta']:g}" if meta["euro_cutoff"] else ""
+    console.print(f"{path}: blend {meta['blend']:g} (legs {meta['blend_legs']:g}), smooth {meta['smooth']:g} frames"
+                  f"{slow}{euro}")

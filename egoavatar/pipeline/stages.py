@@ -27,6 +27,7 @@ from egoavatar.ik_solver import IKSessionState, IKSolver
 from egoavatar.lru import LRU
 from egoavatar.motion_deformer import MotionDeformer
 from egoavatar.motion_prior import (
+    EuroState,
     MotionPrior,
     PriorState,
     blend_refined,
@@ -134,6 +135,7 @@ class PoseStage(Stage, stage="pose"):
 
 # ----------------------------------------------------------------------------- IK
 state_codec.register(PriorState)
+state_codec.register(EuroState)
 
 
 state_codec.register(IKSessionState)

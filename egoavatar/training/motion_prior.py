@@ -438,7 +438,8 @@ def plot_curves(history: list[dict], path: Path, title: str) -> None:
 
 def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | None = None, blend: float = 1.0,
                 history: list[dict] | None = None, smooth: float = 0.0, blend_legs: float | None = None,
-                smooth_slow: float = 0.0, smooth_speed: float = 1.0) -> Path:
+                smooth_slow: float = 0.0, smooth_speed: float = 1.0, euro_cutoff: float = 0.0,
+                euro_beta: float = 0.0) -> Path:
     """A best.pt -> the ONNX prior (input ``window`` [B, W, F], output ``joints`` [B, 25, 3]) with its metadata
     (the runs and the validation history too, so that a later run can start from this file)."""
     if not checkpoint.is_file():
@@ -446,7 +447,8 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
     saved = torch.load(checkpoint, weights_only=False)
     cfg = PriorConfig(**saved["config"])
     blend_legs = blend if blend_legs is None else blend_legs
-    _check_settings(cfg.mode, blend, smooth, blend_legs, smooth_slow, smooth_speed)  # before anything is written
+    # before anything is written
+    _check_settings(cfg.mode, blend, smooth, blend_legs, smooth_slow, smooth_speed, euro_cutoff, euro_beta)
     net = build_net(cfg)
     net.load_state_dict(saved["model"])
     net.eval()
@@ -459,15 +461,16 @@ def export_onnx(checkpoint: Path, out: Path | None = None, runs: list[dict] | No
     meta = {"format_version": FORMAT_VERSION, "mode": cfg.mode, "kind": cfg.kind, "window": cfg.window, "ref": cfg.ref,
             "causal_conv": cfg.causal_conv,
             "step": saved["step"], "val_mpjpe_cm": round(saved["val"], 4), "blend": blend, "blend_legs": blend_legs,
-            "smooth": smooth, "smooth_slow": smooth_slow, "smooth_speed": smooth_speed,
-            "runs": runs or [], "history": history or []}
+            "smooth": smooth, "smooth_slow": smooth_slow, "smooth_speed": smooth_speed, "euro_cutoff": euro_cutoff,
+            "euro_beta": euro_beta, "runs": runs or [], "history": history or []}
     model.metadata_props.add(key=META_KEY, value=json.dumps(meta))
     onnx.save(model, str(out))
     return out
 
 
 def _check_settings(mode: str, blend: float, smooth: float, blend_legs: float | None = None,
-                    smooth_slow: float = 0.0, smooth_speed: float = 1.0) -> None:
+                    smooth_slow: float = 0.0, smooth_speed: float = 1.0, euro_cutoff: float = 0.0,
+                    euro_beta: float = 0.0) -> None:
     for name, w in (("blend", blend), ("blend_legs", blend if blend_legs is None else blend_legs)):
         if not 0.0 <= w <= 1.0:
             raise InvalidInputError(f"{name} must be in [0, 1], got {w}")
@@ -477,11 +480,15 @@ def _check_settings(mode: str, blend: float, smooth: float, blend_legs: float | 
                                     f"read future frames); got {v}")
     if not smooth_speed > 0:
         raise InvalidInputError(f"smooth_speed must be > 0 cm a frame, got {smooth_speed}")
+    if euro_cutoff < 0 or euro_beta < 0 or ((euro_cutoff > 0 or euro_beta > 0) and mode != "causal"):
+        raise InvalidInputError(f"the One Euro filter (cutoff {euro_cutoff}, beta {euro_beta}) needs values ≥ 0, and "
+                                f"is the causal prior's (the windowed one filters with --smooth)")
 
 
 def write_settings(path: Path, command: str, blend: float | None = None, smooth: float | None = None,
                    blend_legs: float | None = None, smooth_slow: float | None = None,
-                   smooth_speed: float | None = None) -> dict:
+                   smooth_speed: float | None = None, euro_cutoff: float | None = None,
+                   euro_beta: float | None = None) -> dict:
     """Change a prior's runtime settings (the blends, the windowed temporal filter) in its ONNX metadata, the
     weights untouched; the change is appended to the metadata's ``settings`` log. -> the new metadata.
     ``blend_legs`` not given: unchanged where it was set apart from ``blend``, else it follows ``blend``."""
@@ -500,12 +507,13 @@ def write_settings(path: Path, command: str, blend: float | None = None, smooth:
     smooth = float(meta.get("smooth", 0.0)) if smooth is None else smooth
     smooth_slow = float(meta.get("smooth_slow", 0.0)) if smooth_slow is None else smooth_slow
     smooth_speed = float(meta.get("smooth_speed", 1.0)) if smooth_speed is None else smooth_speed
-    _check_settings(meta["mode"], blend, smooth, blend_legs, smooth_slow, smooth_speed)
-    meta["blend"], meta["blend_legs"], meta["smooth"] = blend, blend_legs, smooth
-    meta["smooth_slow"], meta["smooth_speed"] = smooth_slow, smooth_speed
-    meta.setdefault("settings", []).append({"command": command, "blend": blend, "blend_legs": blend_legs,
-                                            "smooth": smooth, "smooth_slow": smooth_slow,
-                                            "smooth_speed": smooth_speed})
+    euro_cutoff = float(meta.get("euro_cutoff", 0.0)) if euro_cutoff is None else euro_cutoff
+    euro_beta = float(meta.get("euro_beta", 0.0)) if euro_beta is None else euro_beta
+    _check_settings(meta["mode"], blend, smooth, blend_legs, smooth_slow, smooth_speed, euro_cutoff, euro_beta)
+    new = {"blend": blend, "blend_legs": blend_legs, "smooth": smooth, "smooth_slow": smooth_slow,
+           "smooth_speed": smooth_speed, "euro_cutoff": euro_cutoff, "euro_beta": euro_beta}
+    meta.update(new)
+    meta.setdefault("settings", []).append({"command": command, **new})
     entry.value = json.dumps(meta)
     onnx.save(model, str(path))
     return meta
