@@ -338,6 +338,16 @@ def test_prior_runs_need_an_existing_model(tmp_path):
         MotionPrior(Path(tmp_path) / "nope.onnx")
 
 
+def test_export_of_a_run_without_a_best_checkpoint_says_so(tmp_path):
+    """A run that never beat its starting weights writes no best.pt: export says so (exit 2), no traceback."""
+    from typer.testing import CliRunner
+
+    from egoavatar.cli.main import app
+
+    r = CliRunner().invoke(app, ["prior", "export", "--checkpoint", str(tmp_path / "run" / "best.pt")])
+    assert r.exit_code == 2 and "did not improve" in r.output, r.output
+
+
 def test_blend_mixes_prior_and_detector_only_where_the_detector_saw_the_joint(tiny_prior, walk):
     joints, head = walk
     conf = np.ones(joints.shape[:2])

@@ -12,7 +12,7 @@ import typer
 
 from egoavatar.cli.common import console, handle_errors
 from egoavatar.dataset import StudioDataset
-from egoavatar.errors import InvalidInputError
+from egoavatar.errors import InvalidInputError, NotFoundError
 from egoavatar.motion_prior import MotionPrior, prior_path
 from egoavatar.training import motion_prior as mp
 
@@ -110,6 +110,9 @@ def export(
     """Export a run's best checkpoint to assets/models/motion_prior_{mode}.onnx when its validation is better."""
     import torch
 
+    if not checkpoint.is_file():  # a run writes best.pt only for a step that beat its starting weights
+        raise NotFoundError(f"no checkpoint {checkpoint}: the run did not improve on its starting weights, or did "
+                            f"not run; the committed prior stays")
     saved = torch.load(checkpoint, weights_only=False)
     mode = saved["config"]["mode"]
     target = prior_path(mode)
