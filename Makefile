@@ -235,17 +235,20 @@ prior-data: setup
 	test -f data/s1_prior_val/dataset.json || $(BIN)/egoavatar studio capture --subject s1 --sequence prior_val --views 0 --out data/s1_prior_val --force
 
 PRIOR_MINUTES ?= 20
-PRIOR_BLEND_CAUSAL ?= 0.5  # chosen on validation: benchmarks/prior_ablation.py (docs/BENCHMARKS.md, MotionPrior)
-PRIOR_BLEND_LEGS_CAUSAL ?= 0.75  # the knees', ankles' and toes' blend, chosen the same way
+PRIOR_BLEND_CAUSAL ?= 0.6  # chosen on validation: benchmarks/prior_ablation.py (docs/BENCHMARKS.md, MotionPrior)
+PRIOR_BLEND_LEGS_CAUSAL ?= 0.85  # the knees', ankles' and toes' blend, chosen the same way
 PRIOR_BLEND_WINDOWED ?= 0.5
-PRIOR_BLEND_LEGS_WINDOWED ?= 0.75
+PRIOR_BLEND_LEGS_WINDOWED ?= 0.85
 PRIOR_SMOOTH_WINDOWED ?= 0.8  # the windowed prior's temporal filter (σ, frames), chosen the same way
+PRIOR_SMOOTH_SLOW_WINDOWED ?= 2  # its width where a joint rests (adaptive_smooth), chosen the same way
+PRIOR_SMOOTH_SPEED_WINDOWED ?= 1  # the speed (cm/frame) between the two widths
 motion-prior: prior-data
 	$(BIN)/egoavatar prior train --mode causal --causal-conv --dense 0.5 --minutes $(PRIOR_MINUTES) --run runs/prior/causal_tcn_cc $(PRIOR_PAIRS)
 	-$(BIN)/egoavatar prior export --checkpoint runs/prior/causal_tcn_cc/best.pt --blend $(PRIOR_BLEND_CAUSAL) \
 		--blend-legs $(PRIOR_BLEND_LEGS_CAUSAL)
 	$(BIN)/egoavatar prior train --mode windowed --window 41 --dense 0.5 --minutes $(PRIOR_MINUTES) --run runs/prior/windowed_tcn $(PRIOR_PAIRS)
 	-$(BIN)/egoavatar prior export --checkpoint runs/prior/windowed_tcn/best.pt --blend $(PRIOR_BLEND_WINDOWED) \
-		--blend-legs $(PRIOR_BLEND_LEGS_WINDOWED) --smooth $(PRIOR_SMOOTH_WINDOWED)
+		--blend-legs $(PRIOR_BLEND_LEGS_WINDOWED) --smooth $(PRIOR_SMOOTH_WINDOWED) \
+		--smooth-slow $(PRIOR_SMOOTH_SLOW_WINDOWED) --smooth-speed $(PRIOR_SMOOTH_SPEED_WINDOWED)
 	cp runs/prior/causal_tcn_cc/curves.png docs/media/motion_prior_causal_curves.png
 	cp runs/prior/windowed_tcn/curves.png docs/media/motion_prior_windowed_curves.png
