@@ -72,7 +72,7 @@ def ablation_rows(solver: IKSolver, joints: np.ndarray, conf: np.ndarray, head: 
         rows[f"IK on the input, smooth {sm:g}"] = solver.keypoints(stream_ik(solver, temporal_smooth(joints, sm), conf))
     ik_conf = refined_confidence(conf, solver.config.min_valid_joints)
     for mode, prior in priors.items():
-        alone = prior.refine(joints, conf, head, blend=1.0, smooth=0.0, smooth_slow=0.0)  # the network's joints
+        alone = prior.network(joints, conf, head)  # unblended, unfiltered: each row below blends and filters it
         rows[f"{mode} prior alone"] = alone
         model_filter = _filter_key(prior.smooth, prior.smooth_slow, prior.smooth_speed)
         for w in sorted({1.0, prior.blend, *blends}, reverse=True):

@@ -332,11 +332,17 @@ class MotionPrior:
         if blend_legs is None:
             blend_legs = self.blend_legs if blend is None else blend
         w = joint_blend(self.blend if blend is None else blend, blend_legs)
-        out = refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
-        blended = blend_refined(out, joints, conf, w)
+        blended = blend_refined(self.network(joints, conf, head_c2w, batch), joints, conf, w)
         if self.mode == "causal":
             return self.causal_filter(blended, None, euro)[0]
         return self.filter(blended, smooth, smooth_slow, smooth_speed)
+
+    def network(self, joints: np.ndarray, conf: np.ndarray, head_c2w: np.ndarray,
+                batch: int = 256) -> np.ndarray:  # [T, 25, 3], [T, 25], [T, 4, 4] -> [T, 25, 3]
+        """The network's own joints for a clip (each frame the reference of its window), before any blend or
+        filter: what its validation figure scores."""
+        joints, conf, head_c2w = _check_clip(joints, conf, head_c2w)
+        return refine_clip(self.run_windows, joints, conf, head_c2w, self.window, self.ref, batch)
 
     def causal_filter(self, blended: np.ndarray, state: EuroState | None = None,
                       euro: tuple[float, float] | None = None) -> tuple[np.ndarray, EuroState | None]:

@@ -125,8 +125,7 @@ def export(
         if val_sets:  # both scored on the same detections of the checkpoint's validation captures (the detectors
             # may have changed since the run: its own figure would then be on other input)
             runs = _runs(val_sets, console.print)
-            refine = lambda j, c, h: committed.refine(j, c, h, blend=1.0, smooth=0.0)  # noqa: E731  (the network alone)
-            old = mp.refine_and_score(refine, runs)["val_cm"]
+            old = mp.refine_and_score(committed.network, runs)["val_cm"]  # the network alone, as the run scores
             net = mp.build_net(mp.PriorConfig(**saved["config"]))
             net.load_state_dict(saved["model"])
             new = mp.refine_and_score(mp.torch_refiner(net.eval()), runs)["val_cm"]
