@@ -483,3 +483,22 @@ def test_pretrain_accumulates_from_the_committed_generic_and_adopts_only_a_bette
     third = T.pretrain_chain(replace(cfg, lr=1.0), data, target, tmp_path / "r3", "diverging", val=[val],
                              log=lambda s: None, curves=tmp_path / "c.png")
     assert not third["adopted"] and target.read_bytes() == before
+
+
+def test_leg_weight_moves_the_joint_terms_emphasis_to_the_legs_only():
+    from egoavatar.character.skeleton import KEYPOINT_GROUPS
+    legs = list(KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"])
+    others = [j for j in range(NUM_JOINTS) if j not in legs]
+    assert torch.equal(T.joint_weights(T.LossWeights()), torch.ones(NUM_JOINTS))  # the default: today's loss
+    jw = T.joint_weights(T.LossWeights(legs=3.0))
+    assert abs(float(jw.mean()) - 1.0) < 1e-6
+    np.testing.assert_allclose(jw[legs].numpy(), 3.0 * float(jw[others[0]]), rtol=1e-6)
+    np.testing.assert_allclose(jw[others].numpy(), float(jw[others[0]]), rtol=1e-6)
+    torch.manual_seed(0)
+    net = PoseNet(_crop_camera(64), SMALL).eval()
+    batch = _synthetic_batch(2, 64, seed=9)
+    with torch.no_grad():
+        plain, p0 = T.pose_loss(net, batch)
+        legs3, p3 = T.pose_loss(net, batch, T.LossWeights(legs=3.0))
+    assert p0["mpjpe_cm"] == p3["mpjpe_cm"]  # monitoring stays unweighted
+    assert float(plain) != float(legs3)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -103,6 +104,8 @@ def personalize(
                                                         "subject's frames: keeps the pretraining's pose variety.")] = None,
     rehearsal_frames: Annotated[int | None, typer.Option(help="How many generic frames to mix in (default: as many "
                                                               "as the subject's, with --rehearsal).")] = None,
+    leg_weight: Annotated[float, typer.Option(help="The knees', ankles' and toes' weight in the joint losses "
+                                                   "against the other joints' (1: all equal).")] = 1.0,
     seed: Annotated[int, typer.Option()] = 0,
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
@@ -118,6 +121,9 @@ def personalize(
         raise InvalidInputError("--rehearsal-frames needs --rehearsal DIR (the generic data)")
     cfg = T.recipe(recipe, "personalize", epochs=epochs, max_minutes=minutes, seed=seed, threads=threads,
                    rehearsal_frames=rehearsal_frames, lr=lr)
+    if leg_weight <= 0:
+        raise InvalidInputError(f"--leg-weight must be positive, got {leg_weight}")
+    cfg = replace(cfg, weights=replace(cfg.weights, legs=leg_weight))
     summary = T.personalize(cfg, datasets, bundle_dir, run or Path("runs/pose") / subject, subject, _command(),
                             init=init, val=list(val or []), rehearsal=rehearsal, log=console.print, resume=resume)
     _report(summary, bundle_dir / "pose_detector.onnx")

@@ -30,7 +30,7 @@ from torch import Tensor
 
 from egoavatar.bundle import register_component
 from egoavatar.cameras import Camera
-from egoavatar.character.skeleton import KEYPOINT_MIRROR
+from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, NUM_KEYPOINTS
 from egoavatar.dataset import StudioDataset, body_mask, find_datasets
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.evaluation.pose import evaluate_model
@@ -196,6 +196,16 @@ class LossWeights:
     joints: float = 10.0  # per metre
     silhouette: float = 1.0
     sigma_px: float = 1.5  # Gaussian target, heatmap pixels
+    # the knees', ankles' and toes' share of the joint terms against the other joints' (1: all equal); the per-joint
+    # weights are normalised to mean 1, so this moves emphasis to the legs without scaling the loss
+    legs: float = 1.0
+
+
+def joint_weights(w: LossWeights) -> Tensor:  # [J], mean 1
+    """Per-joint weights of the heatmap, 2D, depth and 3D terms: ``w.legs`` on the knees, ankles and toes."""
+    jw = torch.ones(NUM_KEYPOINTS)
+    jw[list(KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"])] = float(w.legs)
+    return jw / jw.mean()
 
 
 def gaussian_targets(
@@ -222,12 +232,13 @@ def pose_loss(net: PoseNet, batch: dict[str, Tensor], w: LossWeights = LossWeigh
     logp = torch.log_softmax(hm.flatten(2), dim=-1)
     t = target.flatten(2)
     kl = (t * (torch.log(t.clamp_min(1e-12)) - logp)).sum(-1)
-    l_hm = (kl * inside).sum() / n_in
+    jw = joint_weights(w).to(kl.dtype)
+    l_hm = (kl * inside * jw).sum() / n_in
     xy = (uv + 0.5) / HEATMAP_STRIDE - 0.5
-    l_2d = ((xy - xy_t).abs().sum(-1) * inside).sum() / n_in
-    l_depth = (distance - batch["joints"].norm(dim=-1)).abs().mean()
+    l_2d = ((xy - xy_t).abs().sum(-1) * inside * jw).sum() / n_in
+    l_depth = ((distance - batch["joints"].norm(dim=-1)).abs() * jw).mean()
     err = (joints - batch["joints"]).norm(dim=-1)
-    l_3d = err.mean()
+    l_3d = (err * jw).mean()
     st = batch["silhouette"]
     l_bce = F.binary_cross_entropy_with_logits(sil, st)
     p = torch.sigmoid(sil)
@@ -236,7 +247,7 @@ def pose_loss(net: PoseNet, batch: dict[str, Tensor], w: LossWeights = LossWeigh
     total = w.heatmap * l_hm + w.soft_argmax * l_2d + w.depth * l_depth + w.joints * l_3d + w.silhouette * l_sil
     parts = {k: float(v.detach()) for k, v in (("loss", total), ("heatmap", l_hm), ("soft_argmax_px", l_2d),
                                                ("depth_m", l_depth), ("joints_m", l_3d), ("silhouette", l_sil))}
-    parts["mpjpe_cm"] = parts["joints_m"] * 100.0
+    parts["mpjpe_cm"] = float(err.detach().mean()) * 100.0  # unweighted, whatever ``w.legs``
     return total, parts
 
 
