@@ -60,6 +60,19 @@ def register_component(bundle_dir: Path, name: str, file: str, command: str, sub
     return manifest
 
 
+def append_to_component(bundle_dir: Path, name: str, key: str, item: dict[str, Any]) -> bool:
+    """Append ``item`` to the list ``key`` of a registered component's manifest entry, its file, hash and
+    command untouched (a training run that was not adopted); False when the component is not registered."""
+    path = bundle_dir / MANIFEST
+    manifest = json.loads(path.read_text()) if path.is_file() else {}
+    entry = manifest.get("components", {}).get(name)
+    if entry is None:
+        return False
+    entry.setdefault(key, []).append(item)
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return True
+
+
 @dataclass
 class AvatarBundle:
     root: Path

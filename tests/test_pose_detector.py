@@ -455,6 +455,12 @@ def test_personalize_adopts_only_a_better_validation_and_extends_the_chain(tmp_p
     third = T.personalize(replace(cfg, lr=1.0), parts, bundle, tmp_path / "r3", "s1", "diverging", val=[val],
                           log=lambda s: None, curves=tmp_path / "c.png")
     assert not third["adopted"] and (bundle / "pose_detector.onnx").read_bytes() == (tmp_path / "keep.onnx").read_bytes()
+    # the rejected runs stay on record beside the chain; the committed entry (hash, command, runs) is unchanged
+    after = json.loads((bundle / "manifest.json").read_text())["components"]["pose_detector"]
+    rejected = [r["command"] for r in after["rejected_runs"]]
+    assert rejected == (["diverging"] if second["adopted"] else ["second", "diverging"])
+    assert after["rejected_runs"][-1]["val_mpjpe_cm"] >= after["rejected_runs"][-1]["committed_val_mpjpe_cm"]
+    assert {k: after[k] for k in ("sha256", "command", "runs")} == {k: manifest[k] for k in ("sha256", "command", "runs")}
 
 
 @pytest.mark.slow
@@ -483,6 +489,8 @@ def test_pretrain_accumulates_from_the_committed_generic_and_adopts_only_a_bette
     third = T.pretrain_chain(replace(cfg, lr=1.0), data, target, tmp_path / "r3", "diverging", val=[val],
                              log=lambda s: None, curves=tmp_path / "c.png")
     assert not third["adopted"] and target.read_bytes() == before
+    entry = json.loads((target.parent / "manifest.json").read_text())["components"]["generic"]
+    assert entry["rejected_runs"][-1]["command"] == "diverging" and len(entry["runs"]) == len(runs)
 
 
 def test_leg_weight_moves_the_joint_terms_emphasis_to_the_legs_only():
