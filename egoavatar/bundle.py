@@ -40,10 +40,14 @@ def resolve_bundle_dir(avatar: str | Path) -> Path:
     raise NotFoundError(f"unknown avatar {str(avatar)!r}; known: {', '.join(known) or 'none'}")
 
 
+# a component's history that outlives re-registering it (the runs of its chain that were not adopted)
+KEPT_ON_REREGISTER = ("rejected_runs",)
+
+
 def register_component(bundle_dir: Path, name: str, file: str, command: str, subject: str,
                        extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Add or replace one component in the manifest (creating it), recording its hash, command and ``extra``
-    fields (a training chain's ``runs``)."""
+    fields (a training chain's ``runs``); a replaced entry's ``KEPT_ON_REREGISTER`` fields carry over."""
     bundle_dir.mkdir(parents=True, exist_ok=True)
     path = bundle_dir / MANIFEST
     manifest = (json.loads(path.read_text()) if path.is_file()
@@ -51,9 +55,10 @@ def register_component(bundle_dir: Path, name: str, file: str, command: str, sub
     manifest["subject"] = subject
     manifest["created_by"] = command if not manifest.get("created_by") else manifest["created_by"]
     target = bundle_dir / file
+    kept = {k: v for k, v in manifest["components"].get(name, {}).items() if k in KEPT_ON_REREGISTER}
     manifest["components"][name] = {
         "file": file, "sha256": sha256_file(target), "bytes": target.stat().st_size, "command": command,
-        **(extra or {}),
+        **kept, **(extra or {}),
     }
     manifest["components"] = dict(sorted(manifest["components"].items()))
     path.write_text(json.dumps(manifest, indent=2) + "\n")

@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from egoavatar.bundle import AvatarBundle, register_component
+from egoavatar.bundle import AvatarBundle, append_to_component, register_component
 from egoavatar.character.model import Character
 from egoavatar.errors import BundleError, CharacterFileError, NotFoundError
 from egoavatar.paths import avatars_dir
@@ -107,6 +107,17 @@ def test_register_component_records_hash_and_command(tmp_path):
     m = register_component(tmp_path, "x", "x.bin", "make x", "s9")
     assert m["components"]["x"]["sha256"].startswith("ba7816bf")
     assert json.loads((tmp_path / "manifest.json").read_text())["components"]["x"]["command"] == "make x"
+
+
+def test_rejected_runs_survive_the_component_being_registered_again(tmp_path):
+    (tmp_path / "x.bin").write_bytes(b"abc")
+    assert not append_to_component(tmp_path, "x", "rejected_runs", {"run_dir": "r0"})  # not registered yet
+    register_component(tmp_path, "x", "x.bin", "run 1", "s9", extra={"runs": [1]})
+    assert append_to_component(tmp_path, "x", "rejected_runs", {"run_dir": "r2"})
+    (tmp_path / "x.bin").write_bytes(b"abcd")
+    entry = register_component(tmp_path, "x", "x.bin", "run 3", "s9", extra={"runs": [1, 3]})["components"]["x"]
+    assert entry["rejected_runs"] == [{"run_dir": "r2"}] and entry["runs"] == [1, 3] and entry["command"] == "run 3"
+    assert entry["bytes"] == 4
 
 
 def test_unknown_avatar():
