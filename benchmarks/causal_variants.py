@@ -19,15 +19,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-from prior_ablation import print_table, scores
+from prior_ablation import load_capture, print_table, scores
 
-from egoavatar.bundle import AvatarBundle
-from egoavatar.dataset import StudioDataset
 from egoavatar.evaluation.ik import noisy_joints
 from egoavatar.evaluation.paper import stream_ik
 from egoavatar.ik_solver import IKSolver
 from egoavatar.motion_prior import MotionPrior, blend_refined, refined_confidence
-from egoavatar.training.motion_prior import detections
 
 
 def feedback(prior: MotionPrior, joints: np.ndarray, conf: np.ndarray, head: np.ndarray,
@@ -93,13 +90,9 @@ def main() -> None:
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    m = StudioDataset(a.dataset).motion()
-    gt, head = m["joints_world"].astype(np.float64), m["head_pose"].astype(np.float64)
-    bundle = AvatarBundle.open(a.avatar)
-    det = detections(bundle.path("pose_detector"), a.dataset, log=lambda m: None)
+    gt, head, dj, dc, bundle = load_capture(a.avatar, a.dataset)
     solver, prior = IKSolver.from_bundle(bundle), MotionPrior.load("causal")
-    tables = {"detector": scores(variants(solver, prior, det["joints"].astype(np.float64),
-                                          det["conf"].astype(np.float64), head), gt)}
+    tables = {"detector": scores(variants(solver, prior, dj, dc, head), gt)}
     nj, nc = noisy_joints(gt, np.random.default_rng(0))
     tables["noisy_gt"] = scores(variants(solver, prior, nj, nc, head), gt)
     for name, t in tables.items():

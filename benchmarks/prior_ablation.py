@@ -103,6 +103,16 @@ def scores(rows: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, dict[str, f
     return table
 
 
+def load_capture(avatar: str, dataset: Path) -> tuple[np.ndarray, ...]:
+    """A capture's ground-truth joints [T, 25, 3] and headset poses [T, 4, 4], the avatar's detections of it
+    (joints [T, 25, 3], confidences [T, 25]; cached) and the avatar's bundle."""
+    m = StudioDataset(dataset).motion()
+    bundle = AvatarBundle.open(avatar)
+    det = detections(bundle.path("pose_detector"), dataset, log=lambda m: None)
+    return (m["joints_world"].astype(np.float64), m["head_pose"].astype(np.float64),
+            det["joints"].astype(np.float64), det["conf"].astype(np.float64), bundle)
+
+
 def print_table(title: str, table: dict[str, dict[str, float]]) -> None:
     groups = ["all", *KEYPOINT_GROUPS, "jitter"]
     print(f"\n{title}\n\n| | " + " | ".join(groups) + " |")
@@ -131,11 +141,7 @@ def main() -> None:
     ap.add_argument("--modes", default=",".join(MODES), help="which committed priors")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    m = StudioDataset(a.dataset).motion()
-    gt, head = m["joints_world"].astype(np.float64), m["head_pose"].astype(np.float64)
-    bundle = AvatarBundle.open(a.avatar)
-    det = detections(bundle.path("pose_detector"), a.dataset, log=lambda m: None)
-    dj, dc = det["joints"].astype(np.float64), det["conf"].astype(np.float64)
+    gt, head, dj, dc, bundle = load_capture(a.avatar, a.dataset)
     solver = IKSolver.from_bundle(bundle)
     priors = {mode: MotionPrior.load(mode) for mode in a.modes.split(",") if prior_path(mode).is_file()}
     blends = [float(x) for x in a.blends.split(",") if x]
