@@ -31,7 +31,7 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 from torch import Tensor, nn
 
-from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, NUM_KEYPOINTS
+from egoavatar.character.skeleton import KEYPOINT_MIRROR, LEG_JOINTS, NUM_KEYPOINTS
 from egoavatar.errors import InvalidInputError
 from egoavatar.onnx_model import load_onnx_model
 from egoavatar.paths import assets_dir
@@ -41,8 +41,6 @@ FEATURES = NUM_KEYPOINTS * 3 + NUM_KEYPOINTS + 6 + 3 + 1  # joints, confidences,
 META_KEY = "egoavatar.motion_prior"
 FORMAT_VERSION = 1
 ENV_SWITCH = "EGOAVATAR_MOTION_PRIOR"  # "off" turns the prior off everywhere (the paper's IK)
-# the joints the camera sees worst (knees, ankles, toes): they may take more of the prior (``blend_legs``)
-LEG_JOINTS: tuple[int, ...] = KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"]
 SPEED_SPAN = 3  # the adaptive filter's speed estimate: the joint's displacement over ±3 frames
 EURO_D_CUTOFF = 0.04  # the causal One Euro filter's speed estimate: low-passed at 1 Hz (at 25 fps), as its authors'
 

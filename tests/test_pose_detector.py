@@ -494,8 +494,8 @@ def test_pretrain_accumulates_from_the_committed_generic_and_adopts_only_a_bette
 
 
 def test_leg_weight_moves_the_joint_terms_emphasis_to_the_legs_only():
-    from egoavatar.character.skeleton import KEYPOINT_GROUPS
-    legs = list(KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"])
+    from egoavatar.character.skeleton import LEG_JOINTS
+    legs = list(LEG_JOINTS)
     others = [j for j in range(NUM_JOINTS) if j not in legs]
     assert torch.equal(T.joint_weights(T.LossWeights()), torch.ones(NUM_JOINTS))  # the default: today's loss
     jw = T.joint_weights(T.LossWeights(legs=3.0))

@@ -229,6 +229,9 @@ _GROUP_KEYS = {"neck/head": ("neck", "head"), "shoulders": ("shoulder",), "elbow
                "wrists/hands": ("wrist", "_root"), "hips": ("hip",), "knees": ("knee",), "ankles/toes": ("ankle", "toe")}
 KEYPOINT_GROUPS: dict[str, tuple[int, ...]] = {
     g: tuple(i for i, n in enumerate(KEYPOINT_NAMES) if any(k in n for k in keys)) for g, keys in _GROUP_KEYS.items()}
+# the joints the down-facing camera sees worst (knees, ankles, toes): the motion prior's ``blend_legs``, the
+# detector's ``--leg-weight``
+LEG_JOINTS: tuple[int, ...] = KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"]
 
 # index of each keypoint's left/right counterpart (itself on the midline): a mirrored body's keypoints
 KEYPOINT_MIRROR: tuple[int, ...] = tuple(KEYPOINT_NAMES.index(_mirror(n)) for n in KEYPOINT_NAMES)

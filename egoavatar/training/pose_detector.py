@@ -30,7 +30,7 @@ from torch import Tensor
 
 from egoavatar.bundle import append_to_component, register_component
 from egoavatar.cameras import Camera
-from egoavatar.character.skeleton import KEYPOINT_GROUPS, KEYPOINT_MIRROR, NUM_KEYPOINTS
+from egoavatar.character.skeleton import KEYPOINT_MIRROR, LEG_JOINTS, NUM_KEYPOINTS
 from egoavatar.dataset import StudioDataset, body_mask, find_datasets
 from egoavatar.errors import ArtifactError, InvalidInputError
 from egoavatar.evaluation.pose import evaluate_model
@@ -204,7 +204,7 @@ class LossWeights:
 def joint_weights(w: LossWeights) -> Tensor:  # [J], mean 1
     """Per-joint weights of the heatmap, 2D, depth and 3D terms: ``w.legs`` on the knees, ankles and toes."""
     jw = torch.ones(NUM_KEYPOINTS)
-    jw[list(KEYPOINT_GROUPS["knees"] + KEYPOINT_GROUPS["ankles/toes"])] = float(w.legs)
+    jw[list(LEG_JOINTS)] = float(w.legs)
     return jw / jw.mean()
 
 
@@ -597,16 +597,14 @@ def plot_chain(chain: dict, path: Path, title: str = "") -> None:
 def chain_run(cfg: TrainConfig, datasets: list[Path], target: Path, run_dir: Path, command: str, stage: str,
               init: Path | None, chain: dict, register: Callable[[str, list[dict]], None], curves: Path, title: str,
               val: list[Path] | None = None, rehearsal: Path | None = None, log: Log = print,
-              resume: bool = True, component: str | None = None) -> dict:
+              resume: bool = True) -> dict:
     """One run of a detector's training chain: train from ``init`` (None: a fresh network), then adopt the result
     as ``target`` (the ONNX; its fp16 ``.safetensors`` beside it carry ``chain`` extended by this run) only when
     its MPJPE on ``val`` (studio datasets of motions outside the training data) is lower than the committed
     ``target``'s (no ``val``, or nothing committed: always). Adopting also calls ``register(command, runs)``
     (the artifact's manifest entry) and redraws ``curves`` over every run; a run that is not adopted is appended
-    to the entry's ``rejected_runs`` (``component``: the entry's name, default ``target``'s stem). Returns the
-    run's summary (``adopted``, validation figures, ``candidate`` ONNX)."""
+    to the entry's ``rejected_runs`` (the entry named after ``target``'s stem). Returns the run's summary (``adopted``, validation figures, ``candidate`` ONNX)."""
     weights = target.with_suffix(".safetensors")
-    component = component or target.stem
     val_sets = [d for v in (val or []) for d in find_datasets(v)]
     best = train(cfg, datasets, run_dir, init=init, resume=resume, log=log, stage=stage, rehearsal=rehearsal,
                  val_datasets=val_sets or None)
@@ -624,7 +622,7 @@ def chain_run(cfg: TrainConfig, datasets: list[Path], target: Path, run_dir: Pat
                "val_mpjpe_cm": None if new is None else round(new, 3),
                "committed_val_mpjpe_cm": None if old is None else round(old, 3), "adopted": old is None or new < old}
     if not summary["adopted"]:  # kept on record beside the chain: what was tried, and why it is not committed
-        append_to_component(target.parent, component, "rejected_runs", summary)
+        append_to_component(target.parent, target.stem, "rejected_runs", summary)
         return {**summary, "candidate": str(candidate)}
     if chain["runs"] and chain["runs"][-1].get("run_dir") == str(run_dir):  # the same run resumed: replace it
         n = len(chain["runs"])
