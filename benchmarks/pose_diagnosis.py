@@ -25,7 +25,7 @@ def group_of(name: str) -> str:
     return next((g for g, idx in KEYPOINT_GROUPS.items() if i in idx), "other")
 
 
-def diagnose(model: Path, dataset: Path, every: int, flip_test: bool = True) -> dict:
+def diagnose(model: Path, dataset: Path, every: int, flip_test: bool | None = None) -> dict:
     det = EgoPoseDetector(model, threads=1, providers=["CPUExecutionProvider"], flip_test=flip_test)
     cam = StudioDataset(dataset).ego_camera
     joints_cam, _, c2w = StudioDataset(dataset).ego_joints()
@@ -65,10 +65,11 @@ def main() -> None:
     p.add_argument("--model", type=Path, action="append", help="ONNX detector(s); default: generic + S1's")
     p.add_argument("--every", type=int, default=2)
     p.add_argument("--json", type=Path)
-    p.add_argument("--no-flip-test", action="store_true", help="one network pass per frame (default: the flip test)")
+    p.add_argument("--no-flip-test", action="store_true",
+                   help="one network pass per frame (default: as each model was made to run, usually the flip test)")
     args = p.parse_args()
     models = args.model or [generic_model_path(), AvatarBundle.open("s1").path("pose_detector")]
-    out = [diagnose(m, args.dataset, args.every, not args.no_flip_test) for m in models]
+    out = [diagnose(m, args.dataset, args.every, False if args.no_flip_test else None) for m in models]
     for r in out:
         print(f"\n{r['model']} (flip test {'on' if r['flip_test'] else 'off'}): MPJPE {r['mpjpe_cm']:.2f} cm (direction {r['direction_cm']:.2f}, "
               f"distance {r['distance_cm']:.2f}) over {r['frames']} frames")

@@ -19,6 +19,7 @@ character function M = W(T(T0, α, t, d), J(θ_τ), 𝒲) (``Character.pose``), 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -467,8 +468,15 @@ def _gather_sum(x, index, weight, out):
                 out[i, c] += w * x[j, c]
 
 
-def _elu(z: np.ndarray) -> np.ndarray:
-    return np.where(z > 0, z, np.expm1(np.minimum(z, 0)))
+@numba.njit(cache=True, nogil=True)
+def _add_elu(x, z):
+    """x += ELU(z) in place, for [n, C] float32 arrays (one pass: numpy's where/expm1/minimum made three
+    temporaries of DeltaNet's [V, 16] features per block)."""
+    n, C = x.shape
+    for i in range(n):
+        for c in range(C):
+            v = z[i, c]
+            x[i, c] += v if v > 0.0 else math.expm1(v)
 
 
 class _SplitGraph:
@@ -536,7 +544,7 @@ class _SplitGraph:
         nb = np.empty_like(x)
         for (Ws, bs), (Wn, _) in self.vert_blocks:
             _gather_sum(x, self.vert_nb, self.vert_nb_w, nb)
-            x = x + _elu(x @ Ws + bs + nb @ Wn)
+            _add_elu(x, x @ Ws + bs + nb @ Wn)
         W, b = self.vert_head
         return (x @ W + b) * np.float32(self.offset_scale)
 

@@ -367,7 +367,9 @@ class EgoPoseDetector:
     """Runs an exported EgoPoseDetector (ONNX) with onnxruntime: CPU, or CUDA when available."""
 
     def __init__(self, model_path: str | Path, threads: int = 1, providers: list[str] | None = None,
-                 flip_test: bool = True):
+                 flip_test: bool | None = None):
+        """``flip_test``: None runs the model as it was made to run (with the flip test, unless it was distilled
+        from its flip test into one pass: ``"flip_test": false`` in its metadata)."""
         self.session, self.meta = load_onnx_model(model_path, "pose detector", META_KEY, FORMAT_VERSION, threads,
                                                   providers)
         self.size = int(self.meta["size"])
@@ -376,7 +378,8 @@ class EgoPoseDetector:
         self.D = np.array(self.meta["D"])
         # the flip test needs a crop camera that mirroring maps onto itself (every model this project trains has one)
         crop = Camera("ego_crop", "opencv_fisheye", self.size, self.size, self.K_crop, np.eye(4), self.D)
-        self.flip_test = bool(flip_test) and mirror_is_exact(crop)
+        self.flip_test = bool(self.meta.get("flip_test", True) if flip_test is None else flip_test) \
+            and mirror_is_exact(crop)
 
     def crop_spec(self, camera: Camera) -> CropSpec:
         """The crop of ``camera``'s images this model was trained on (refusing other intrinsics)."""

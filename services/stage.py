@@ -48,7 +48,9 @@ class ServiceSettings(BaseSettings):
     partitions: int = 8
     max_avatars: int = 4  # avatars kept loaded per process (LRU)
     ort_threads: int = 1  # onnxruntime intra-op threads
-    pose_flip_test: bool = True  # the pose detector also runs the mirrored crop and averages (≈ 2× its network time)
+    # the pose detector also runs the mirrored crop and averages (≈ 2× its network time); None: as the model was
+    # made to run (a detector distilled from its flip test runs in one pass)
+    pose_flip_test: bool | None = None
     torch_threads: int = 1
     passthrough: bool = False  # forward frames unchanged (transport overhead runs)
     passthrough_work_s: float = 0.0

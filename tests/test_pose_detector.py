@@ -510,3 +510,51 @@ def test_leg_weight_moves_the_joint_terms_emphasis_to_the_legs_only():
         legs3, p3 = T.pose_loss(net, batch, T.LossWeights(legs=3.0))
     assert p0["mpjpe_cm"] == p3["mpjpe_cm"]  # monitoring stays unweighted
     assert float(plain) != float(legs3)
+
+
+def test_flip_distillation_teaches_one_pass_the_flip_tests_outputs(exported):
+    """Issue #25: the teacher targets are the flip test's merged outputs (the same merge as EgoPoseDetector's), and
+    training on them alone pulls one pass of the student towards them; without the term the loss ignores them."""
+    from egoavatar.pose_detector import merge_flipped
+
+    net, _, _ = exported
+    x = torch.rand(2, 3, 128, 128, generator=torch.Generator().manual_seed(5))
+    got = T.flip_teacher_targets(net, x)
+    with torch.no_grad():
+        raw = dict(zip(("joints_cam", "confidence", "silhouette", "uv", "distance"),
+                       (t.numpy() for t in net(torch.cat([x, x.flip(-1)]))), strict=True))
+    ref = merge_flipped(raw, 128)
+    for key, name in (("t_joints", "joints_cam"), ("t_uv", "uv"), ("t_distance", "distance"),
+                      ("t_silhouette", "silhouette")):
+        np.testing.assert_allclose(got[key].numpy(), ref[name], atol=1e-5 * (128 if name == "uv" else 1), err_msg=key)
+    torch.manual_seed(0)
+    teacher = PoseNet(_crop_camera(64), SMALL)
+    student = PoseNet(_crop_camera(64), SMALL)
+    student.load_state_dict(teacher.state_dict())
+    batch = _synthetic_batch(4, 64, seed=11)
+    batch.update(T.flip_teacher_targets(teacher, batch["image"]))
+    only_teacher = T.LossWeights(flip_distill=1.0)
+    assert float(T.pose_loss(student, batch)[0]) == float(T.pose_loss(student, batch, T.LossWeights())[0])
+
+    opt = torch.optim.Adam(student.parameters(), lr=3e-3)
+    gaps = [T.train_step(student, opt, batch, only_teacher)["teacher_joints_m"] for _ in range(30)]
+    assert gaps[-1] < 0.5 * gaps[0], gaps  # one pass (training mode) against the teacher's merged joints
+
+
+@pytest.mark.slow
+def test_a_flip_distilled_detector_runs_in_one_pass_by_default(tmp_path):
+    """A run with the teacher term marks its export to run without the flip test (what EgoPoseDetector and the
+    evaluation then do unless told otherwise); it needs starting weights to be the teacher."""
+    ds = _fake_dataset(tmp_path / "subject", 6, seed=3)
+    cfg = T.TrainConfig(epochs=1, batch=4, lr=1e-3, warmup_steps=0, size=64, net=SMALL, threads=1, augment=False)
+    init = T.train(cfg, [ds], tmp_path / "r0", log=lambda s: None)
+    distil = replace(cfg, weights=T.LossWeights(flip_distill=1.0))
+    with pytest.raises(InvalidInputError, match="starting weights"):
+        T.train(distil, [ds], tmp_path / "r1", log=lambda s: None)
+    best = T.train(distil, [ds], tmp_path / "r2", init=init, log=lambda s: None)
+    plain = EgoPoseDetector(T.export_onnx(init, tmp_path / "plain.onnx"), threads=1)
+    one = EgoPoseDetector(T.export_onnx(best, tmp_path / "distilled.onnx"), threads=1)
+    assert plain.flip_test and not one.flip_test
+    assert EgoPoseDetector(tmp_path / "distilled.onnx", threads=1, flip_test=True).flip_test
+    rows = [json.loads(r) for r in (tmp_path / "r2" / "log.jsonl").read_text().splitlines()]
+    assert "teacher_joints_m" in rows[-1]["train"] and "teacher_joints_m" not in rows[-1]["val"]

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from egoavatar.cli.common import console, handle_errors
+from egoavatar.cli.common import FlipTestOpt, console, handle_errors
 from egoavatar.cli.geometry import eval_geometry
 from egoavatar.evaluation.ik import eval_ik
 from egoavatar.evaluation.paper import appearance_report, markdown, orderings, paper_tables, robustness
@@ -34,7 +34,7 @@ def _emit(res: dict, json_out: Path | None) -> None:
 def pose(dataset: DatasetOpt, avatar: AvatarOpt = "assets/avatars/s1", json_out: JsonOpt = None,
          generic: Annotated[Path | None, typer.Option(help="Generic ONNX to compare with (default "
                                                           "assets/models/pose_detector_generic.onnx).")] = None,
-         flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
+         flip_test: FlipTestOpt = None,
          threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
          every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
          ) -> None:

@@ -12,7 +12,7 @@ import typer
 
 from egoavatar.bundle import resolve_bundle_dir
 from egoavatar.cli import evaluate
-from egoavatar.cli.common import console, handle_errors
+from egoavatar.cli.common import FlipTestOpt, console, handle_errors
 from egoavatar.errors import InvalidInputError
 from egoavatar.training import pose_detector as T
 
@@ -106,6 +106,10 @@ def personalize(
                                                               "as the subject's, with --rehearsal).")] = None,
     leg_weight: Annotated[float, typer.Option(help="The knees', ankles' and toes' weight in the joint losses "
                                                    "against the other joints' (1: all equal).")] = 1.0,
+    flip_distill: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
+        "Share of the loss given to a teacher: the starting weights' flip-test outputs (the crop and its mirror, "
+        "merged), so that the new detector runs in one pass at the flip test's accuracy (it is then marked to run "
+        "without the flip test, and validated that way; 0: off)."))] = 0.0,
     seed: Annotated[int, typer.Option()] = 0,
     threads: ThreadsOpt = 2,
     resume: ResumeOpt = True,
@@ -123,7 +127,7 @@ def personalize(
                    rehearsal_frames=rehearsal_frames, lr=lr)
     if leg_weight <= 0:
         raise InvalidInputError(f"--leg-weight must be positive, got {leg_weight}")
-    cfg = replace(cfg, weights=replace(cfg.weights, legs=leg_weight))
+    cfg = replace(cfg, weights=replace(cfg.weights, legs=leg_weight, flip_distill=flip_distill))
     summary = T.personalize(cfg, datasets, bundle_dir, run or Path("runs/pose") / subject, subject, _command(),
                             init=init, val=list(val or []), rehearsal=rehearsal, log=console.print, resume=resume)
     _report(summary, bundle_dir / "pose_detector.onnx")
@@ -151,7 +155,7 @@ def eval_cmd(
     generic: Annotated[Path | None, typer.Option(help="Generic ONNX (default assets/models/...).")] = None,
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
     every: Annotated[int, typer.Option(help="Evaluate every n-th frame.")] = 1,
-    flip_test: Annotated[bool, typer.Option(help="Run the detectors with the flip test (their default).")] = True,
+    flip_test: FlipTestOpt = None,
 ) -> None:
     """The old spelling of `egoavatar eval pose`."""
     evaluate.pose(data, avatar, json_out, generic, flip_test, threads, every)

@@ -52,6 +52,12 @@ def train(
     dense: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
         "Weight of the loss over every frame's read-out against the reference frame's (tcn; causal needs "
         "--causal-conv)."))] = 0.0,
+    p_real: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
+        "Share of training windows corrupted with the detectors' real errors (the others get Gaussian noise "
+        "only, so the prior learns to keep good input and to denoise)."))] = mp.Corruption.p_real,
+    noise_max_cm: Annotated[float, typer.Option(min=0.0, help=(
+        "The largest σ (cm per axis) of the Gaussian noise a window gets (each window draws σ in [0, this]).")
+    )] = mp.Corruption.noise_m[1] * 100,
     init: Annotated[bool, typer.Option(help=(
         "A new run directory starts from the committed prior of this mode (its weights, steps and runs); "
         "--no-init starts from random weights."))] = True,
@@ -61,7 +67,8 @@ def train(
 
     torch.set_num_threads(max(1, threads))
     cfg = mp.PriorConfig(mode=mode, kind=kind, window=window, width=width, minutes=minutes, seed=seed, lr=lr,
-                         causal_conv=causal_conv, dense=dense)
+                         causal_conv=causal_conv, dense=dense, p_real=p_real,
+                         noise_max_m=noise_max_cm / 100)
     out = run or Path(f"runs/prior/{mode}_{kind}")
     log = console.print
     pair_sets = [p for p in (pairs or PAIRS) if p.exists()]

@@ -37,7 +37,7 @@ def frame_clips(meta: dict, frames: np.ndarray) -> list[str]:
 
 
 def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
-                   limit: int | None = None, flip_test: bool = True) -> dict:
+                   limit: int | None = None, flip_test: bool | None = None) -> dict:
     """Run an exported detector over a studio dataset or a parted capture (every finished part): MPJPE / PA-MPJPE
     (camera frame, cm) overall, per joint group and per clip, silhouette IoU, ms per frame."""
     det = EgoPoseDetector(model, threads=threads, providers=["CPUExecutionProvider"], flip_test=flip_test)
@@ -71,7 +71,7 @@ def evaluate_model(model: Path, dataset: Path, threads: int = 1, every: int = 1,
 
 
 def eval_pose(avatar: str | Path, dataset: str | Path, json_out: str | Path | None = None,
-              generic: str | Path | None = None, threads: int = 1, every: int = 1, flip_test: bool = True) -> dict:
+              generic: str | Path | None = None, threads: int = 1, every: int = 1, flip_test: bool | None = None) -> dict:
     """Generic vs personalised detector on a test_hmd dataset -> the metrics dict (also written as JSON)."""
     bundle = AvatarBundle.open(avatar)
     personal = evaluate_model(bundle.path("pose_detector"), Path(dataset), threads, every, flip_test=flip_test)

@@ -109,7 +109,8 @@ def _bundle(name: str) -> AvatarBundle:
 # ----------------------------------------------------------------------------- pose
 class PoseStage(Stage, stage="pose"):
 
-    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, flip_test: bool = True):
+    def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False,
+                 flip_test: bool | None = None):
         def load(name: str):
             b = _bundle(name)
             return EgoPoseDetector(b.path("pose_detector"), threads=ort_threads, flip_test=flip_test)

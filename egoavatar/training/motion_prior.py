@@ -288,6 +288,11 @@ class PriorConfig:
     causal_conv: bool = False  # tcn: each frame's features see no later frame (needed for a causal dense term)
     dense: float = 0.0  # weight of the term over every frame's read-out (tcn), against frame ref's
     steps: int | None = None  # stop after this many steps in this run (else after ``minutes``)
+    p_real: float = Corruption.p_real  # the corruption model's share of real detector errors (else noise only)
+    noise_max_m: float = Corruption.noise_m[1]  # its Gaussian noise's largest σ per window
+
+    def corruption(self) -> Corruption:
+        return Corruption(p_real=self.p_real, noise_m=(0.0, self.noise_max_m))
 
     @property
     def ref(self) -> int:
@@ -365,6 +370,7 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
     deadline = t0 + 60.0 * cfg.minutes
     losses: list[float] = []
     refine = torch_refiner(net)
+    corruption = cfg.corruption()
 
     def validate(run_start: bool = False) -> float:
         net.eval()
@@ -388,7 +394,7 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
     state["best_val"], state["val_sets"] = min(state["best_val"], start_val), val_sets
     net.train()
     while time.perf_counter() < deadline and (cfg.steps is None or state["step"] - step0 < cfg.steps):
-        feats, target, present = sample_batch(seqs, starts, pool, Corruption(), cfg.window, cfg.ref, cfg.batch, rng)
+        feats, target, present = sample_batch(seqs, starts, pool, corruption, cfg.window, cfg.ref, cfg.batch, rng)
         x, target = torch.from_numpy(feats), torch.from_numpy(target)
         if cfg.dense > 0:
             err = torch.linalg.vector_norm(net.forward_all(x) - target, dim=-1).mean(-1)  # [B, W]

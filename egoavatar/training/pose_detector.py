@@ -199,6 +199,10 @@ class LossWeights:
     # the knees', ankles' and toes' share of the joint terms against the other joints' (1: all equal); the per-joint
     # weights are normalised to mean 1, so this moves emphasis to the legs without scaling the loss
     legs: float = 1.0
+    # the flip-test teacher's share of the loss, in [0, 1] (``flip_teacher_targets``): one pass of the network learns
+    # the merged outputs of its starting weights on the crop and its mirror, so that it can run without the flip
+    # test; its terms are the ground truth's but the heatmap's, with the same weights (0: off)
+    flip_distill: float = 0.0
 
 
 def joint_weights(w: LossWeights) -> Tensor:  # [J], mean 1
@@ -220,8 +224,24 @@ def gaussian_targets(
     return g / g.flatten(2).sum(-1).clamp_min(1e-12)[..., None, None]
 
 
+@torch.no_grad()
+def flip_teacher_targets(teacher: PoseNet, image: Tensor) -> dict[str, Tensor]:
+    """The flip test of a frozen network on a batch [B, 3, S, S] (``merge_flipped`` in torch: the crop and its mirror
+    as one batch, the mirror's outputs taken back through the mirror and averaged) -> teacher targets ``t_joints``
+    [B, J, 3], ``t_uv`` [B, J, 2], ``t_distance`` [B, J], ``t_silhouette`` [B, 1, S/2, S/2] in [0, 1]."""
+    teacher.eval()
+    B, S = image.shape[0], image.shape[-1]
+    joints, _conf, sil, uv, distance = teacher(torch.cat([image, image.flip(-1)]))
+    perm = torch.from_numpy(mirror_permutation())
+    jm = joints[B:, perm] * joints.new_tensor([-1.0, 1.0, 1.0])
+    uvm = torch.cat([(S - 1) - uv[B:, perm, :1], uv[B:, perm, 1:]], dim=-1)
+    return {"t_joints": 0.5 * (joints[:B] + jm), "t_uv": 0.5 * (uv[:B] + uvm),
+            "t_distance": 0.5 * (distance[:B] + distance[B:, perm]), "t_silhouette": 0.5 * (sil[:B] + sil[B:].flip(-1))}
+
+
 def pose_loss(net: PoseNet, batch: dict[str, Tensor], w: LossWeights = LossWeights()) -> tuple[Tensor, dict[str, float]]:
-    """Weighted training loss and its parts (floats; ``mpjpe_cm`` for monitoring)."""
+    """Weighted training loss and its parts (floats; ``mpjpe_cm`` for monitoring). A batch with teacher targets
+    (``flip_teacher_targets``) and ``w.flip_distill`` > 0 adds their joint, 2D, distance and silhouette terms."""
     hm, dist_map, sil = net.features(batch["image"])
     joints, _conf, uv, distance = net.decode(hm, dist_map)
     H, W = hm.shape[-2:]
@@ -245,8 +265,19 @@ def pose_loss(net: PoseNet, batch: dict[str, Tensor], w: LossWeights = LossWeigh
     l_dice = 1.0 - (2 * (p * st).sum((1, 2, 3)) + 1.0) / (p.sum((1, 2, 3)) + st.sum((1, 2, 3)) + 1.0)
     l_sil = l_bce + l_dice.mean()
     total = w.heatmap * l_hm + w.soft_argmax * l_2d + w.depth * l_depth + w.joints * l_3d + w.silhouette * l_sil
-    parts = {k: float(v.detach()) for k, v in (("loss", total), ("heatmap", l_hm), ("soft_argmax_px", l_2d),
-                                               ("depth_m", l_depth), ("joints_m", l_3d), ("silhouette", l_sil))}
+    named = [("loss", total), ("heatmap", l_hm), ("soft_argmax_px", l_2d), ("depth_m", l_depth), ("joints_m", l_3d),
+             ("silhouette", l_sil)]
+    if w.flip_distill > 0 and "t_joints" in batch:
+        t_xy = (batch["t_uv"] + 0.5) / HEATMAP_STRIDE - 0.5
+        d_3d = ((joints - batch["t_joints"]).norm(dim=-1) * jw).mean()
+        d_2d = ((xy - t_xy).abs().sum(-1) * jw).mean()
+        d_depth = ((distance - batch["t_distance"]).abs() * jw).mean()
+        d_sil = F.binary_cross_entropy_with_logits(sil, batch["t_silhouette"])
+        l_t = w.soft_argmax * d_2d + w.depth * d_depth + w.joints * d_3d + w.silhouette * d_sil
+        total = (1.0 - w.flip_distill) * total + w.flip_distill * l_t
+        named[0] = ("loss", total)
+        named.append(("teacher_joints_m", d_3d))
+    parts = {k: float(v.detach()) for k, v in named}
     parts["mpjpe_cm"] = float(err.detach().mean()) * 100.0  # unweighted, whatever ``w.legs``
     return total, parts
 
@@ -444,8 +475,18 @@ def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | N
     net = build_net(crop_cam, net_cfg, cfg.seed)
     if init is not None:
         net.load_state_dict(state)
+    teacher = None
+    if cfg.weights.flip_distill > 0:
+        if init is None or not mirror_is_exact(crop_cam):
+            raise InvalidInputError("flip distillation needs starting weights (--init or a committed detector) and a "
+                                    "crop camera that mirroring maps onto itself")
+        teacher = build_net(crop_cam, net_cfg, cfg.seed)
+        teacher.load_state_dict(state)
+        teacher.requires_grad_(False)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    meta = model_metadata(crop_cam, net_cfg, cfg.crop_fraction, {"stage": stage})
+    # a network distilled from its flip test runs in one pass: the detector's default then (EgoPoseDetector)
+    meta = model_metadata(crop_cam, net_cfg, cfg.crop_fraction,
+                          {"stage": stage, **({"flip_test": False} if teacher is not None else {})})
     steps_per_epoch = max(1, len(train_fs) // cfg.batch)
     total = steps_per_epoch * cfg.epochs
     state = {"epoch": 0, "step": 0, "seconds": 0.0, "history": [], "best": math.inf}
@@ -480,6 +521,8 @@ def _train(cfg: TrainConfig, datasets: list[Path], out_dir: Path, init: Path | N
             if cfg.augment:
                 gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + state["step"])
                 batch = augment(batch, gen, cfg.rotate_deg, cfg.size, mirror)
+            if teacher is not None:
+                batch.update(flip_teacher_targets(teacher, batch["image"]))
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, state["step"], total, state["seconds"] / budget_s)
             parts = train_step(net, opt, batch, cfg.weights)
