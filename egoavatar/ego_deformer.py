@@ -81,10 +81,11 @@ PRESETS: dict[str, EgoDeformerConfig] = {
     # the paper: 1000 iterations per frame from a fresh MLP
     "quality": EgoDeformerConfig(),
     # the live pipeline: warm-started (a field over the body's rest shape, so the previous frame's weights
-    # still describe the same body points), three iterations at half resolution every other frame, a stronger
-    # anchor (every other frame: half the cost for almost the same surface; docs/BENCHMARKS.md, issue #25)
+    # still describe the same body points), three iterations at half resolution every fourth frame, a stronger
+    # anchor (every fourth frame: a quarter of the cost for almost the same surface, chosen on validation;
+    # docs/BENCHMARKS.md, issue #25)
     "realtime": EgoDeformerConfig(iterations=3, warm_start=True, mlp_input="canonical", render_scale=0.5,
-                                  coarse_fraction=0.0, reach_px=2.0, w_anchor=10.0, refine_every=2),
+                                  coarse_fraction=0.0, reach_px=2.0, w_anchor=10.0, refine_every=4),
 }
 
 

@@ -15,6 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from egoavatar.bundle import AvatarBundle
 from egoavatar.cameras import Camera
@@ -361,7 +362,17 @@ def gaussians_ply_bytes(g: dict) -> bytes:
         return path.read_bytes()
 
 
+def single_threaded_blas() -> None:
+    """numpy's BLAS (OpenBLAS) on one thread in this process. The stages' products are small (DeltaNet's [V, 16]
+    layers, the IK's normal equations): a BLAS pool wakes a second thread for each, which then spins on a core
+    that numba's rasteriser, ONNX Runtime or the next stage wants (`egoavatar run` on two cores: 12 against 19
+    frames a second, docs/BENCHMARKS.md, issue #25). A process that runs stages runs them this way."""
+    threadpool_limits(1, user_api="blas")
+
+
 def make_stage(name: str, **kw) -> Stage:
-    """The stage object of the registry's stage ``name`` (keyword arguments: its constructor's)."""
+    """The stage object of the registry's stage ``name`` (keyword arguments: its constructor's); the process's
+    BLAS becomes single-threaded (``single_threaded_blas``)."""
     classes = {c.name: c for c in (PoseStage, IKStage, GeometryStage, RenderStage)}
+    single_threaded_blas()
     return classes[stage_spec(name).name](**kw)
