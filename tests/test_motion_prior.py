@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -532,3 +533,23 @@ def test_export_scores_the_run_and_the_committed_prior_on_the_same_detections(tm
     r = CliRunner().invoke(app, ["prior", "export", "--checkpoint", str(tmp_path / "best.pt")])
     assert r.exit_code == 2 and "not better than the committed prior" in r.output, r.output
     assert prior_path("causal").read_bytes() == before
+
+
+def test_the_real_error_share_decides_which_windows_carry_the_detectors_errors(walk):
+    """``--p-real``: a window either takes a snippet of the real error pool (its confidences with it) or Gaussian
+    noise only (confidences drawn in [0.5, 1]); 0 and 1 give only the one or the other."""
+    joints, head = walk
+    W = 8
+    clean = np.stack([joints[i:i + W] for i in range(0, 40, 5)])
+    heads = np.stack([head[i:i + W] for i in range(0, 40, 5)])
+    err = np.random.default_rng(3).normal(scale=0.05, size=(60, 25, 3)).astype(np.float32)
+    pool = mp.ErrorPool(err, np.full((60, 25), 0.125, np.float32), np.zeros(60, int))
+    for share, real in ((0.0, False), (1.0, True)):
+        cfg = mp.PriorConfig(p_real=share, noise_max_m=0.0).corruption()
+        assert cfg.p_real == share and cfg.noise_m == (0.0, 0.0)
+        noisy, conf = mp.corrupt(clean, heads, pool, replace(cfg, p_leg_swap=0.0), np.random.default_rng(0))
+        seen = conf[conf > 0]
+        assert np.all(seen == np.float64(np.float32(0.125))) if real else np.all(seen >= 0.5)
+        kept = np.isfinite(noisy).all(-1)
+        moved = np.linalg.norm(noisy - clean, axis=-1)[kept]
+        assert (moved.max() > 0.01) if real else np.allclose(moved, 0.0, atol=1e-9)
