@@ -2,7 +2,8 @@
 
 Run: .venv/bin/python benchmarks/bench_run.py [--frames 100] [--preset realtime] [--views front] [--mode both] [--json OUT]
 The first 5 frames (model loading, compilation) are not counted; both modes (one frame at a time, and the
-stages overlapped in threads as `egoavatar run` does) in one run; names the stage that bounds throughput."""
+stages overlapped in threads as `egoavatar run` does) in one run; names the stage that bounds throughput, and one
+frame at a time also each stage's CPU ms (the process's, all threads, over the stage's span)."""
 
 from __future__ import annotations
 
@@ -58,9 +59,14 @@ def main() -> None:
         bound = max(stages, key=stages.get)
         res[mode] = {"frames_per_s": fps, "ms_per_stage": stages, "bounding_stage": bound,
                      "load_avg": os.getloadavg()}
+        cpu = ""
+        if mode == "sequential":  # one frame at a time: the process's CPU over a stage's span is that stage's
+            res[mode]["cpu_ms_per_stage"] = run.times.summary(cpu=True)
+            cpu = "; CPU ms per stage " + ", ".join(f"{k} {v:.1f}" for k, v in res[mode]["cpu_ms_per_stage"].items()) \
+                + f" (sum {sum(res[mode]['cpu_ms_per_stage'].values()):.1f})"
         print(f"egoavatar run ({a.preset}, views {a.views}, {mode}): {fps:.2f} frames/s over {a.frames} frames; "
               "ms per stage " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
-              + f"; bounded by {bound}; load {res[mode]['load_avg'][0]:.1f}")
+              + f"; bounded by {bound}{cpu}; load {res[mode]['load_avg'][0]:.1f}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=1))

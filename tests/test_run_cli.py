@@ -87,6 +87,8 @@ def test_the_overlapped_stream_gives_the_frame_by_frame_results_bad_frames_inclu
             root = np.asarray(res.frame.theta[:3]) + REST_ROOT
         expected.append(res)
     assert [r.WhichOneof("result") for r in expected] == ["frame", "frame", "error", "frame", "frame", "frame"]
+    # every stage that finished a frame timed it, wall and the process's CPU (the rendered frames' render took some)
+    assert [len(pipe.times.cpu_ms[s]) for s in ("pose", "render")] == [5, 5] and min(pipe.times.cpu_ms["render"]) > 0
     fresh = EmbeddedPipeline("s1", ["front", "orbit"], "realtime", stages=pipe.stages)  # a new session, same models
     got = list(fresh.stream(zip(frames, poses, strict=True)))
     assert [_wire(r) for r in got] == [_wire(r) for r in expected]

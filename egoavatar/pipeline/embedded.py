@@ -29,10 +29,15 @@ MAX_FRAMES = 100_000
 
 @dataclass
 class StageTimes:
-    ms: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGE_ORDER})
+    """Per stage and frame: wall ms, and the process's CPU ms over the same span (all its threads: a stage's own
+    worker threads count, and so does whatever else the process runs meanwhile, so only one frame at a time
+    gives each stage's CPU)."""
 
-    def summary(self) -> dict[str, float]:
-        return {s: float(np.mean(v)) if v else 0.0 for s, v in self.ms.items()}
+    ms: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGE_ORDER})
+    cpu_ms: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGE_ORDER})
+
+    def summary(self, cpu: bool = False) -> dict[str, float]:
+        return {s: float(np.mean(v)) if v else 0.0 for s, v in (self.cpu_ms if cpu else self.ms).items()}
 
 
 class EmbeddedPipeline:
@@ -80,7 +85,7 @@ class EmbeddedPipeline:
     def _step(self, name: str, cur, future: list | None = None):
         """One stage on one message (with the next ones where it reads ahead) -> (its output, None) or (its input,
         FrameResult with the error)."""
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
             if future is None:
                 out, self.states[name] = self.stages[name].process(cur, self.states.get(name))
@@ -92,6 +97,7 @@ class EmbeddedPipeline:
             res.error.stage, res.error.code, res.error.message = name, "invalid_input", str(exc)
             return cur, res
         self.times.ms[name].append(1e3 * (time.perf_counter() - t))
+        self.times.cpu_ms[name].append(1e3 * (time.process_time() - c))
         return out, None
 
     def run(self, msg: pb.EgoFrame):
