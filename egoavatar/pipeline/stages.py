@@ -364,9 +364,8 @@ def gaussians_ply_bytes(g: dict) -> bytes:
 
 def single_threaded_blas() -> None:
     """numpy's BLAS (OpenBLAS) on one thread in this process. The stages' products are small (DeltaNet's [V, 16]
-    layers, the IK's normal equations): a BLAS pool wakes a second thread for each, which then spins on a core
-    that numba's rasteriser, ONNX Runtime or the next stage wants (`egoavatar run` on two cores: 12 against 19
-    frames a second, docs/BENCHMARKS.md, issue #25). A process that runs stages runs them this way."""
+    layers, the IK's normal equations), and a second BLAS thread takes a core that numba's rasteriser, ONNX Runtime
+    or the next stage wants (docs/BENCHMARKS.md, issue #25). A process that runs stages runs them this way."""
     threadpool_limits(1, user_api="blas")
 
 
