@@ -141,6 +141,14 @@ def mirror_permutation() -> np.ndarray:
     return np.asarray(KEYPOINT_MIRROR)
 
 
+def mirror_joints(joints: Tensor, uv: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    """Camera-frame joints [B, J, 3] and crop pixels [B, J, 2] of a crop -> those of its left-right mirror (x negated,
+    u -> size − 1 − u, left and right swapped)."""
+    perm = torch.from_numpy(mirror_permutation())
+    j, p = joints[:, perm], uv[:, perm]
+    return torch.cat([-j[..., :1], j[..., 1:]], dim=-1), torch.cat([(size - 1) - p[..., :1], p[..., 1:]], dim=-1)
+
+
 def augment(batch: dict[str, Tensor], gen: torch.Generator, rotate_deg: float, size: int,
             mirror: bool = False) -> dict[str, Tensor]:
     """Colour jitter and noise; an in-plane rotation about the principal point (exact for fx = fy, centred c);
@@ -151,14 +159,11 @@ def augment(batch: dict[str, Tensor], gen: torch.Generator, rotate_deg: float, s
     if mirror:
         flip = torch.rand(B, generator=gen) < 0.5
         if bool(flip.any()):
-            perm = torch.from_numpy(mirror_permutation())
             batch = dict(batch)
             batch["image"] = torch.where(flip[:, None, None, None], batch["image"].flip(-1), batch["image"])
             batch["silhouette"] = torch.where(flip[:, None, None, None], batch["silhouette"].flip(-1),
                                               batch["silhouette"])
-            j, uv = batch["joints"][:, perm], batch["uv"][:, perm]
-            j = torch.cat([-j[..., :1], j[..., 1:]], dim=-1)
-            uv = torch.cat([(size - 1) - uv[..., :1], uv[..., 1:]], dim=-1)
+            j, uv = mirror_joints(batch["joints"], batch["uv"], size)
             batch["joints"] = torch.where(flip[:, None, None], j, batch["joints"])
             batch["uv"] = torch.where(flip[:, None, None], uv, batch["uv"])
             img = batch["image"]
@@ -233,8 +238,7 @@ def flip_teacher_targets(teacher: PoseNet, image: Tensor) -> dict[str, Tensor]:
     B, S = image.shape[0], image.shape[-1]
     joints, _conf, sil, uv, distance = teacher(torch.cat([image, image.flip(-1)]))
     perm = torch.from_numpy(mirror_permutation())
-    jm = joints[B:, perm] * joints.new_tensor([-1.0, 1.0, 1.0])
-    uvm = torch.cat([(S - 1) - uv[B:, perm, :1], uv[B:, perm, 1:]], dim=-1)
+    jm, uvm = mirror_joints(joints[B:], uv[B:], S)
     return {"t_joints": 0.5 * (joints[:B] + jm), "t_uv": 0.5 * (uv[:B] + uvm),
             "t_distance": 0.5 * (distance[:B] + distance[B:, perm]), "t_silhouette": 0.5 * (sil[:B] + sil[B:].flip(-1))}
 
