@@ -126,6 +126,18 @@ def normal_map(normals: Tensor, table: TexelTable) -> Tensor:
     return out.reshape(B, 3, R, R)
 
 
+def normal_map_np(
+    normals: np.ndarray,  # [N, 3] float32, per texel
+    flat: np.ndarray,  # [N] int64, row · R + col of each texel
+    resolution: int,
+) -> np.ndarray:  # [1, 3, R, R] float32
+    """``normal_map`` for one frame in numpy, for inference (torch's indexed assignment into the [3, R²] map is
+    ~50× slower)."""
+    out = np.zeros((3, resolution * resolution), np.float32)
+    out[:, flat] = normals.T
+    return out.reshape(1, 3, resolution, resolution)
+
+
 def quat_mul(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product of (w, x, y, z) quaternions [..., 4]."""
     aw, ax, ay, az = a.unbind(-1)
@@ -262,7 +274,7 @@ class GaussianPredictor:
             raise InvalidInputError(f"mesh must be [{self.char.num_vertices}, 3] finite vertices")
         verts = v[0].numpy()
         pos, n, q = texel_frames(verts, vertex_normals(verts, self._faces), self._corners, self._bary)
-        nm = normal_map(torch.from_numpy(n)[None], self.table).numpy()
+        nm = normal_map_np(n, self._flat, self.table.resolution)
         raw = self.session.run(None, {"normals": nm, "root": np.asarray(root, np.float32).reshape(1, 3)})[0]
         if self.cfg.texture_only:
             g = assemble(torch.from_numpy(raw), self.table, torch.from_numpy(pos)[None], torch.from_numpy(q)[None],
@@ -309,8 +321,14 @@ def render_gaussians_views(g: dict[str, Tensor], cameras: list, background=(0.0,
             torch.stack([torch.tensor(cameras[i].world_to_camera, dtype=torch.float32) for i in idx]), K, width, height,
             sh_degree=SH_DEGREE, camera_model=model, radial_coeffs=radial,
             backgrounds=torch.tensor(background, dtype=torch.float32)[None].expand(len(idx), -1))
+        # in numpy where no gradient is wanted: torch's element-wise ops wake its thread pool, which competes with
+        # the other stages for the cores
+        if colors.device.type == "cpu" and not colors.requires_grad:
+            colors = torch.from_numpy(np.clip(colors.numpy(), 0.0, 1.0))
+        else:
+            colors = colors.clamp(0, 1)
         for k, i in enumerate(idx):
-            out[i] = (colors[k].clamp(0, 1), alphas[k, ..., 0])
+            out[i] = (colors[k], alphas[k, ..., 0])
     return out
 
 

@@ -13,6 +13,7 @@ from egoavatar.pipeline import registry, transport
 from egoavatar.pipeline.stage import PassThrough
 from egoavatar.pipeline.stages import GeometryStage, IKStage, PoseStage, RenderStage, make_stage
 from egoavatar.pipeline.worker import WorkerConfig
+from egoavatar.splatting import kernel_parallelism, set_kernel_parallelism
 from egoavatar.v1 import egoavatar_pb2_grpc as pbg
 from services.stage import SERVICERS, ServiceSettings
 
@@ -62,10 +63,14 @@ def test_the_lru_keeps_the_most_recently_used_and_loads_once():
     assert cache.get("b", "gone") == "gone" and "b" not in cache and len(cache) == 2
 
 
-def test_a_process_that_makes_stages_runs_numpys_blas_on_one_thread():
-    """Issue #25: a second BLAS thread competes with numba's and ONNX Runtime's for two cores."""
+def test_a_process_that_makes_stages_runs_numpys_blas_and_the_splatting_kernels_on_one_thread():
+    """Issue #25: a second BLAS or numba thread competes with ONNX Runtime and the other stages for two cores."""
     with threadpool_limits(2, user_api="blas"):  # as numpy starts on this machine; restored afterwards
         blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
-        assert blas and all(i["num_threads"] == 2 for i in blas)
-        assert isinstance(make_stage("pose", max_avatars=1), PoseStage)
-        assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
+        assert blas and all(i["num_threads"] == 2 for i in blas) and kernel_parallelism()
+        try:
+            assert isinstance(make_stage("pose", max_avatars=1), PoseStage)
+            assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
+            assert not kernel_parallelism()
+        finally:
+            set_kernel_parallelism(True)

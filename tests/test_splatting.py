@@ -125,18 +125,26 @@ def test_dense_scene_reaches_early_termination():
 
 
 def test_parallel_and_serial_kernels_agree_bit_for_bit(monkeypatch):
-    """Small jobs run on one thread; forcing both thread counts must give identical images and gradients."""
+    """Small jobs run on one thread, and every job in a process that keeps the kernels serial (a stage server,
+    issue #25); forcing each thread count must give identical images and gradients."""
+    from egoavatar.splatting import kernel_parallelism, set_kernel_parallelism
     from egoavatar.splatting import rasterize as R
 
     args, kwargs = make_scene(21, N=120, C=2, camera="fisheye_kb", sh_degree=3, background=True, width=70,
                               height=45)
     results = {}
-    for name, threshold in (("serial", 1 << 62), ("parallel", 0)):
+    for name, threshold, parallel in (("small", 1 << 62, True), ("parallel", 0, True), ("serial", 0, False)):
         monkeypatch.setattr(R, "PARALLEL_MIN_WORK", threshold)
-        results[name] = render_and_grads(lambda *a, **k: rasterization(*a, **k), args, kwargs)
-    for a, b in zip(results["serial"][:2] + tuple(results["serial"][2]),
-                    results["parallel"][:2] + tuple(results["parallel"][2]), strict=True):
-        assert torch.equal(a, b)
+        set_kernel_parallelism(parallel)
+        try:
+            assert kernel_parallelism() is parallel
+            results[name] = render_and_grads(lambda *a, **k: rasterization(*a, **k), args, kwargs)
+        finally:
+            set_kernel_parallelism(True)
+    for name in ("small", "serial"):
+        for a, b in zip(results[name][:2] + tuple(results[name][2]),
+                        results["parallel"][:2] + tuple(results["parallel"][2]), strict=True):
+            assert torch.equal(a, b)
     ref_colors, _, ref_grads = render_and_grads(rasterization_reference, args, kwargs)
     torch.testing.assert_close(results["parallel"][0], ref_colors, atol=1e-5, rtol=0)
     assert_grads_close(results["parallel"][2], ref_grads, rel=1e-4)

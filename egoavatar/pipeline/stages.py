@@ -42,7 +42,7 @@ from egoavatar.pipeline.messages import matrix, next_header, pack_floats
 from egoavatar.pipeline.registry import stage_spec
 from egoavatar.pipeline.stage import Stage
 from egoavatar.pose_detector import EgoPoseDetector
-from egoavatar.splatting import save_ply
+from egoavatar.splatting import save_ply, set_kernel_parallelism
 from egoavatar.v1 import egoavatar_pb2 as pb
 from egoavatar.views import camera_from_proto
 
@@ -362,16 +362,18 @@ def gaussians_ply_bytes(g: dict) -> bytes:
         return path.read_bytes()
 
 
-def single_threaded_blas() -> None:
-    """numpy's BLAS (OpenBLAS) on one thread in this process. The stages' products are small (DeltaNet's [V, 16]
-    layers, the IK's normal equations), and a second BLAS thread takes a core that numba's rasteriser, ONNX Runtime
-    or the next stage wants (docs/BENCHMARKS.md, issue #25). A process that runs stages runs them this way."""
+def single_threaded_kernels() -> None:
+    """numpy's BLAS (OpenBLAS) and the splatting kernels on one thread each in this process. The stages' products
+    are small (DeltaNet's [V, 16] layers, the IK's normal equations) and so are their renders; a second BLAS or
+    numba thread takes a core that ONNX Runtime or the next stage wants, and spins on it after each call
+    (docs/BENCHMARKS.md, issue #25). A process that runs stages runs them this way."""
     threadpool_limits(1, user_api="blas")
+    set_kernel_parallelism(False)
 
 
 def make_stage(name: str, **kw) -> Stage:
     """The stage object of the registry's stage ``name`` (keyword arguments: its constructor's); the process's
-    BLAS becomes single-threaded (``single_threaded_blas``)."""
+    BLAS and splatting kernels become single-threaded (``single_threaded_kernels``)."""
     classes = {c.name: c for c in (PoseStage, IKStage, GeometryStage, RenderStage)}
-    single_threaded_blas()
+    single_threaded_kernels()
     return classes[stage_spec(name).name](**kw)

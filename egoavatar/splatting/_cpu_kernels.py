@@ -70,13 +70,14 @@ def _tile_box(tile, per_cam, tiles_x, tile_size, W, H):
     return c, x0, y0, min(x0 + tile_size, W), min(y0 + tile_size, H)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def supports(conics, opacities):  # [C, N, 3], [C, N] -> [C, N, 3]
     """(τ, y half-extent, det) of every Gaussian's ellipse (``_support``), once per render instead of once per
-    tile it touches; forward and backward read the same values."""
+    tile it touches; forward and backward read the same values. Serial: a few operations per Gaussian, far less
+    than entering numba's thread pool costs."""
     C, N = opacities.shape
     out = np.empty((C, N, 3))
-    for g in prange(N):
+    for g in range(N):
         for c in range(C):
             out[c, g, 0], out[c, g, 1], out[c, g, 2] = _support(conics[c, g, 0], conics[c, g, 1], conics[c, g, 2],
                                                                 opacities[c, g])
@@ -95,12 +96,13 @@ def _load(means2d, conics, opacities, sup, c, g, y0, y1):
     return mx, my, ca, cb, cc, o, tau, det, i0, i1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def tile_rects(means2d, radii, tile_size, tiles_x, tiles_y):  # [C, N, 2], [C, N, 2] int32 -> [C, N, 4] int64
-    """Tile rectangle [tx0, tx1) × [ty0, ty1) touched by each Gaussian (gsplat's isect_tiles bounds)."""
+    """Tile rectangle [tx0, tx1) × [ty0, ty1) touched by each Gaussian (gsplat's isect_tiles bounds); serial, as
+    ``supports``."""
     C, N = radii.shape[0], radii.shape[1]
     rect = np.zeros((C, N, 4), np.int64)
-    for g in prange(N):
+    for g in range(N):
         for c in range(C):
             rx, ry = radii[c, g, 0], radii[c, g, 1]
             if rx <= 0 or ry <= 0:

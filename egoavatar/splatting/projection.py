@@ -18,7 +18,9 @@ from egoavatar.cameras import project_fisheye, project_pinhole
 from egoavatar.splatting import _cpu_project
 from egoavatar.splatting._constants import MAX_EXTEND, SH_C0, SH_C1, SH_C2, SH_C3
 from egoavatar.splatting._cpu_kernels import ALPHA_MIN as ALPHA_THRESHOLD
-from egoavatar.splatting.rasterize import _as, _f64
+from egoavatar.splatting.rasterize import _as, _f64, _kernel_threads
+
+GAUSSIAN_WORK = 16  # a Gaussian's projection or colour, in pixels' worth of work (rasterize.PARALLEL_MIN_WORK)
 
 
 def left_multiply(A: Tensor, X: Tensor) -> Tensor:  # [C, m, k], [C, N, k, n] -> [C, N, m, n]
@@ -157,9 +159,10 @@ def project_gaussians(
     coeffs = np.zeros((C, 4)) if radial_coeffs is None else _f64(radial_coeffs)
     out = {"means2d": np.empty((C, N, 2)), "conics": np.empty((C, N, 3)), "depths": np.empty((C, N)),
            "radii": np.empty((C, N, 2), np.int32)}
-    _cpu_project.project_fwd(_f64(means), _f64(quats), _f64(scales), _f64(opacities), _f64(viewmats), _f64(Ks), coeffs,
-                             camera_model == "fisheye", width, height, near_plane, far_plane, eps2d,
-                             out["means2d"], out["conics"], out["depths"], out["radii"])
+    with _kernel_threads(GAUSSIAN_WORK * C * N, chunk=0):
+        _cpu_project.project_fwd(_f64(means), _f64(quats), _f64(scales), _f64(opacities), _f64(viewmats), _f64(Ks),
+                                 coeffs, camera_model == "fisheye", width, height, near_plane, far_plane, eps2d,
+                                 out["means2d"], out["conics"], out["depths"], out["radii"])
     return {k: torch.from_numpy(v) if k == "radii" else _as(v, means.dtype) for k, v in out.items()}
 
 
@@ -214,7 +217,8 @@ def view_dependent_colors(means: Tensor, coeffs: Tensor, viewmats: Tensor, degre
     if not _graph_free(means, coeffs, viewmats):
         return view_dependent_colors_torch(means, coeffs, viewmats, degree)
     out = np.empty((viewmats.shape[0], means.shape[0], 3))
-    _cpu_project.sh_colors(_f64(means), _f64(coeffs), _f64(camera_centres(viewmats)), degree, out)
+    with _kernel_threads(GAUSSIAN_WORK * out.shape[0] * out.shape[1], chunk=0):
+        _cpu_project.sh_colors(_f64(means), _f64(coeffs), _f64(camera_centres(viewmats)), degree, out)
     return _as(out, means.dtype)
 
 

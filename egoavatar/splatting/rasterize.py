@@ -22,16 +22,31 @@ _CHUNK = 4  # tiles per scheduling chunk of numba's dynamic scheduler
 # Below this much work (pixels + 16 per visible Gaussian) the kernels run on one thread: waking numba's pool
 # costs more than it saves, and far more when other processes hold the cores.
 PARALLEL_MIN_WORK = 1 << 15
+_parallel = [True]  # this process's choice (set_kernel_parallelism); numba's own thread count is thread-local
+
+
+def set_kernel_parallelism(parallel: bool) -> None:
+    """Let the splatting kernels use numba's thread pool for large jobs (the default), or keep every kernel on the
+    thread that calls it, in every thread of this process. A process that serves pipeline stages does the latter
+    (``pipeline.stages.make_stage``): its other stages already fill the cores, and the pool's second thread, waiting
+    for a core and then spinning after each kernel, costs more CPU than it saves (docs/BENCHMARKS.md, issue #25)."""
+    _parallel[0] = bool(parallel)
+
+
+def kernel_parallelism() -> bool:
+    """Whether the splatting kernels may use numba's thread pool in this process (``set_kernel_parallelism``)."""
+    return _parallel[0]
 
 
 @contextmanager
-def _kernel_threads(work: int) -> Iterator[None]:
-    """Dynamic scheduling for the kernels, on one thread for small jobs (numba's thread count is thread-local)."""
+def _kernel_threads(work: int, chunk: int = _CHUNK) -> Iterator[None]:
+    """The kernels' scheduling (``chunk``: numba's chunk size, 0 = static), on one thread for small jobs and in a
+    process that keeps them serial (``set_kernel_parallelism``)."""
     old = numba.get_num_threads()
-    if work < PARALLEL_MIN_WORK:
+    if work < PARALLEL_MIN_WORK or not _parallel[0]:
         numba.set_num_threads(1)
     try:
-        with numba.parallel_chunksize(_CHUNK):
+        with numba.parallel_chunksize(chunk):
             yield
     finally:
         numba.set_num_threads(old)
@@ -64,10 +79,7 @@ def bin_tiles(
 ) -> tuple[np.ndarray, np.ndarray]:
     """-> (offsets [C·tiles + 1], ids [M] = c·N + g): every tile's Gaussians, sorted by depth (ties by index)."""
     tiles_x, tiles_y = tile_grid(width, height)
-    # one cheap iteration per Gaussian: static scheduling (the tile kernels' small dynamic chunks would cost
-    # more to schedule than the work here)
-    with numba.parallel_chunksize(0):
-        rect = K.tile_rects(means2d, radii, TILE_SIZE, tiles_x, tiles_y)
+    rect = K.tile_rects(means2d, radii, TILE_SIZE, tiles_x, tiles_y)
     return K.bin_gaussians(rect, depths, tiles_x, tiles_y)
 
 
@@ -98,8 +110,7 @@ class _RasterizeCPU(torch.autograd.Function):
         last = np.empty((C, height, width), np.int64)
         with _kernel_threads(work):
             offsets, ids = bin_tiles(arrays[0], radii.contiguous().numpy(), _f64(depths), width, height)
-            with numba.parallel_chunksize(0):  # one cheap iteration per Gaussian (see bin_tiles)
-                sup = K.supports(arrays[1], arrays[3])
+            sup = K.supports(arrays[1], arrays[3])
             K.rasterize_fwd(*arrays, sup, offsets, ids, TILE_SIZE, tiles_x, out_color, out_alpha[..., 0], final_T,
                             last)
         ctx.arrays = (*arrays, sup, offsets, ids, tiles_x, final_T, last)
