@@ -468,6 +468,30 @@ def test_live_window_halves_when_late_and_grows_back():
     assert w.size == 4.0
 
 
+def test_live_sessions_share_the_gateways_frames_in_flight_equally():
+    """Issue #25: N headsets keep about ``live_inflight_total`` frames in the pipeline, not N windows' worth."""
+    from services.gateway.headset import LiveShare
+
+    share = LiveShare(total=4)
+    assert share.per_session == 4  # no session yet: the whole budget
+    share.join()
+    assert share.per_session == 4
+    share.join()
+    assert share.per_session == 2
+    for _ in range(3):
+        share.join()
+    assert share.per_session == 1  # five sessions: never below one frame each
+    for _ in range(4):
+        share.leave()
+    assert share.per_session == 4
+    share.leave()
+    share.leave()  # more leaves than joins (a session closed twice) do not go negative
+    assert share.per_session == 4
+    share.join()
+    share.join()
+    assert share.per_session == 2
+
+
 def _raw_stream(target: str, requests: list[pb.HeadsetRequest], token: str | None = A):
     with grpc.insecure_channel(target) as ch:
         md = (("authorization", f"Bearer {token}"),) if token else ()

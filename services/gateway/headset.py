@@ -4,7 +4,8 @@ The first request configures the session (avatar, views, preset, flow); then fra
 come out as they are ready, exactly one response per frame. The gateway numbers the frames it passes
 to the pipeline contiguously (so the stateful stages never wait for a frame it dropped) and maps the
 results back to the client's sequence numbers and capture times. LIVE flow: a session has an in-flight
-window (``LiveWindow``, at most ``live_max_inflight`` frames in the pipeline); a newer frame arriving
+window (``LiveWindow``, at most ``live_max_inflight`` frames in the pipeline, and at most its equal share of
+``live_inflight_total`` over the gateway's LIVE sessions, ``LiveShare``); a newer frame arriving
 beyond it is dropped at once (a ``dropped`` FrameError), and the stages drop stale ones too. The
 window adapts (AIMD) so that sessions sharing a slow pipeline queue few frames instead of many that
 would all go stale. LOSSLESS flow instead stops reading the stream (gRPC flow control pushes back on
@@ -45,7 +46,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("egoavatar.gateway.headset")
 SERVICE_NAME = "egoavatar.v1.Headset"
 ENCODINGS = ("jpeg", "png", "raw_rgb8")
-__all__ = ["SERVICE_NAME", "HeadsetServicer", "LiveSession", "LiveWindow", "SessionRegistry", "build_server"]
+__all__ = ["SERVICE_NAME", "HeadsetServicer", "LiveSession", "LiveShare", "LiveWindow", "SessionRegistry", "build_server"]
 
 
 class LiveWindow:
@@ -72,6 +73,30 @@ class LiveWindow:
             self.size = min(float(self.maximum), self.size + 1.0 / self.size)
 
 
+class LiveShare:
+    """The frames in flight of a gateway's LIVE sessions, shared equally: each session may have at most
+    ``max(1, total // sessions)`` in the pipeline (and at most its own ``LiveWindow``), so that N headsets on one
+    pipeline keep about ``total`` frames in it instead of N windows' worth: what waits in the pipeline is latency,
+    and an equal share is an equal part of the rendered frames (issue #25)."""
+
+    def __init__(self, total: int):
+        self.total = max(1, total)
+        self._sessions = 0
+        self._lock = threading.Lock()
+
+    def join(self) -> None:
+        with self._lock:
+            self._sessions += 1
+
+    def leave(self) -> None:
+        with self._lock:
+            self._sessions = max(0, self._sessions - 1)
+
+    @property
+    def per_session(self) -> int:
+        return max(1, self.total // max(1, self._sessions))
+
+
 def frame_error(session: str, seq: int, capture_time: float, code: str, message: str) -> pb.HeadsetResponse:
     res = pb.FrameResult()
     res.error.header.session_id, res.error.header.seq, res.error.header.capture_time = session, seq, capture_time
@@ -80,7 +105,7 @@ def frame_error(session: str, seq: int, capture_time: float, code: str, message:
 
 
 class LiveSession:
-    def __init__(self, gw: Gateway, tenant: str, config: pb.SessionConfig):
+    def __init__(self, gw: Gateway, tenant: str, config: pb.SessionConfig, share: LiveShare | None = None):
         s = gw.settings
         self.gw, self.tenant, self.s = gw, tenant, s
         self.avatar = config.avatar or "s1"
@@ -97,6 +122,7 @@ class LiveSession:
         self.started = time.time()
         self.pending: dict[int, tuple[int, float, float]] = {}  # pipeline seq -> (client seq, capture, submit time)
         self.window = LiveWindow(s.live_max_inflight, s.live_target_latency_s)
+        self.share = share or LiveShare(s.live_inflight_total)
         self.outbox: queue.SimpleQueue[pb.HeadsetResponse] = queue.SimpleQueue()
         self.submitted = self.answered = self.frames_in = self.dropped = self.delivered = 0
         self.latencies: list[float] = []
@@ -105,6 +131,8 @@ class LiveSession:
         self.stop = threading.Event()
         self._viewer: tuple[float, Orbit | None] = (0.0, None)
         gw.sessions.open(self.id, tenant, self.avatar, self.spec.names(), pb.FlowMode.Name(self.flow))
+        if self.flow == pb.LIVE:
+            self.share.join()
 
     # ------------------------------------------------------------------ frames in
     def _feed(self, requests) -> None:
@@ -173,13 +201,13 @@ class LiveSession:
             self.outbox.put(frame_error(self.id, cseq, cct, "invalid_input", str(exc)))
             return
         with self.cond:
-            if self.flow == pb.LIVE and self.submitted - self.answered >= self.window.limit:
+            limit = self.limit
+            if self.flow == pb.LIVE and self.submitted - self.answered >= limit:
                 self.dropped += 1
                 LIVE_FRAMES.labels("dropped_gateway").inc()
-                self.outbox.put(frame_error(self.id, cseq, cct, "dropped",
-                                            f"pipeline busy: {self.window.limit} frames in flight"))
+                self.outbox.put(frame_error(self.id, cseq, cct, "dropped", f"pipeline busy: {limit} frames in flight"))
                 return
-            while self.submitted - self.answered >= self.s.live_max_inflight and not self.stop.is_set():
+            while self.submitted - self.answered >= self.s.lossless_max_inflight and not self.stop.is_set():
                 self.cond.wait(0.5)
             pseq = self.submitted
             self.pending[pseq] = (cseq, cct, time.monotonic())
@@ -198,6 +226,11 @@ class LiveSession:
             LIVE_FRAMES.labels("dropped_gateway").inc()
             self.outbox.put(frame_error(self.id, cseq, cct, "dropped", f"pipeline unavailable ({type(exc).__name__}); "
                                         "the session goes on when it is back"))
+
+    @property
+    def limit(self) -> int:
+        """LIVE: the frames this session may have in the pipeline now (its window, within its share)."""
+        return min(self.window.limit, self.share.per_session)
 
     # ------------------------------------------------------------------ results out
     def run(self, requests, context: grpc.ServicerContext):
@@ -293,9 +326,11 @@ class LiveSession:
     def counters(self) -> dict[str, Any]:
         lat = self.latencies[-500:]
         return {"frames_in": self.frames_in, "frames_out": self.delivered, "dropped": self.dropped,
-                "inflight_limit": self.window.limit, "latency_p50_ms": round(1000 * float(np.median(lat)), 1) if lat else 0}
+                "inflight_limit": self.limit, "latency_p50_ms": round(1000 * float(np.median(lat)), 1) if lat else 0}
 
     def close(self) -> None:
+        if self.flow == pb.LIVE:
+            self.share.leave()
         try:
             self.gw.sessions.close(self.id, self.tenant, **self.counters())
             self.gw.bus.r.delete(self.gw.bus.out_stream(self.id))
@@ -308,6 +343,7 @@ class HeadsetServicer(pbg.HeadsetServicer):
         self.gw = gw
         self._lock = threading.Lock()
         self.open = 0
+        self.share = LiveShare(gw.settings.live_inflight_total)
 
     def Stream(self, request_iterator, context):
         session = None
@@ -326,7 +362,7 @@ class HeadsetServicer(pbg.HeadsetServicer):
                 self.open += 1
                 LIVE_SESSIONS.set(self.open)
             try:
-                session = LiveSession(self.gw, tenant, first.config)
+                session = LiveSession(self.gw, tenant, first.config, self.share)
             except BaseException:
                 self._release()
                 raise
