@@ -10,7 +10,7 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar paper paper-data prior-data motion-prior p2-data p2-detector p2-paper
+.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar gp-int8 paper paper-data prior-data motion-prior p2-data p2-detector p2-paper
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -135,9 +135,20 @@ avatar: setup data/generic_pv/generic.json
 	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/gp_$(SUBJECT) --avatar $(SUBJECT) --minutes 55
 	$(BIN)/egoavatar gaussians finetune --init runs/gp_$(SUBJECT)/checkpoint.pt --dataset $(AVATAR_DATA)_train_hmd_256 --out runs/gp_$(SUBJECT)_body --avatar $(SUBJECT) --minutes 12
 	$(BIN)/egoavatar gaussians export --checkpoint runs/gp_$(SUBJECT)_body/checkpoint.pt --avatar $(SUBJECT)
+	$(MAKE) gp-int8 SUBJECT=$(SUBJECT)
 	$(BIN)/egoavatar gaussians train --dataset $(AVATAR_DATA)_train_nohmd_256 --out runs/texture_$(SUBJECT) --avatar $(SUBJECT) --minutes 10 --width 0.125 --texture-only
 	$(BIN)/egoavatar gaussians export --checkpoint runs/texture_$(SUBJECT)/checkpoint.pt --avatar $(SUBJECT)
 	@du -sh assets/avatars/$(SUBJECT)
+
+# the realtime preset's int8 GaussianPredictor (issue #25): calibrated on train_hmd's ground-truth meshes, kept only
+# if its hold-out PSNR on the validation motions (prior_val) is within 0.05 dB of the float model's
+gp-int8: setup
+	test -f data/$(SUBJECT)_train_hmd_s10/dataset.json || $(BIN)/egoavatar studio capture --subject $(SUBJECT) \
+		--sequence train_hmd --views 0 --stride 10 --out data/$(SUBJECT)_train_hmd_s10 --force
+	test -f data/$(SUBJECT)_prior_val_hv8/dataset.json || $(BIN)/egoavatar studio capture --subject $(SUBJECT) \
+		--sequence prior_val --views holdout --size 256 --stride 8 --out data/$(SUBJECT)_prior_val_hv8 --force
+	$(BIN)/egoavatar gaussians quantize --calibration data/$(SUBJECT)_train_hmd_s10 --val data/$(SUBJECT)_prior_val_hv8 \
+		--avatar $(SUBJECT)
 
 # the paper's tables on the studio benchmark: `make paper-data` (the test captures, ~25 min) then `make paper`
 # (~15 min): Tables 2 (s1, s2, s3), 3 and 1 (s1; s2/s3 once their bundles are trained) and the outdoor variant

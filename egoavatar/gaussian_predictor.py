@@ -44,6 +44,10 @@ from egoavatar.texel_kernels import (
 OUT_CHANNELS = 59  # Δx 3 + Δφ 4 + SH 48 + scale 3 + opacity 1
 SH_DEGREE = 3
 PRESETS = {"realtime": 128, "quality": 512, "medium": 256}
+INT8_COMPONENT = "gaussian_predictor_int8"  # the realtime preset's model, when the bundle has one (quantize_onnx)
+# kept in float by quantize_onnx: the 1×1 output convolution writes the 59 channels (colour, offsets) directly,
+# and its int8 rounding cost 0.17 dB of hold-out PSNR where every other layer together cost 0.01 (docs/BENCHMARKS.md)
+FLOAT_NODES = ("/unet/outc/Conv",)
 
 
 @dataclass
@@ -264,18 +268,29 @@ class GaussianPredictor:
         self._base = np.ascontiguousarray(np.sqrt(t.texel_area.numpy()) * SCALE_UNIT, dtype=np.float32)
 
     @classmethod
-    def from_bundle(cls, bundle, threads: int = 1) -> GaussianPredictor:
-        return cls(bundle.character(), bundle.path("gaussian_predictor"), threads)
+    def from_bundle(cls, bundle, threads: int = 1, preset: str = "quality") -> GaussianPredictor:
+        """The bundle's GaussianPredictor; the ``realtime`` preset runs its int8 model (``INT8_COMPONENT``) when the
+        bundle has one quantized from the current float model."""
+        if preset not in ("realtime", "quality"):
+            raise InvalidInputError(f"preset must be realtime or quality, got {preset!r}")
+        return cls(bundle.character(), bundle.path(int8_component(bundle.manifest) if preset == "realtime"
+                                                   else "gaussian_predictor"), threads)
 
-    def predict(self, vertices: np.ndarray, root: np.ndarray) -> dict[str, Tensor]:
-        """vertices [V, 3] posed mesh (M or M'), root [3] -> one frame's Gaussians."""
+    def inputs(self, vertices: np.ndarray, root: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """vertices [V, 3] posed mesh, root [3] -> (the UNet's inputs by name, texel positions [N, 3], rotations
+        [N, 4])."""
         v = torch.as_tensor(np.asarray(vertices, dtype=np.float32))[None]
         if v.shape[1:] != self.char.template.vertices.shape or not torch.isfinite(v).all():
             raise InvalidInputError(f"mesh must be [{self.char.num_vertices}, 3] finite vertices")
         verts = v[0].numpy()
         pos, n, q = texel_frames(verts, vertex_normals(verts, self._faces), self._corners, self._bary)
         nm = normal_map_np(n, self._flat, self.table.resolution)
-        raw = self.session.run(None, {"normals": nm, "root": np.asarray(root, np.float32).reshape(1, 3)})[0]
+        return {"normals": nm, "root": np.asarray(root, np.float32).reshape(1, 3)}, pos, q
+
+    def predict(self, vertices: np.ndarray, root: np.ndarray) -> dict[str, Tensor]:
+        """vertices [V, 3] posed mesh (M or M'), root [3] -> one frame's Gaussians."""
+        feed, pos, q = self.inputs(vertices, root)
+        raw = self.session.run(None, feed)[0]
         if self.cfg.texture_only:
             g = assemble(torch.from_numpy(raw), self.table, torch.from_numpy(pos)[None], torch.from_numpy(q)[None],
                          self.cfg)
@@ -283,6 +298,52 @@ class GaussianPredictor:
         maps = np.ascontiguousarray(raw[0].reshape(OUT_CHANNELS, -1))
         out = gaussians_from_maps(maps, self._flat, self._base, pos, q, float(self.cfg.max_offset_m))
         return dict(zip(("means", "quats", "scales", "opacities", "sh"), map(torch.from_numpy, out), strict=True))
+
+
+def int8_component(manifest: dict) -> str:
+    """The component the realtime preset runs: ``INT8_COMPONENT`` when it was quantized from the registered float
+    model (its ``source_sha256``), else ``gaussian_predictor`` (a re-exported float model makes it stale)."""
+    comps = manifest.get("components", {})
+    q, f = comps.get(INT8_COMPONENT), comps.get("gaussian_predictor")
+    return INT8_COMPONENT if q and f and q.get("source_sha256") == f.get("sha256") else "gaussian_predictor"
+
+
+def quantize_onnx(src: Path, dst: Path, feeds, float_nodes: tuple[str, ...] = FLOAT_NODES) -> Path:
+    """Static int8 quantisation (QDQ, per-channel weights, ONNX Runtime) of an exported GaussianPredictor's
+    convolutions but ``float_nodes``, calibrated (min/max) on ``feeds``, an iterable of its input dicts
+    (``GaussianPredictor.inputs``). Adds and the resize stay in float; the metadata (its config) is kept."""
+    import tempfile
+
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(feeds)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(src), str(pre))
+        quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        reduce_range=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv"],
+                        nodes_to_exclude=list(float_nodes))
+    model, source = onnx.load(str(dst)), onnx.load(str(src))
+    for prop in source.metadata_props:  # the GaussianConfig (uv resolution, offsets' range) travels along
+        model.metadata_props.add(key=prop.key, value=prop.value)
+    onnx.save(model, str(dst))
+    return dst
 
 
 def without_head(g: dict[str, Tensor], table: TexelTable) -> dict[str, Tensor]:

@@ -9,7 +9,11 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from egoavatar.bundle import AvatarBundle
+from egoavatar.errors import InvalidInputError
 from egoavatar.gaussian_predictor import (
+    FLOAT_NODES,
+    INT8_COMPONENT,
     OUT_CHANNELS,
     PRESETS,
     GaussianConfig,
@@ -18,7 +22,9 @@ from egoavatar.gaussian_predictor import (
     TexelTable,
     assemble,
     export_onnx,
+    int8_component,
     normal_map,
+    quantize_onnx,
     root_position,
     texel_geometry,
 )
@@ -324,3 +330,55 @@ def test_views_of_one_size_render_together_as_they_would_one_at_a_time(s1):
         assert rgb.shape == (cam.height, cam.width, 3) and rgb.max() > 0.05
         assert torch.equal(rgb, one_rgb) and torch.equal(alpha, one_alpha)
     assert not torch.equal(together[0][0], together[2][0])  # two cameras, two images
+
+
+def _bent_poses(s1, n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    theta = s1.named_pose("apose")[None].repeat(n, 1)
+    theta[:, 7:] += 0.3 * (2 * torch.rand(n, theta.shape[1] - 7, generator=g) - 1)
+    with torch.no_grad():
+        return s1.pose(theta)
+
+
+def test_int8_quantisation_keeps_the_output_layer_in_float_and_stays_close(s1, tmp_path):
+    """Issue #25: the realtime preset's int8 GaussianPredictor (convolutions in int8 but the output layer)."""
+    import onnx
+
+    cfg = GaussianConfig(uv_resolution=64, width=0.125)
+    torch.manual_seed(0)
+    net = GaussianPredictorNet(cfg).eval()
+    with torch.no_grad():
+        net.unet.outc.weight.normal_(std=0.3)  # outputs that depend on the input (a fresh net's are ~0 + base)
+    src = export_onnx(net, tmp_path / "gp.onnx")
+    gp = GaussianPredictor(s1, src)
+    root = np.array([0.0, 0.9, 0.0], np.float32)
+    feeds = [gp.inputs(v.numpy(), root)[0] for v in _bent_poses(s1, 6, seed=1)]
+    dst = quantize_onnx(src, tmp_path / "gp_int8.onnx", feeds)
+    assert GaussianPredictor(s1, dst).cfg == cfg  # the config (metadata) travels along
+    graph = onnx.load(str(dst)).graph
+    convs = {n.name: n for n in graph.node if n.op_type == "Conv"}
+    produced_by = {o: n for n in graph.node for o in n.output}
+    quantized = {name for name, n in convs.items() if n.input[1] in produced_by
+                 and produced_by[n.input[1]].op_type == "DequantizeLinear"}
+    assert set(FLOAT_NODES) <= set(convs) and not quantized & set(FLOAT_NODES)
+    assert quantized == set(convs) - set(FLOAT_NODES)  # every other convolution has int8 weights
+    test = gp.inputs(_bent_poses(s1, 1, seed=2)[0].numpy(), root)[0]  # a pose outside the calibration
+    ref = gp.session.run(None, test)[0]
+    got = GaussianPredictor(s1, dst).session.run(None, test)[0]
+    dyn = ref - net.base.detach().numpy()  # the UNet's part (the base map is a float constant in both)
+    err = np.abs(got - ref)
+    assert err.max() < 0.05 * np.abs(dyn).max() and err.mean() < 0.01 * np.abs(dyn).max(), (err.max(), np.abs(dyn).max())
+
+
+def test_the_realtime_preset_runs_the_int8_model_only_while_it_matches_the_float_one():
+    m = {"components": {"gaussian_predictor": {"sha256": "aa"}, INT8_COMPONENT: {"source_sha256": "aa"}}}
+    assert int8_component(m) == INT8_COMPONENT
+    m["components"]["gaussian_predictor"]["sha256"] = "bb"  # the float model re-exported since: stale
+    assert int8_component(m) == "gaussian_predictor"
+    assert int8_component({"components": {"gaussian_predictor": {"sha256": "aa"}}}) == "gaussian_predictor"
+    bundle = AvatarBundle.open("s1")  # the committed bundle: its int8 model is the current float model's
+    assert int8_component(bundle.manifest) == INT8_COMPONENT
+    assert GaussianPredictor.from_bundle(bundle, preset="realtime").session.get_modelmeta().custom_metadata_map["config"] \
+        == GaussianPredictor.from_bundle(bundle).session.get_modelmeta().custom_metadata_map["config"]  # its config kept
+    with pytest.raises(InvalidInputError, match="preset"):
+        GaussianPredictor.from_bundle(bundle, preset="fast")

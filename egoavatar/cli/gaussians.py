@@ -13,7 +13,16 @@ import typer
 
 from egoavatar.bundle import AvatarBundle, register_component
 from egoavatar.cli.common import console, handle_errors
-from egoavatar.gaussian_predictor import GaussianConfig, GaussianPredictor, export_onnx, render_gaussians, root_position
+from egoavatar.errors import InvalidInputError
+from egoavatar.gaussian_predictor import (
+    INT8_COMPONENT,
+    GaussianConfig,
+    GaussianPredictor,
+    export_onnx,
+    quantize_onnx,
+    render_gaussians,
+    root_position,
+)
 from egoavatar.training.gaussian_predictor import TrainConfig, ViewDataset, checkpoint_config, load_net
 from egoavatar.training.gaussian_predictor import train as run
 from egoavatar.video import write_video
@@ -101,6 +110,57 @@ def export(
     cmd = f"egoavatar gaussians export --checkpoint {checkpoint} --avatar {avatar}"
     register_component(bundle.root, component, f"{component}.onnx", cmd, bundle.subject)
     console.print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, ONNX parity {err:.1e})")
+
+
+@app.command()
+@handle_errors
+def quantize(
+    calibration: Annotated[Path, typer.Option(help="A training capture (train_hmd): its ground-truth meshes calibrate "
+                                              "the int8 ranges.")],
+    val: Annotated[Path, typer.Option(help="A validation capture with hold-out views (prior_val, --views holdout): "
+                                      "the int8 model is kept only if its hold-out PSNR is within --max-loss-db.")],
+    avatar: Annotated[str, typer.Option()] = "s1",
+    frames: Annotated[int, typer.Option(help="Validation frames (evenly spread), each in every hold-out view.")] = 12,
+    max_loss_db: Annotated[float, typer.Option(help="Largest hold-out PSNR loss against the float model.")] = 0.05,
+) -> None:
+    """Quantise the bundle's GaussianPredictor to int8 for the realtime preset (component gaussian_predictor_int8):
+    convolutions in int8 but the output layer, calibrated on --calibration, adopted on --val's hold-out PSNR."""
+    import tempfile
+
+    from egoavatar.dataset import StudioDataset
+    from egoavatar.evaluation.paper import appearance
+
+    bundle = AvatarBundle.open(avatar)
+    float_path = bundle.path("gaussian_predictor")
+    if GaussianPredictor(bundle.character(), float_path).cfg.texture_only:
+        raise InvalidInputError("the bundle's gaussian_predictor is a texture-only baseline")
+    gp = GaussianPredictor(bundle.character(), float_path)
+    cal = StudioDataset(calibration)
+    verts, theta = cal.meshes()["template_vertices"], cal.motion()["theta"]
+    feeds = (gp.inputs(verts[f], root_position(theta[f], gp.char))[0] for f in range(len(verts)))
+    data = ViewDataset(val)
+    rows = {"gt": (data.theta, data.vertices)}
+    with tempfile.TemporaryDirectory() as tmp:
+        cand = quantize_onnx(float_path, Path(tmp) / f"{INT8_COMPONENT}.onnx", feeds)
+        scores = {name: appearance(avatar, val, rows, frames, component=comp, data=data)["gt"]
+                  for name, comp in (("float", "gaussian_predictor"), ("int8", cand))}
+        loss = scores["float"]["psnr"] - scores["int8"]["psnr"]
+        console.print(f"hold-out PSNR on {val} ({frames} frames): float {scores['float']['psnr']:.3f} dB, "
+                      f"int8 {scores['int8']['psnr']:.3f} dB (SSIM {scores['float']['ssim']:.4f} / "
+                      f"{scores['int8']['ssim']:.4f})")
+        if loss > max_loss_db:
+            raise InvalidInputError(f"int8 loses {loss:.3f} dB against the float model (over {max_loss_db:g}); "
+                                    "not registered")
+        dst = bundle.root / f"{INT8_COMPONENT}.onnx"
+        dst.write_bytes(cand.read_bytes())
+    cmd = (f"egoavatar gaussians quantize --calibration {calibration} --val {val} --avatar {avatar} --frames {frames} "
+           f"--max-loss-db {max_loss_db:g}")
+    register_component(bundle.root, INT8_COMPONENT, dst.name, cmd, bundle.subject, {
+        "source_sha256": bundle.manifest["components"]["gaussian_predictor"]["sha256"],
+        "val": {"dataset": str(val), "frames": frames, "psnr_float": round(scores["float"]["psnr"], 4),
+                "psnr_int8": round(scores["int8"]["psnr"], 4), "ssim_float": round(scores["float"]["ssim"], 5),
+                "ssim_int8": round(scores["int8"]["ssim"], 5)}})
+    console.print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB), registered as {INT8_COMPONENT}")
 
 
 def save_contact_sheet(path: Path, images: list[np.ndarray], cols: int = 6) -> None:

@@ -170,20 +170,21 @@ PERCEPTUAL_SKIPPED = ("LPIPS and FID skipped: no --lpips-model / --fid-model giv
 
 
 def appearance(avatar: str, dataset: Path, rows: dict[str, tuple[np.ndarray, np.ndarray]], frames: int = 12,
-               component: str = "gaussian_predictor", timing: bool = False, data=None,
+               component: str | Path = "gaussian_predictor", timing: bool = False, data=None,
                lpips_model: Path | torch.nn.Module | None = None, fid_model: Path | torch.nn.Module | None = None
                ) -> dict[str, dict[str, float]]:
     """PSNR / SSIM on the hold-out views for each row's (θ [T, 54], vertices [T, V, 3]), and the sharpness of the
     garment's texture (Σ|∇ render| / Σ|∇ ground truth| inside the torso and arms, ``gradient_sums``); with ``timing``, also
     the mean ms of one prediction (``ms_predict``) and of one view's render (``ms_render``). ``data``: the
-    dataset's ViewDataset when the caller has it open already. With user-supplied networks, also ``lpips``
+    dataset's ViewDataset when the caller has it open already; ``component`` a bundle component's name or an ONNX
+    file (a candidate not registered yet). With user-supplied networks, also ``lpips``
     (mean over the views) and ``fid`` (rendered vs. real hold-out images), head zeroed in both."""
     bundle = AvatarBundle.open(avatar)
-    if component not in bundle.manifest["components"]:
+    if not isinstance(component, Path) and component not in bundle.manifest["components"]:
         raise NotFoundError(f"avatar {bundle.subject} has no {component}")
     lp = load_network(lpips_model, "LPIPS") if lpips_model is not None else None
     fm = load_network(fid_model, "FID") if fid_model is not None else None
-    gp = GaussianPredictor(bundle.character(), bundle.path(component))
+    gp = GaussianPredictor(bundle.character(), component if isinstance(component, Path) else bundle.path(component))
     data = data if data is not None else ViewDataset(dataset)
     cams, idx = holdout_selection(data, frames)
     targets = {(int(f), c.name): data.image(c, int(f)) for f in idx for c in cams}

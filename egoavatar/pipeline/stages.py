@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 import tempfile
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -323,11 +324,19 @@ class GeometryStage(Stage, stage="geometry"):
 class RenderStage(Stage, stage="render"):
 
     def __init__(self, max_avatars: int = 4, ort_threads: int = 1, allow_paths: bool = False, **_):
-        self.models = AvatarCache(lambda n: GaussianPredictor.from_bundle(_bundle(n), threads=ort_threads), max_avatars,
-                                  allow_paths)
+        # per preset: the realtime preset runs the bundle's int8 GaussianPredictor where it has one
+        self.models = {preset: AvatarCache(partial(self._load, preset=preset, threads=ort_threads), max_avatars,
+                                           allow_paths) for preset in ("realtime", "quality")}
+
+    @staticmethod
+    def _load(name: str, preset: str, threads: int) -> GaussianPredictor:
+        return GaussianPredictor.from_bundle(_bundle(name), threads=threads, preset=preset)
 
     def process(self, msg: pb.DeformedMesh, state=None):
-        gp = self.models.get(msg.header.avatar)
+        preset = msg.header.preset or "realtime"
+        if preset not in self.models:
+            raise InvalidInputError(f"preset must be realtime or quality, got {preset!r}")
+        gp = self.models[preset].get(msg.header.avatar)
         cams = check_views(msg.header)
         n = msg.num_vertices
         if len(msg.vertices) != n * 12:
