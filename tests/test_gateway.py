@@ -468,28 +468,50 @@ def test_live_window_halves_when_late_and_grows_back():
     assert w.size == 4.0
 
 
-def test_live_sessions_share_the_gateways_frames_in_flight_equally():
-    """Issue #25: N headsets keep about ``live_inflight_total`` frames in the pipeline, not N windows' worth."""
+def test_live_sessions_share_the_gateways_frames_in_flight_in_turns():
+    """Issue #25: N headsets keep at most ``live_inflight_total`` frames in the pipeline, each its equal part,
+    taking turns."""
     from services.gateway.headset import LiveShare
 
-    share = LiveShare(total=4)
-    assert share.per_session == 4  # no session yet: the whole budget
-    share.join()
-    assert share.per_session == 4
-    share.join()
-    assert share.per_session == 2
-    for _ in range(3):
-        share.join()
-    assert share.per_session == 1  # five sessions: never below one frame each
-    for _ in range(4):
-        share.leave()
-    assert share.per_session == 4
-    share.leave()
-    share.leave()  # more leaves than joins (a session closed twice) do not go negative
-    assert share.per_session == 4
-    share.join()
-    share.join()
-    assert share.per_session == 2
+    class Session:
+        in_flight = 0
+
+    share = LiveShare(total=3, slack=1, active_s=0.25)
+    a, b, c, d = Session(), Session(), Session(), Session()
+    assert share.per_session == 3  # no session yet: the whole budget
+    share.join(a)
+    assert share.admits(a, window=2, now=0.0) and share.per_session == 3
+    a.in_flight = 2
+    assert not share.admits(a, window=2, now=0.01)  # its own window
+    share.join(b)
+    assert share.per_session == 2 and share.in_flight() == 2
+    assert not share.admits(a, window=4, now=0.02)  # its part of the budget, ceil(3 / 2)
+    assert share.admits(b, window=2, now=0.03)  # a newcomer starts level with the others (1 admitted)
+    b.in_flight = 1
+    assert not share.admits(b, window=2, now=0.04)  # the gateway's budget is spent (2 + 1)
+    a.in_flight = b.in_flight = 0
+    # turns: a has had 1 frame, b 2; b may lead by one more (slack), then waits for a
+    assert share.admits(b, window=2, now=0.05)  # b: 3
+    b.in_flight = 0
+    assert not share.admits(b, window=2, now=0.06)  # 3 > 1 + 1
+    assert share.admits(a, window=2, now=0.07)  # a: 2
+    a.in_flight = 0
+    assert share.admits(b, window=2, now=0.08)  # 3 <= 2 + 1: b again
+    b.in_flight = 0
+    # a session that stops offering frames does not hold the others back, and comes back level
+    assert share.admits(b, window=2, now=0.50) and share.admits(b, window=2, now=0.51)  # a idle since 0.07
+    a.in_flight = b.in_flight = 0
+    assert share.admits(a, window=2, now=0.52)  # back: levelled up to b's 5, then 6
+    for s in (c, d):
+        share.join(s)
+    a.in_flight = 1
+    assert share.per_session == 1
+    share.leave(b)
+    assert share.per_session == 1  # three sessions, ceil(3 / 3)
+    share.leave(a)
+    assert not share.admits(a, window=2, now=0.6)  # a closed session's late frame: refused, not re-added
+    assert share.per_session == 2 and share.in_flight() == 0
+    share.leave(a)  # leaving twice is harmless
 
 
 def _raw_stream(target: str, requests: list[pb.HeadsetRequest], token: str | None = A):

@@ -65,6 +65,7 @@ def test_the_lru_keeps_the_most_recently_used_and_loads_once():
 
 def test_a_process_that_makes_stages_runs_numpys_blas_and_the_splatting_kernels_on_one_thread():
     """Issue #25: a second BLAS or numba thread competes with ONNX Runtime and the other stages for two cores."""
+    set_kernel_parallelism(True)  # as a process starts (earlier tests in this one may have made stages)
     with threadpool_limits(2, user_api="blas"):  # as numpy starts on this machine; restored afterwards
         blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
         assert blas and all(i["num_threads"] == 2 for i in blas) and kernel_parallelism()

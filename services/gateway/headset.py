@@ -4,9 +4,9 @@ The first request configures the session (avatar, views, preset, flow); then fra
 come out as they are ready, exactly one response per frame. The gateway numbers the frames it passes
 to the pipeline contiguously (so the stateful stages never wait for a frame it dropped) and maps the
 results back to the client's sequence numbers and capture times. LIVE flow: a session has an in-flight
-window (``LiveWindow``, at most ``live_max_inflight`` frames in the pipeline, and at most its equal share of
-``live_inflight_total`` over the gateway's LIVE sessions, ``LiveShare``); a newer frame arriving
-beyond it is dropped at once (a ``dropped`` FrameError), and the stages drop stale ones too. The
+window (``LiveWindow``, at most ``live_max_inflight`` frames in the pipeline), within the gateway's budget of
+``live_inflight_total`` frames over all its LIVE sessions, shared equally (``LiveShare``); a newer frame arriving
+beyond either is dropped at once (a ``dropped`` FrameError), and the stages drop stale ones too. The
 window adapts (AIMD) so that sessions sharing a slow pipeline queue few frames instead of many that
 would all go stale. LOSSLESS flow instead stops reading the stream (gRPC flow control pushes back on
 the client).
@@ -74,27 +74,56 @@ class LiveWindow:
 
 
 class LiveShare:
-    """The frames in flight of a gateway's LIVE sessions, shared equally: each session may have at most
-    ``max(1, total // sessions)`` in the pipeline (and at most its own ``LiveWindow``), so that N headsets on one
-    pipeline keep about ``total`` frames in it instead of N windows' worth: what waits in the pipeline is latency,
-    and an equal share is an equal part of the rendered frames (issue #25)."""
+    """The frames in flight of a gateway's LIVE sessions: together at most ``total``, each session at most its
+    equal part, ``ceil(total / sessions)`` (and its own ``LiveWindow``), and taken in turns. What waits in the
+    pipeline is latency: N headsets with a window each kept N windows' worth of frames queued in the stages (issue
+    #25). A frame that comes when the budget is spent, or whose session has had more frames admitted than the
+    least-served active session (one that offered a frame in the last ``active_s``) plus ``slack``, is dropped at
+    once, so that headsets streaming at the same rate get the same part of the rendered frames. A session that
+    joins, or comes back after a pause, starts level with the others instead of owing them its absence."""
 
-    def __init__(self, total: int):
-        self.total = max(1, total)
-        self._sessions = 0
+    def __init__(self, total: int, slack: int = 1, active_s: float = 0.25):
+        self.total, self.slack, self.active_s = max(1, total), slack, active_s
+        self._sessions: dict = {}  # session -> [frames admitted, monotonic time of its last offered frame]
         self._lock = threading.Lock()
 
-    def join(self) -> None:
+    def join(self, session) -> None:
         with self._lock:
-            self._sessions += 1
+            self._sessions.setdefault(session, [0, float("-inf")])
 
-    def leave(self) -> None:
+    def leave(self, session) -> None:
         with self._lock:
-            self._sessions = max(0, self._sessions - 1)
+            self._sessions.pop(session, None)
 
     @property
     def per_session(self) -> int:
-        return max(1, self.total // max(1, self._sessions))
+        return max(1, -(-self.total // max(1, len(self._sessions))))
+
+    def in_flight(self) -> int:
+        """Frames in the pipeline over every session (``session.in_flight``; a racy sum is fine: a limit, not a
+        count anyone keeps)."""
+        with self._lock:
+            sessions = list(self._sessions)
+        return sum(s.in_flight for s in sessions)
+
+    def admits(self, session, window: int, now: float | None = None) -> bool:
+        """One offered frame of ``session`` (``window``: its own limit): whether it may go into the pipeline now
+        (then it counts as admitted)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            mine = self._sessions.get(session)
+            if mine is None:  # closed (its feeder's last frame)
+                return False
+            others = [c for s, (c, t) in self._sessions.items() if s is not session and now - t <= self.active_s]
+            if now - mine[1] > self.active_s and others:  # new or back from a pause: level with the others
+                mine[0] = max(mine[0], min(others))
+            mine[1] = now
+            total = sum(s.in_flight for s in self._sessions)
+            ok = (session.in_flight < min(window, self.per_session) and total < self.total
+                  and (not others or mine[0] <= min(others) + self.slack))
+            if ok:
+                mine[0] += 1
+            return ok
 
 
 def frame_error(session: str, seq: int, capture_time: float, code: str, message: str) -> pb.HeadsetResponse:
@@ -132,7 +161,7 @@ class LiveSession:
         self._viewer: tuple[float, Orbit | None] = (0.0, None)
         gw.sessions.open(self.id, tenant, self.avatar, self.spec.names(), pb.FlowMode.Name(self.flow))
         if self.flow == pb.LIVE:
-            self.share.join()
+            self.share.join(self)
 
     # ------------------------------------------------------------------ frames in
     def _feed(self, requests) -> None:
@@ -202,10 +231,12 @@ class LiveSession:
             return
         with self.cond:
             limit = self.limit
-            if self.flow == pb.LIVE and self.submitted - self.answered >= limit:
+            if self.flow == pb.LIVE and not self.share.admits(self, self.window.limit):
                 self.dropped += 1
                 LIVE_FRAMES.labels("dropped_gateway").inc()
-                self.outbox.put(frame_error(self.id, cseq, cct, "dropped", f"pipeline busy: {limit} frames in flight"))
+                self.outbox.put(frame_error(self.id, cseq, cct, "dropped", f"pipeline busy: frames in flight "
+                                            f"{self.in_flight} of this session's {limit}, {self.share.in_flight()} "
+                                            f"of the gateway's {self.share.total}"))
                 return
             while self.submitted - self.answered >= self.s.lossless_max_inflight and not self.stop.is_set():
                 self.cond.wait(0.5)
@@ -229,8 +260,12 @@ class LiveSession:
 
     @property
     def limit(self) -> int:
-        """LIVE: the frames this session may have in the pipeline now (its window, within its share)."""
+        """LIVE: the frames this session may have in the pipeline (its window, within its share of the gateway's)."""
         return min(self.window.limit, self.share.per_session)
+
+    @property
+    def in_flight(self) -> int:
+        return self.submitted - self.answered
 
     # ------------------------------------------------------------------ results out
     def run(self, requests, context: grpc.ServicerContext):
@@ -330,7 +365,7 @@ class LiveSession:
 
     def close(self) -> None:
         if self.flow == pb.LIVE:
-            self.share.leave()
+            self.share.leave(self)
         try:
             self.gw.sessions.close(self.id, self.tenant, **self.counters())
             self.gw.bus.r.delete(self.gw.bus.out_stream(self.id))

@@ -79,7 +79,7 @@ class Settings(BaseSettings):
     # live sessions
     live_max_sessions: int = 32
     live_max_inflight: int = Field(2, ge=1)  # frames in the pipeline per session; newer frames are dropped beyond it
-    live_inflight_total: int = Field(4, ge=1)  # ... and all LIVE sessions of this gateway together, shared equally (≥ 1 each)
+    live_inflight_total: int = Field(3, ge=1)  # ... and all LIVE sessions of this gateway together, shared equally
     lossless_max_inflight: int = Field(4, ge=1)  # LOSSLESS sessions: frames in the pipeline before the gateway stops reading
     live_target_latency_s: float = 0.5  # LIVE: results later than this shrink the session's in-flight window
     live_drain_s: float = 3.0  # after the client half-closes, wait this long for in-flight results
