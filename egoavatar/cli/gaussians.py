@@ -132,9 +132,9 @@ def quantize(
 
     bundle = AvatarBundle.open(avatar)
     float_path = bundle.path("gaussian_predictor")
-    if GaussianPredictor(bundle.character(), float_path).cfg.texture_only:
-        raise InvalidInputError("the bundle's gaussian_predictor is a texture-only baseline")
     gp = GaussianPredictor(bundle.character(), float_path)
+    if gp.cfg.texture_only:
+        raise InvalidInputError("the bundle's gaussian_predictor is a texture-only baseline")
     cal = StudioDataset(calibration)
     verts, theta = cal.meshes()["template_vertices"], cal.motion()["theta"]
     feeds = (gp.inputs(verts[f], root_position(theta[f], gp.char))[0] for f in range(len(verts)))
