@@ -103,8 +103,10 @@ class LiveShare:
         """Frames in the pipeline over every session (``session.in_flight``; a racy sum is fine: a limit, not a
         count anyone keeps)."""
         with self._lock:
-            sessions = list(self._sessions)
-        return sum(s.in_flight for s in sessions)
+            return self._in_flight()
+
+    def _in_flight(self) -> int:  # under the lock
+        return sum(s.in_flight for s in self._sessions)
 
     def admits(self, session, window: int, now: float | None = None) -> bool:
         """One offered frame of ``session`` (``window``: its own limit): whether it may go into the pipeline now
@@ -118,8 +120,7 @@ class LiveShare:
             if now - mine[1] > self.active_s and others:  # new or back from a pause: level with the others
                 mine[0] = max(mine[0], min(others))
             mine[1] = now
-            total = sum(s.in_flight for s in self._sessions)
-            ok = (session.in_flight < min(window, self.per_session) and total < self.total
+            ok = (session.in_flight < min(window, self.per_session) and self._in_flight() < self.total
                   and (not others or mine[0] <= min(others) + self.slack))
             if ok:
                 mine[0] += 1
@@ -230,15 +231,14 @@ class LiveSession:
             self.outbox.put(frame_error(self.id, cseq, cct, "invalid_input", str(exc)))
             return
         with self.cond:
-            limit = self.limit
             if self.flow == pb.LIVE and not self.share.admits(self, self.window.limit):
                 self.dropped += 1
                 LIVE_FRAMES.labels("dropped_gateway").inc()
                 self.outbox.put(frame_error(self.id, cseq, cct, "dropped", f"pipeline busy: frames in flight "
-                                            f"{self.in_flight} of this session's {limit}, {self.share.in_flight()} "
+                                            f"{self.in_flight} of this session's {self.limit}, {self.share.in_flight()} "
                                             f"of the gateway's {self.share.total}"))
                 return
-            while self.submitted - self.answered >= self.s.lossless_max_inflight and not self.stop.is_set():
+            while self.in_flight >= self.s.lossless_max_inflight and not self.stop.is_set():
                 self.cond.wait(0.5)
             pseq = self.submitted
             self.pending[pseq] = (cseq, cct, time.monotonic())
