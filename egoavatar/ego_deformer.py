@@ -61,6 +61,11 @@ class EgoDeformerConfig:
     # warm starts only: optimise on every k-th frame; the frames between apply the kept MLP unchanged (its field
     # over the rest shape moves with the body), behind the low-pass filter
     refine_every: int = 1
+    # warm starts only: a cycle's ``iterations`` run one per frame on its first ``iterations`` frames instead of all
+    # on its first (the same work a cycle, without a spike of latency every k-th frame); needs iterations ≤ k. Such
+    # a frame shows the surface before its step (the step's result shows from the next frame on), which saves the
+    # MLP's second forward pass
+    spread_iterations: bool = False
     # warm starts only: a frame due for optimisation first renders the kept surface (no gradients) and optimises
     # only if its ego silhouette IoU with the target is below this; 1.0 always optimises
     refine_below_iou: float = 1.0
@@ -81,11 +86,13 @@ PRESETS: dict[str, EgoDeformerConfig] = {
     # the paper: 1000 iterations per frame from a fresh MLP
     "quality": EgoDeformerConfig(),
     # the live pipeline: warm-started (a field over the body's rest shape, so the previous frame's weights
-    # still describe the same body points), three iterations at half resolution every fourth frame, a stronger
+    # still describe the same body points), three iterations at half resolution in every four frames, one a frame
+    # on the first three (the same surface as all three on one frame without its latency spike), a stronger
     # anchor (every fourth frame: a quarter of the cost for almost the same surface, chosen on validation;
     # docs/BENCHMARKS.md, issue #25)
     "realtime": EgoDeformerConfig(iterations=3, warm_start=True, mlp_input="canonical", render_scale=0.5,
-                                  coarse_fraction=0.0, reach_px=2.0, w_anchor=10.0, refine_every=4),
+                                  coarse_fraction=0.0, reach_px=2.0, w_anchor=10.0, refine_every=4,
+                                  spread_iterations=True),
 }
 
 
@@ -214,7 +221,9 @@ class DeformationMLP(nn.Module):
     """F(v): 3 -> 64 -> 64 -> 64 (Linear + BatchNorm + ReLU) -> 3 (Linear), output × output_scale.
 
     The Linear layers before BatchNorm have no bias: training-mode BatchNorm removes any per-channel
-    constant, so a bias there changes nothing but costs a broadcast copy per layer and call."""
+    constant, so a bias there changes nothing but costs a broadcast copy per layer and call. BatchNorm
+    always runs on batch statistics (the MLP is never put in eval mode), so it keeps no running ones: a
+    forward pass then leaves the state dict as it was."""
 
     def __init__(self, hidden: int = 64, output_scale: float = 0.1, init_std: float = 1e-3):
         super().__init__()
@@ -223,7 +232,8 @@ class DeformationMLP(nn.Module):
         for _ in range(3):
             linear = nn.Linear(width, hidden)  # (drawn with its bias, so the initialisation is the same)
             linear.register_parameter("bias", None)  # BatchNorm subtracts the batch mean: a bias would cancel
-            layers += [linear, nn.BatchNorm1d(hidden), nn.ReLU(inplace=True)]  # in place: BatchNorm keeps no output
+            # ReLU in place: BatchNorm keeps no output
+            layers += [linear, nn.BatchNorm1d(hidden, track_running_stats=False), nn.ReLU(inplace=True)]
             width = hidden
         self.body = nn.Sequential(*layers)
         self.head = nn.Linear(hidden, 3)
@@ -242,6 +252,10 @@ class StepResult:
     energy: dict[str, float] = field(default_factory=dict)  # final energy terms
     iterations: int = 0
     ms: float = 0.0
+
+
+# BatchNorm's running statistics, in the MLP states of earlier versions (now none are kept)
+_RUNNING_STATS = ("running_mean", "running_var", "num_batches_tracked")
 
 
 def _clone_tree(tree):
@@ -331,7 +345,7 @@ class EgoDeformerSession:
         state = state or {}
         if state.get("mlp") is not None:
             self._fresh()
-            self.mlp.load_state_dict(state["mlp"])
+            self.mlp.load_state_dict({k: v for k, v in state["mlp"].items() if not k.endswith(_RUNNING_STATS)})
             self.opt.load_state_dict(_clone_tree(state["opt"]))  # Adam keeps the tensors it is given and steps them
         self.filter.state = state.get("filter")
         self.frames = state.get("frames", 0)
@@ -396,8 +410,14 @@ class EgoDeformerSession:
                                     f"({ego_camera.height}, {ego_camera.width})")
         if cfg.refine_every < 1 or (cfg.refine_every > 1 and not cfg.warm_start):
             raise InvalidInputError(f"refine_every must be ≥ 1, and > 1 only with warm starts, got {cfg.refine_every}")
+        spread = cfg.spread_iterations
+        if spread and (not cfg.warm_start or cfg.iterations > cfg.refine_every):
+            raise InvalidInputError(f"spread_iterations needs warm starts and iterations ≤ refine_every, got "
+                                    f"{cfg.iterations} iterations every {cfg.refine_every} frames")
         warm = self.mlp is not None and cfg.warm_start
-        skip = warm and self.frames % cfg.refine_every != 0
+        phase = self.frames % cfg.refine_every
+        skip = warm and (phase >= cfg.iterations if spread else phase != 0)
+        iterations = 1 if spread else cfg.iterations
         if self.mlp is None or not cfg.warm_start:
             self._fresh()
             self._field = None
@@ -431,10 +451,10 @@ class EgoDeformerSession:
         targets = {id(fine): fine_targets if fine_targets is not None else self._targets(mask, ignore, fine)}
         if cfg.coarse_fraction > 0:
             targets[id(coarse)] = self._targets(mask, ignore, coarse)
-        n_coarse = int(cfg.coarse_fraction * cfg.iterations)
+        n_coarse = int(cfg.coarse_fraction * iterations)
         mlp.train()
         energy: dict[str, Tensor] = {}
-        for it in range(cfg.iterations):
+        for it in range(iterations):
             cams = coarse if it < n_coarse else fine
             tgt, wt = targets[id(cams)]
             disp = mlp(x) @ R_cw.T
@@ -446,11 +466,14 @@ class EgoDeformerSession:
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
-        with torch.no_grad():
-            field_ = mlp(x)
-            refined = v + field_ @ R_cw.T  # batch statistics of this frame's vertices, as in optimisation
-        self._field = field_ if cfg.mlp_input == "canonical" else None
+        if spread:  # the surface before this frame's step; its result shows from the next frame on
+            refined, self._field = refined.detach(), None
+        else:
+            with torch.no_grad():
+                field_ = mlp(x)
+                refined = v + field_ @ R_cw.T  # batch statistics of this frame's vertices, as in optimisation
+            self._field = field_ if cfg.mlp_input == "canonical" else None
         out = {k: float(e.detach()) for k, e in energy.items()}
         if energy:
             out["total"] = sum(getattr(cfg, "w_" + k) * e for k, e in out.items())
-        return refined.double().numpy(), out, cfg.iterations
+        return refined.double().numpy(), out, iterations

@@ -271,7 +271,7 @@ def _ego_case(s1, shift=(0.01, 0.0, 0.01)):
 
 def test_refining_every_other_frame_keeps_the_mlp_between_and_counts_through_restores(s1):
     start, mask, cam = _ego_case(s1)
-    cfg = preset("realtime", refine_every=2)
+    cfg = preset("realtime", refine_every=2, spread_iterations=False)
     sess = EgoDeformerSession(s1, cfg)
     r0 = sess.step(start, mask, cam)
     moved = EgoDeformerSession(s1, cfg).restore(sess.state())  # another replica continues the session
@@ -284,9 +284,42 @@ def test_refining_every_other_frame_keeps_the_mlp_between_and_counts_through_res
         EgoDeformerSession(s1, preset("quality", refine_every=2)).step(start, mask, cam)
 
 
+def test_spread_iterations_run_one_a_frame_over_the_start_of_each_cycle_and_count_through_restores(s1):
+    start, mask, cam = _ego_case(s1)
+    cfg = preset("realtime")  # four frames a cycle, three iterations spread over them
+    state, its, raws = None, [], []
+    for _ in range(8):  # every frame on a fresh replica: the cycle's phase travels in the state
+        sess = EgoDeformerSession(s1, cfg).restore(state)
+        r = sess.step(start, mask, cam)
+        state = sess.state()
+        its.append(r.iterations)
+        raws.append(r.raw)
+    assert its == [1, 1, 1, 0, 1, 1, 1, 0]  # a cycle's three iterations, one a frame, then the kept MLP
+    # a frame shows the surface before its own step: each step shows on the next frame, and the first frame of a
+    # cycle shows what the last frame of the one before did
+    np.testing.assert_array_equal(raws[4], raws[3])
+    assert all(np.abs(raws[k + 1] - raws[k]).max() > 0 for k in (0, 1, 2, 4, 5, 6))
+    with pytest.raises(InvalidInputError, match="spread_iterations"):
+        EgoDeformerSession(s1, preset("realtime", refine_every=2, iterations=3, spread_iterations=True)).step(
+            start, mask, cam)
+
+
+def test_a_state_keeps_no_batchnorm_statistics_and_an_earlier_versions_state_still_restores(s1):
+    start, mask, cam = _ego_case(s1)
+    sess = EgoDeformerSession(s1, "realtime")
+    sess.step(start, mask, cam)
+    state = sess.state()
+    assert not any(k.endswith(("running_mean", "running_var", "num_batches_tracked")) for k in state["mlp"])
+    sess.step(start, mask, cam)  # a forward pass leaves the handed-out weights as they were
+    old = {**state, "mlp": {**state["mlp"], "body.1.running_mean": torch.zeros(64), "body.1.running_var": torch.ones(64),
+                            "body.1.num_batches_tracked": torch.tensor(3)}}  # as earlier versions stored it
+    np.testing.assert_array_equal(EgoDeformerSession(s1, "realtime").restore(old).step(start, mask, cam).vertices,
+                                  EgoDeformerSession(s1, "realtime").restore(state).step(start, mask, cam).vertices)
+
+
 def test_a_session_continued_in_place_matches_one_restored_elsewhere_every_frame(s1):
     start, mask, cam = _ego_case(s1)
-    cfg = preset("realtime", refine_every=1)
+    cfg = preset("realtime", refine_every=1, spread_iterations=False)
     here = EgoDeformerSession(s1, cfg)
     state, frames = None, []
     for k in range(4):  # the stage's loop: restore what it handed out, step, hand out the state
@@ -302,7 +335,7 @@ def test_a_session_continued_in_place_matches_one_restored_elsewhere_every_frame
 
 def test_a_handed_out_state_is_a_snapshot_and_a_failed_frame_forces_a_full_restore(s1):
     start, mask, cam = _ego_case(s1)
-    cfg = preset("realtime", refine_every=1)
+    cfg = preset("realtime", refine_every=1, spread_iterations=False)
     sess = EgoDeformerSession(s1, cfg)
     sess.step(start, mask, cam)
     state = sess.state()
@@ -334,7 +367,7 @@ def test_a_frame_whose_silhouette_already_agrees_is_not_optimised(s1):
     start, mask, cam = _ego_case(s1, shift=(0.0, 0.0, 0.0))
     runs = {}
     for gate in (1.0, 0.9, 0.0):
-        sess = EgoDeformerSession(s1, preset("realtime", refine_every=1, refine_below_iou=gate))
+        sess = EgoDeformerSession(s1, preset("realtime", refine_every=1, refine_below_iou=gate, spread_iterations=False))
         runs[gate] = [sess.step(start, mask, cam).iterations for _ in range(3)]
         runs[gate].append(sess.step(start, np.zeros_like(mask), cam).iterations)  # nothing agrees with an empty target
     assert runs[1.0] == [3, 3, 3, 3]  # no gate

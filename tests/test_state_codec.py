@@ -73,3 +73,43 @@ def test_refuses_what_it_cannot_store_or_read():
     bad = blob.replace(b'"IKState"', b'"OsState"')
     with pytest.raises(state_codec.StateFormatError, match="unknown type"):
         state_codec.decode(bad)
+
+
+def _v1_blob(tree: dict, arrays: list[np.ndarray]) -> bytes:
+    """A blob as earlier versions wrote it: the JSON tree, then the arrays as an .npz."""
+    import io
+    import json
+    import struct
+
+    buf = io.BytesIO()
+    np.savez(buf, *arrays)
+    header = json.dumps(tree).encode()
+    return state_codec.MAGIC_V1 + struct.pack("<I", len(header)) + header + buf.getvalue()
+
+
+def test_an_earlier_versions_state_still_decodes():
+    blob = _v1_blob({"dict": [["theta", {"nd": 0}], ["step", {"pt": 1}]]}, [np.arange(54.0), np.array(3)])
+    back = state_codec.decode(blob)
+    np.testing.assert_array_equal(back["theta"], np.arange(54.0))
+    assert isinstance(back["step"], torch.Tensor) and int(back["step"]) == 3
+
+
+def test_the_array_table_is_checked_before_any_byte_is_read():
+    import json
+    import struct
+
+    blob = state_codec.encode({"a": np.arange(6, dtype=np.float32).reshape(2, 3)})
+    n = struct.unpack_from("<I", blob, len(state_codec.MAGIC))[0]
+    start = len(state_codec.MAGIC) + 4
+    header, payload = json.loads(blob[start:start + n]), blob[start + n:]
+    np.testing.assert_array_equal(state_codec.decode(blob)["a"], np.arange(6, dtype=np.float32).reshape(2, 3))
+
+    def forged(table) -> bytes:
+        h = json.dumps({"tree": header["tree"], "arrays": table}).encode()
+        return state_codec.MAGIC + struct.pack("<I", len(h)) + h + payload
+
+    for table, match in (([["|O", [2, 3], 0]], "object"), ([["<f4", [2, 30], 0]], "past the end"),
+                         ([["<f4", [2, -3], 0]], "array entry"), ([["no such dtype", [6], 0]], "dtype"),
+                         ("arrays", "array table")):
+        with pytest.raises(state_codec.StateFormatError, match=match):
+            state_codec.decode(forged(table))

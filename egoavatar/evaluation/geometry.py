@@ -235,7 +235,8 @@ def evaluate_geometry(avatar: str | Path, dataset: Path, json_out: Path | None =
             idx = frames[np.unique(np.linspace(0, len(frames) - 1, max(1, quality_frames)).round().astype(int))]
             refined, ms_ego, optimised = run_ego(md_v, cfg, idx)
         entry = {"frames": len(idx), "iterations": cfg.iterations, "ms_per_frame": float(np.median(ms_ego)),
-                 "ms_per_frame_mean": float(np.mean(ms_ego)), "optimised_fraction": optimised,
+                 "ms_per_frame_mean": float(np.mean(ms_ego)), "ms_per_frame_p99": float(np.percentile(ms_ego, 99)),
+                 "ms_per_frame_max": float(np.max(ms_ego)), "optimised_fraction": optimised,
                  "p2sd_cm": {"motion_deformer": p2sd_cm(md_v[idx], idx),
                              "motion_deformer+ego_deformer": p2sd_cm(refined, idx)},
                  "silhouette_iou_before": float(np.mean([ego_iou(md_v[t], int(t)) for t in idx])),

@@ -2,9 +2,12 @@
 
 A state is a tree of None, bool, int, float, str, lists, tuples, dicts (any JSON-able keys, int keys
 included, as torch optimiser state dicts have), numpy arrays, torch tensors and registered state
-dataclasses. The blob is ``MAGIC | len(header) (4 bytes, little endian) | JSON header | .npz of the
-arrays`` (numpy's format, read with ``allow_pickle=False``). Anything else is refused when encoding
-(``TypeError``) and when decoding (``StateFormatError``): the worker then starts the session afresh.
+dataclasses. The blob is ``MAGIC | len(header) (4 bytes, little endian) | JSON header | the arrays' bytes``,
+the header holding the tree and each array's dtype (booleans and numbers only), shape and offset; the
+bytes are only ever read as those arrays. Blobs of the previous format (``MAGIC_V1``: the arrays as an
+``.npz``, read with ``allow_pickle=False``) still decode, so an upgraded worker continues the sessions of
+an older one. Anything else is refused when encoding (``TypeError``) and when decoding
+(``StateFormatError``): the worker then starts the session afresh.
 """
 
 from __future__ import annotations
@@ -18,7 +21,10 @@ from typing import Any
 
 import numpy as np
 
-MAGIC = b"EGST1"
+MAGIC = b"EGST2"
+MAGIC_V1 = b"EGST1"  # the arrays as an .npz (earlier versions; decoded, never written)
+_ALIGN = 16  # each array's bytes start at a multiple of this in the payload
+_KINDS = "biufc"  # the dtype kinds a state may hold: bool, signed and unsigned integers, floats, complex
 _TYPES: dict[str, type] = {}  # registered state dataclasses by name
 
 
@@ -61,21 +67,59 @@ def encode(state: Any) -> bytes:
                     "fields": {f.name: enc(getattr(x, f.name)) for f in dataclasses.fields(x)}}
         raise TypeError(f"{type(x).__name__} cannot be stored in a session state (register dataclasses)")
 
-    header = json.dumps(enc(state), allow_nan=False).encode()
-    buf = io.BytesIO()
-    np.savez(buf, *arrays)
-    return MAGIC + struct.pack("<I", len(header)) + header + buf.getvalue()
+    tree = enc(state)
+    table, chunks, offset = [], [], 0
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        if a.dtype.kind not in _KINDS:
+            raise TypeError(f"{a.dtype} arrays cannot be stored in a session state")
+        pad = -offset % _ALIGN
+        chunks += [b"\0" * pad, a.tobytes()]
+        offset += pad
+        table.append([a.dtype.str, list(a.shape), offset])
+        offset += a.nbytes
+    header = json.dumps({"tree": tree, "arrays": table}, allow_nan=False).encode()
+    return MAGIC + struct.pack("<I", len(header)) + header + b"".join(chunks)
+
+
+def _raw_arrays(table: Any, payload: bytes) -> list[np.ndarray]:
+    """The arrays of a ``MAGIC`` blob's payload from its header's table (dtype, shape, offset), each checked."""
+    if not isinstance(table, list):
+        raise StateFormatError("corrupt session state: no array table")
+    out = []
+    for row in table:
+        if not (isinstance(row, list) and len(row) == 3 and isinstance(row[0], str) and isinstance(row[1], list)
+                and all(isinstance(n, int) and n >= 0 for n in row[1]) and isinstance(row[2], int) and row[2] >= 0):
+            raise StateFormatError(f"corrupt session state array entry {str(row)[:60]}")
+        try:
+            dtype = np.dtype(row[0])
+        except TypeError:
+            raise StateFormatError(f"session state holds an unknown dtype {row[0][:20]!r}") from None
+        if dtype.kind not in _KINDS:
+            raise StateFormatError(f"session state holds {dtype} arrays")
+        count = int(np.prod(row[1], dtype=np.int64))
+        if row[2] + count * dtype.itemsize > len(payload):
+            raise StateFormatError("corrupt session state: an array runs past the end")
+        out.append(np.frombuffer(payload, dtype, count, row[2]).reshape(row[1]).copy())
+    return out
 
 
 def decode(blob: bytes) -> Any:
-    if not blob.startswith(MAGIC) or len(blob) < len(MAGIC) + 4:
+    v1 = blob.startswith(MAGIC_V1)
+    if not (blob.startswith(MAGIC) or v1) or len(blob) < len(MAGIC) + 4:
         raise StateFormatError("not an egoavatar session state (unknown format or written by another version)")
     (n,) = struct.unpack_from("<I", blob, len(MAGIC))
     start = len(MAGIC) + 4
     try:
-        tree = json.loads(blob[start:start + n])
-        with np.load(io.BytesIO(blob[start + n:]), allow_pickle=False) as z:
-            arrays = [z[f"arr_{i}"] for i in range(len(z.files))]
+        header = json.loads(blob[start:start + n])
+        if v1:
+            tree = header
+            with np.load(io.BytesIO(blob[start + n:]), allow_pickle=False) as z:
+                arrays = [z[f"arr_{i}"] for i in range(len(z.files))]
+        else:
+            if not isinstance(header, dict) or set(header) != {"tree", "arrays"}:
+                raise StateFormatError("corrupt session state: bad header")
+            tree, arrays = header["tree"], _raw_arrays(header["arrays"], blob[start + n:])
     except (ValueError, OSError, KeyError, UnicodeDecodeError, zipfile.BadZipFile, EOFError) as exc:
         raise StateFormatError(f"corrupt session state: {exc}") from None
 
