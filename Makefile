@@ -10,7 +10,7 @@ SUBJECTS := s1 s2 s3
 export OMP_WAIT_POLICY := PASSIVE
 
 # demo first: the README's first command
-.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar gp-int8 paper paper-data prior-data motion-prior p2-data p2-detector p2-paper
+.PHONY: help demo system setup protos test chaos lint format characters character docs bench clean sample mocap textures datasets ik avatar gp-int8 paper paper-data prior-data motion-prior p2-data p2-generic p2-detector p2-paper
 
 help:
 	@echo "make demo         run the whole pipeline on the committed sample clip (installs what is missing)"
@@ -219,6 +219,19 @@ p2-paper: setup
 		data/$(SUBJECT)_p2_test_hmd_hv --out data/$(SUBJECT)_p2_test_hmd_full
 	$(BIN)/egoavatar eval paper --subject $(SUBJECT) --dataset data/$(SUBJECT)_p2_test_hmd_full --every 16 \
 		--json runs/paper/paper_$(SUBJECT)_p2.json --markdown runs/paper/paper_$(SUBJECT)_p2.md
+
+# The generic detector on protocol 2's pool (issue #22): 48 random people doing its 67 training clips (16-s windows,
+# pose variety and leg swaps; ~50 min of one core, two shards side by side, resumable), then a run of the generic's
+# chain from the committed weights, adopted only when its validation (S1's and S2's prior_val, every 3rd frame) is lower
+P2_GENERIC := --protocol 2 --out data/generic_p2 --people 48 --frames 200 --seed 5 --pose-variety 0.1 --leg-swap 0.3 \
+	--clip-seconds 16 --workers 1
+p2-generic: setup
+	test -f data/generic_p2/generic.json || { $(BIN)/egoavatar studio generic $(P2_GENERIC) --shard 0/2 & pid=$$!; \
+		$(BIN)/egoavatar studio generic $(P2_GENERIC) --shard 1/2 && wait $$pid; }
+	for s in s1 s2; do test -f data/$${s}_prior_val_s3/dataset.json || $(BIN)/egoavatar studio capture --subject $$s \
+		--sequence prior_val --views 0 --stride 3 --out data/$${s}_prior_val_s3 --force || exit 1; done
+	$(BIN)/egoavatar pose pretrain --data data/generic_p2 --val data/s1_prior_val_s3 --val data/s2_prior_val_s3 \
+		--minutes 42 --lr 3e-4 --warmup-steps 50 --run runs/pose/generic_p2
 
 p2-detector: p2-data
 	$(BIN)/egoavatar pose personalize --data data/$(SUBJECT)_p2_train_hmd --val data/$(SUBJECT)_prior_val_s3 \
