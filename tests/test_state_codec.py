@@ -48,6 +48,19 @@ def test_a_real_ego_deformer_state_round_trips():
     assert back.refine["filter"].dtype == np.float32
 
 
+def test_arrays_of_every_shape_and_kind_round_trip():
+    tree = {"scalar": np.array(3.0), "step": torch.tensor(7.0), "empty": np.zeros((0, 3), np.float32),
+            "bool": np.array([True, False]), "big_endian": np.arange(3, dtype=">i4"), "u8": np.arange(5, dtype=np.uint8),
+            "strided": np.arange(12.0).reshape(3, 4)[:, ::2]}
+    back = state_codec.decode(state_codec.encode(tree))
+    for k, v in tree.items():
+        got = back[k].numpy() if isinstance(back[k], torch.Tensor) else back[k]
+        want = v.numpy() if isinstance(v, torch.Tensor) else v
+        assert got.shape == want.shape and got.dtype == want.dtype, k  # a 0-d tensor (Adam's step) stays 0-d
+        np.testing.assert_array_equal(got, want)
+    assert isinstance(back["step"], torch.Tensor)
+
+
 def test_non_finite_floats_and_nested_containers():
     st = {"a": [1, 2.5, float("nan"), float("-inf")], 3: (None, True, "x")}
     back = state_codec.decode(state_codec.encode(st))

@@ -70,7 +70,7 @@ def encode(state: Any) -> bytes:
     tree = enc(state)
     table, chunks, offset = [], [], 0
     for a in arrays:
-        a = np.ascontiguousarray(a)
+        a = np.asarray(a, order="C")  # (np.ascontiguousarray would make a 0-d array 1-d)
         if a.dtype.kind not in _KINDS:
             raise TypeError(f"{a.dtype} arrays cannot be stored in a session state")
         pad = -offset % _ALIGN
@@ -100,7 +100,7 @@ def _raw_arrays(table: Any, payload: bytes) -> list[np.ndarray]:
         count = int(np.prod(row[1], dtype=np.int64))
         if row[2] + count * dtype.itemsize > len(payload):
             raise StateFormatError("corrupt session state: an array runs past the end")
-        out.append(np.frombuffer(payload, dtype, count, row[2]).reshape(row[1]).copy())
+        out.append(np.frombuffer(payload, dtype, count, row[2]).reshape(tuple(row[1])).copy())
     return out
 
 
