@@ -15,6 +15,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,8 @@ def live(grpc: str, sessions: int, frames: int) -> dict:
     sent, delivered = int(sum(r.sent for r in results)), int(sum(r.delivered for r in results))
     return {"sessions": sessions, "frames_per_session": frames, "fps_in_per_session": 25, **pct, "sent": sent,
             "delivered": delivered, "dropped": int(sum(r.dropped for r in results)),
+            # where: the gateway (before any stage's work) or a stage (the stages before it worked for nothing)
+            "dropped_at": dict(sum((r.dropped_at for r in results), Counter())),
             "fps_out_per_session": round(float(np.mean([r.summary()["fps_out"] for r in results])), 2),
             # fairness: every session's rendered frames/s, and the lowest over the highest
             "fps_out_sessions": [round(float(r.summary()["fps_out"]), 2) for r in results],
@@ -124,7 +127,8 @@ def table(results: list[dict]) -> str:
                         f"{r['delivered']}/{r['sent']} ({r['fps_out_per_session']} frames/s per session"
                         + (f": {', '.join(map(str, r['fps_out_sessions']))}, lowest/highest "
                            f"{r['fps_out_min_over_max']}" if r["sessions"] > 1 else "")
-                        + f"), dropped {r['dropped']} | {r['load_after'][0]} |")
+                        + f"), dropped {r['dropped']} ("
+                        + ", ".join(f"{k} {v}" for k, v in sorted(r.get('dropped_at', {}).items())) + f") | {r['load_after'][0]} |")
     return "\n".join(rows)
 
 

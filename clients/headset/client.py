@@ -30,6 +30,7 @@ class StreamStats:
     received: int = 0
     delivered: int = 0
     errors: Counter = field(default_factory=Counter)  # code -> count (dropped, invalid_input, ...)
+    dropped_at: Counter = field(default_factory=Counter)  # where dropped frames were dropped: gateway or a stage
     latencies_ms: list[float] = field(default_factory=list)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     views: Counter = field(default_factory=Counter)
@@ -47,7 +48,8 @@ class StreamStats:
 
     def summary(self) -> dict:
         return {"session": self.session_id, "sent": self.sent, "received": self.received, "delivered": self.delivered,
-                "dropped": self.dropped, "errors": dict(self.errors), "latency": self.percentiles(),
+                "dropped": self.dropped, "dropped_at": dict(self.dropped_at), "errors": dict(self.errors),
+                "latency": self.percentiles(),
                 "stage_mean_ms": {k: round(float(np.mean(v)), 2) for k, v in self.stage_ms.items()},
                 "fps_out": round(self.delivered / self.wall_s, 2) if self.wall_s else 0.0}
 
@@ -140,6 +142,8 @@ def stream(target: str, token: str, source: str | int | Path, head_pose: np.ndar
                             (Path(out_dir) / f"{header.seq:06d}_{v.name}.jpg").write_bytes(v.image)
                 else:
                     stats.errors[res.error.code] += 1
+                    if res.error.code == "dropped":
+                        stats.dropped_at[res.error.stage or "unknown"] += 1
                 if on_result is not None:
                     on_result(res, t)
         finally:  # an error from the server ends the call: the request thread must not outlive it
