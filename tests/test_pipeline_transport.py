@@ -507,3 +507,35 @@ def test_a_stage_reading_ahead_goes_on_without_frames_that_never_come(url):
         assert stage.seen[("cut", 0)] == [1, 2, None] and stage.seen[("cut", 2)] == [None, None, None]
     finally:
         topo.close()
+
+
+def test_stream_lag_counts_unread_and_pending_entries_over_every_partition_in_one_round_trip(url):
+    bus = RedisBus.from_url(url)
+    assert bus.lag("ik") == 0  # no stream exists yet
+    bus.ensure_groups("pose")
+    for f in [*frames("lag-a", 3), *frames("lag-b", 2, flow=pb.LIVE)]:
+        submit(bus, f)
+    assert bus.lag("pose") == 5  # nothing read yet: every entry counts, live and lossless
+    read = bus.read("pose", "pose-0", bus.all_streams("pose"), 16, 10)
+    assert len(read) == 5 and bus.lag("pose") == 5  # read, not acknowledged: pending still counts
+    for e in read[:2]:
+        bus.ack(e, "pose")
+    assert bus.lag("pose") == 3
+    pipelines, real = [], bus.r.pipeline
+    bus.r.pipeline = lambda *a, **k: pipelines.append(1) or real(*a, **k)
+    bus.ensure_groups("ik")
+    assert bus.lag("ik") == 0 and len(pipelines) == 1  # a stateful stage's 16 partition streams, one round trip
+
+
+def test_a_worker_refreshes_its_stream_lag_gauge_at_most_once_per_interval(url):
+    bus = RedisBus.from_url(url)
+    bus.ensure_groups("pose")
+    w = StageWorker(PassThrough("pose", *STAGE_TYPES["pose"]), bus, WorkerConfig(block_ms=10, lag_every_s=3600), "p0")
+    calls, real = [], bus.lag
+    bus.lag = lambda stage: calls.append(stage) or real(stage)
+    for _ in range(3):
+        w.step()
+    assert calls == ["pose"]  # the first step, then not again within the hour
+    w.cfg = WorkerConfig(block_ms=10, lag_every_s=0.0)
+    w.step()
+    assert calls == ["pose", "pose"]

@@ -287,13 +287,17 @@ class RedisBus:
         self.r.zrem(f"{self.prefix}:workers:{stage}", owner)
 
     def lag(self, stage: str) -> int:
-        total = 0
+        """Entries of ``stage``'s streams not yet acknowledged by its group (not yet read, or read and pending): one
+        round trip for all of its streams (a stream not created yet counts 0)."""
+        pipe = self.r.pipeline(transaction=False)
         for s in self.all_streams(stage):
-            try:
-                for g in self.r.xinfo_groups(s):
-                    name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
-                    if name == stage:
-                        total += int(g.get("lag") or 0) + int(g.get("pending") or 0)
-            except redis.ResponseError:
-                pass
+            pipe.xinfo_groups(s)
+        total = 0
+        for groups in pipe.execute(raise_on_error=False):
+            if isinstance(groups, Exception):  # no such stream yet
+                continue
+            for g in groups:
+                name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
+                if name == stage:
+                    total += int(g.get("lag") or 0) + int(g.get("pending") or 0)
         return total

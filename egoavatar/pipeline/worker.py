@@ -68,6 +68,7 @@ class WorkerConfig:
     gap_timeout_s: float = 30.0  # a stateful stage waits this long for a missing frame before skipping it
     live_gap_timeout_s: float = 1.0  # the same for a live session's frames (lost in a Redis restart, say)
     batch_yield: float = 9.0  # while live sessions are active: pause this many times a batch frame's work after it
+    lag_every_s: float = 1.0  # how often the stream-lag gauge is refreshed (a Redis round trip over all the streams)
 
 
 class StageWorker:
@@ -82,6 +83,7 @@ class StageWorker:
         self._stash: dict[str, dict[int, Entry]] = defaultdict(dict)
         self._stash_since: dict[str, float] = {}
         self._last_claim = 0.0
+        self._last_lag = -math.inf  # when the stream-lag gauge was last refreshed
         self._live_marked = 0.0  # when this worker last set ea:live:active
         self._live_seen = (0.0, False)  # (when ea:live:active was last read, its value)
         self._batch_pause_s = 0.0  # owed to live sessions after the last batch entry
@@ -167,7 +169,10 @@ class StageWorker:
             entries += self.bus.read(self.stage.name, self.consumer, self.bus.all_streams(self.stage.name),
                                      self.cfg.batch, self.cfg.block_ms)
             self._stateless_entries(entries)
-        STREAM_LAG.labels(self.stage.name).set(self.bus.lag(self.stage.name))
+        now = time.monotonic()
+        if now - self._last_lag >= self.cfg.lag_every_s:  # a gauge for autoscaling: once a second is fresh enough
+            self._last_lag = now
+            STREAM_LAG.labels(self.stage.name).set(self.bus.lag(self.stage.name))
 
     def _stateless_entries(self, entries: list[Entry]) -> None:
         """Live entries first; before each batch entry, the live ones that arrived meanwhile."""
