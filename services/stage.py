@@ -67,6 +67,7 @@ class ServiceSettings(BaseSettings):
     gap_timeout_s: float = WorkerConfig.gap_timeout_s
     batch_yield: float = WorkerConfig.batch_yield
     live_gap_timeout_s: float = WorkerConfig.live_gap_timeout_s
+    lag_every_s: float = WorkerConfig.lag_every_s
 
     def worker_config(self) -> WorkerConfig:
         return WorkerConfig(**{f.name: getattr(self, f.name) for f in fields(WorkerConfig)})

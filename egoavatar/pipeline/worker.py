@@ -84,6 +84,7 @@ class StageWorker:
         self._stash_since: dict[str, float] = {}
         self._last_claim = 0.0
         self._last_lag = -math.inf  # when the stream-lag gauge was last refreshed
+        self._last_leases = -math.inf  # when this stateful worker last checked and rebalanced its partitions
         self._live_marked = 0.0  # when this worker last set ea:live:active
         self._live_seen = (0.0, False)  # (when ea:live:active was last read, its value)
         self._batch_pause_s = 0.0  # owed to live sessions after the last batch entry
@@ -145,7 +146,12 @@ class StageWorker:
 
     def step(self) -> None:
         if self.stage.stateful:
-            self._manage_leases()
+            now = time.monotonic()
+            # rebalancing partitions (and noticing a lost lease early) every lease_ms / 6 is prompt next to a lease's
+            # expiry; the lease thread renews them, and every commit is fenced by the lease anyway
+            if now - self._last_leases >= self.cfg.lease_ms / 6000:
+                self._last_leases = now
+                self._manage_leases()
             for p in sorted(self._replay & self.owned):
                 self._take_over(p)
                 self._replay.discard(p)
