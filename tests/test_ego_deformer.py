@@ -307,10 +307,13 @@ def test_spread_iterations_run_one_a_frame_over_the_start_of_each_cycle_and_coun
 def test_a_state_keeps_no_batchnorm_statistics_and_an_earlier_versions_state_still_restores(s1):
     start, mask, cam = _ego_case(s1)
     sess = EgoDeformerSession(s1, "realtime")
-    sess.step(start, mask, cam)
+    for _ in range(3):  # the cycle's three optimised frames
+        sess.step(start, mask, cam)
     state = sess.state()
     assert not any(k.endswith(("running_mean", "running_var", "num_batches_tracked")) for k in state["mlp"])
-    sess.step(start, mask, cam)  # a forward pass leaves the handed-out weights as they were
+    moved = EgoDeformerSession(s1, "realtime").restore(state)
+    assert moved.step(start, mask, cam).iterations == 0  # a frame between: the MLP runs forward only
+    assert all(torch.equal(v, state["mlp"][k]) for k, v in moved.state()["mlp"].items())  # and changes nothing
     old = {**state, "mlp": {**state["mlp"], "body.1.running_mean": torch.zeros(64), "body.1.running_var": torch.ones(64),
                             "body.1.num_batches_tracked": torch.tensor(3)}}  # as earlier versions stored it
     np.testing.assert_array_equal(EgoDeformerSession(s1, "realtime").restore(old).step(start, mask, cam).vertices,
