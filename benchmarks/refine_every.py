@@ -10,6 +10,7 @@ Each (k, IoU) streams the whole sequence through one realtime session (``evaluat
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -34,7 +35,7 @@ def main() -> None:
     base = ego_deformer.PRESETS["realtime"]
     out = {}
     try:
-        for k, g, sp in ((k, g, sp) for k in a.k for g in a.iou for sp in a.spread):
+        for k, g, sp in itertools.product(a.k, a.iou, a.spread):
             ego_deformer.PRESETS["realtime"] = replace(base, refine_every=k, refine_below_iou=g,
                                                        spread_iterations=bool(sp))
             r = evaluate_geometry(a.avatar, a.dataset, preset_name="realtime", theta=a.theta, every=a.every)
