@@ -43,6 +43,7 @@ from egoavatar.studio.mocap import (
 )
 from egoavatar.studio.retarget import retarget
 from egoavatar.training import motion_prior as mp
+from egoavatar.training.schedule import warmup_cosine
 from egoavatar.v1 import egoavatar_pb2 as pb
 
 
@@ -553,3 +554,34 @@ def test_the_real_error_share_decides_which_windows_carry_the_detectors_errors(w
         kept = np.isfinite(noisy).all(-1)
         moved = np.linalg.norm(noisy - clean, axis=-1)[kept]
         assert (moved.max() > 0.01) if real else np.allclose(moved, 0.0, atol=1e-9)
+
+
+def test_a_run_warms_up_and_decays_its_rate(tmp_path, walk, monkeypatch):
+    """--warmup-steps / --min-lr-fraction: each step's rate is the run's schedule, counted from the run's own first
+    step (a continued run restarts AdamW, so it warms up again), ending at lr × min_lr_fraction."""
+    seqs, pool, val, cfg = _tiny_training(walk)
+    rates: list[float] = []
+    step = torch.optim.AdamW.step
+
+    def spy(self, *a, **k):
+        rates.append(self.param_groups[0]["lr"])
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", spy)
+    run = dict(cfg, lr=1e-3, steps=6, warmup_steps=2, min_lr_fraction=0.1)
+    mp.train(mp.PriorConfig(**run), tmp_path / "r", seqs, pool, val, log=lambda m: None)
+    rec = mp.train(mp.PriorConfig(**run), tmp_path / "r", seqs, pool, val, log=lambda m: None)
+    once = [warmup_cosine(1e-3, s, 2, (s - 0) / 6, 0.1) for s in range(6)]
+    np.testing.assert_allclose(rates, once + once, rtol=1e-6)
+    assert rates[0] == 5e-4 and rates[1] == 1e-3 and rates[5] > 1e-4  # the last step's rate is above the floor
+    assert rec["warmup_steps"] == 2 and rec["min_lr_fraction"] == 0.1
+    rates.clear()
+    mp.train(mp.PriorConfig(**dict(cfg, lr=1e-3, steps=3)), tmp_path / "c", seqs, pool, val, log=lambda m: None)
+    assert rates == [1e-3] * 3  # the defaults: a constant rate, as before
+
+
+def test_warmup_cosine():
+    assert warmup_cosine(1.0, 0, 4, 0.0, 0.1) == 0.25 and warmup_cosine(1.0, 3, 4, 0.0, 0.1) == 1.0
+    assert warmup_cosine(1.0, 4, 4, 0.0, 0.1) == 1.0 and warmup_cosine(1.0, 9, 4, 1.0, 0.1) == 0.1
+    assert abs(warmup_cosine(1.0, 9, 4, 0.5, 0.0) - 0.5) < 1e-12 and warmup_cosine(2.0, 9, 0, 0.7, 1.0) == 2.0
+    assert warmup_cosine(1.0, 9, 0, 1.5, 0.2) == 0.2  # past the end it stays at the floor

@@ -58,6 +58,10 @@ def train(
     noise_max_cm: Annotated[float, typer.Option(min=0.0, help=(
         "The largest σ (cm per axis) of the Gaussian noise a window gets (each window draws σ in [0, this]).")
     )] = mp.Corruption.noise_m[1] * 100,
+    warmup_steps: Annotated[int, typer.Option(min=0, help=(
+        "This run's linear warm-up of the rate, in steps (each run restarts AdamW)."))] = 0,
+    min_lr_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
+        "Cosine decay of the rate to lr × this over the run's minutes (1: a constant rate)."))] = 1.0,
     init: Annotated[bool, typer.Option(help=(
         "A new run directory starts from the committed prior of this mode (its weights, steps and runs); "
         "--no-init starts from random weights."))] = True,
@@ -68,7 +72,8 @@ def train(
     torch.set_num_threads(max(1, threads))
     cfg = mp.PriorConfig(mode=mode, kind=kind, window=window, width=width, minutes=minutes, seed=seed, lr=lr,
                          causal_conv=causal_conv, dense=dense, p_real=p_real,
-                         noise_max_m=noise_max_cm / 100)
+                         noise_max_m=noise_max_cm / 100, warmup_steps=warmup_steps,
+                         min_lr_fraction=min_lr_fraction)
     out = run or Path(f"runs/prior/{mode}_{kind}")
     log = console.print
     pair_sets = [p for p in (pairs or PAIRS) if p.exists()]

@@ -41,6 +41,7 @@ from egoavatar.gaussian_predictor import (
 from egoavatar.headset import LABEL_HEADSET
 from egoavatar.perceptual import IDMRFLoss, VGG19Features
 from egoavatar.training.curves import Panel, plot_panels
+from egoavatar.training.schedule import warmup_cosine
 
 
 @dataclass
@@ -214,7 +215,7 @@ def train(avatar: str, dataset: Path, out: Path, gcfg: GaussianConfig, tcfg: Tra
         rng = np.random.default_rng([tcfg.seed, step])  # deterministic per step, also across resumes
         p = max(step / tcfg.max_steps, spent / budget)
         for gr in opt.param_groups:
-            gr["lr"] = gr["base_lr"] * (tcfg.lr_final_fraction + (1 - tcfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * p)))
+            gr["lr"] = warmup_cosine(gr["base_lr"], step, 0, p, tcfg.lr_final_fraction)
         f = int(rng.integers(n_train))
         g, anchor = frame_gaussians(net, data, f, table, faces, root_rest, gcfg, teacher)
         k = min(tcfg.views_per_step, len(data.cameras))

@@ -51,6 +51,7 @@ from egoavatar.pose_detector import generic_model_path
 from egoavatar.studio.mocap import load_clip, prior_training_clips
 from egoavatar.studio.retarget import retarget
 from egoavatar.training.curves import Panel, plot_panels
+from egoavatar.training.schedule import warmup_cosine
 
 Log = Callable[[str], None]
 SUBJECTS = ("s1", "s2", "s3")
@@ -290,6 +291,10 @@ class PriorConfig:
     steps: int | None = None  # stop after this many steps in this run (else after ``minutes``)
     p_real: float = Corruption.p_real  # the corruption model's share of real detector errors (else noise only)
     noise_max_m: float = Corruption.noise_m[1]  # its Gaussian noise's largest σ per window
+    # this run's schedule (each run restarts AdamW): linear warm-up over its first steps, then cosine decay to
+    # lr × min_lr_fraction over the run's steps or minutes, whichever runs out first (1 = a constant rate)
+    warmup_steps: int = 0
+    min_lr_fraction: float = 1.0
 
     def corruption(self) -> Corruption:
         return Corruption(p_real=self.p_real, noise_m=(0.0, self.noise_max_m))
@@ -394,6 +399,9 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
     state["best_val"], state["val_sets"] = min(state["best_val"], start_val), val_sets
     net.train()
     while time.perf_counter() < deadline and (cfg.steps is None or state["step"] - step0 < cfg.steps):
+        done = max((state["step"] - step0) / cfg.steps if cfg.steps else 0.0, (time.perf_counter() - t0) / (deadline - t0))
+        for g in opt.param_groups:
+            g["lr"] = warmup_cosine(cfg.lr, state["step"] - step0, cfg.warmup_steps, done, cfg.min_lr_fraction)
         feats, target, present = sample_batch(seqs, starts, pool, corruption, cfg.window, cfg.ref, cfg.batch, rng)
         x, target = torch.from_numpy(feats), torch.from_numpy(target)
         if cfg.dense > 0:
@@ -419,6 +427,8 @@ def train(cfg: PriorConfig, out_dir: Path, seqs: Sequences, pool: ErrorPool, val
             torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "config": asdict(cfg), "state": state},
                        ckpt)
     run = {"command": command, "steps": state["step"] - step0, "from_step": step0, "lr": cfg.lr,
+           **({"warmup_steps": cfg.warmup_steps, "min_lr_fraction": cfg.min_lr_fraction}
+              if (cfg.warmup_steps, cfg.min_lr_fraction) != (0, 1.0) else {}),
            "minutes": round((time.perf_counter() - t0) / 60, 1), "start_val_mpjpe_cm": round(start_val, 4),
            "best_val_mpjpe_cm": round(state["best_val"], 4), "val_sets": val_sets}
     state["runs"].append(run)

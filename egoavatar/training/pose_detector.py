@@ -49,6 +49,7 @@ from egoavatar.pose_detector import (
     model_metadata,
 )
 from egoavatar.training.curves import Panel, plot_panels
+from egoavatar.training.schedule import warmup_cosine
 
 CHAIN_KEY = "egoavatar.training_chain"  # safetensors metadata: the runs and per-epoch history a model came from
 Log = Callable[[str], None]
@@ -372,10 +373,8 @@ def build_net(crop_camera: Camera, cfg: NetConfig, seed: int) -> PoseNet:
 
 def _lr(cfg: TrainConfig, step: int, total: int, time_fraction: float = 0.0) -> float:
     """Linear warm-up, then cosine decay over the steps or, when larger, the spent share of the time budget."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
     t = max((step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps), time_fraction)
-    return cfg.lr * (cfg.min_lr_fraction + (1 - cfg.min_lr_fraction) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
+    return warmup_cosine(cfg.lr, step, cfg.warmup_steps, t, cfg.min_lr_fraction)
 
 
 @torch.no_grad()
