@@ -571,7 +571,7 @@ def test_a_run_warms_up_and_decays_its_rate(tmp_path, walk, monkeypatch):
     run = dict(cfg, lr=1e-3, steps=6, warmup_steps=2, min_lr_fraction=0.1)
     mp.train(mp.PriorConfig(**run), tmp_path / "r", seqs, pool, val, log=lambda m: None)
     rec = mp.train(mp.PriorConfig(**run), tmp_path / "r", seqs, pool, val, log=lambda m: None)
-    once = [warmup_cosine(1e-3, s, 2, (s - 0) / 6, 0.1) for s in range(6)]
+    once = [warmup_cosine(1e-3, s, 2, s / 6, 0.1) for s in range(6)]
     np.testing.assert_allclose(rates, once + once, rtol=1e-6)
     assert rates[0] == 5e-4 and rates[1] == 1e-3 and rates[5] > 1e-4  # the last step's rate is above the floor
     assert rec["warmup_steps"] == 2 and rec["min_lr_fraction"] == 0.1

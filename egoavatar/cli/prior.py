@@ -61,7 +61,8 @@ def train(
     warmup_steps: Annotated[int, typer.Option(min=0, help=(
         "This run's linear warm-up of the rate, in steps (each run restarts AdamW)."))] = 0,
     min_lr_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help=(
-        "Cosine decay of the rate to lr × this over the run's minutes (1: a constant rate)."))] = 1.0,
+        "Cosine decay of the rate to lr × this over the run's --steps or --minutes, whichever ends first "
+        "(1: a constant rate)."))] = 1.0,
     init: Annotated[bool, typer.Option(help=(
         "A new run directory starts from the committed prior of this mode (its weights, steps and runs); "
         "--no-init starts from random weights."))] = True,
